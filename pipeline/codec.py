@@ -1,0 +1,285 @@
+"""Point-cloud and ground-truth messages <-> numpy, from and to raw serialized bytes.
+
+Clouds are decoded with one `np.frombuffer` per message and never as per-point Python
+objects (rosbags' object path is ~100x slower on Livox `CustomMsg`). PointCloud2 layouts
+are read from `fields`, `point_step`, `row_step` and `is_bigendian`, never assumed.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from pipeline.errors import DecodeError
+from pipeline.rosmsg import (
+    LIVOX_CUSTOM_TYPES,
+    ODOMETRY,
+    POINT_STAMPED,
+    POINTCLOUD,
+    POINTCLOUD2,
+    POSE_STAMPED,
+    Serialization,
+    typestore,
+)
+
+# sensor_msgs/PointField datatype codes.
+POINTFIELD_DTYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+POINTFIELD_CODES: dict[str, int] = {v: k for k, v in POINTFIELD_DTYPES.items()}
+
+INTENSITY_FIELDS = ("intensity", "reflectivity", "i")
+DOPPLER_CHANNELS = ("doppler", "velocity", "radial_velocity")
+
+# Livox CustomPoint: offset_time u32, x y z f32, reflectivity u8, tag u8, line u8.
+LIVOX_POINT_ROS1 = np.dtype(
+    {"names": ["offset_time", "x", "y", "z", "reflectivity", "tag", "line"],
+     "formats": ["<u4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
+     "offsets": [0, 4, 8, 12, 16, 17, 18], "itemsize": 19}
+)
+# CDR aligns each element's leading u32 to 4 bytes: a 20-byte stride.
+LIVOX_POINT_CDR = np.dtype(
+    {"names": LIVOX_POINT_ROS1.names, "formats": [LIVOX_POINT_ROS1.fields[n][0] for n in LIVOX_POINT_ROS1.names],
+     "offsets": [LIVOX_POINT_ROS1.fields[n][1] for n in LIVOX_POINT_ROS1.names], "itemsize": 20}
+)
+
+# livox_ros_driver2's PointCloud2 layout (point_step 26, unaligned).
+LIVOX2_POINTCLOUD2_FIELDS: tuple[tuple[str, int, str], ...] = (
+    ("x", 0, "f4"), ("y", 4, "f4"), ("z", 8, "f4"), ("intensity", 12, "f4"),
+    ("tag", 16, "u1"), ("line", 17, "u1"), ("timestamp", 18, "f8"),
+)
+LIVOX2_POINT_STEP = 26
+
+
+class Cloud(NamedTuple):
+    """One decoded point-cloud message. Invalid rows are already removed (and counted)."""
+
+    stamp_ns: int
+    xyz: np.ndarray  # (N, 3) float32, metres, sensor frame
+    intensity: np.ndarray  # (N,) float32 (intensity / reflectivity; zeros when absent)
+    doppler: np.ndarray  # (N,) float32 m/s (zeros when absent)
+    rows_total: int
+    rows_zero: int  # (0,0,0) rows: Livox's "no return"
+    rows_nonfinite: int
+
+
+class GroundTruthPoint(NamedTuple):
+    stamp_ns: int
+    xyz_m: tuple[float, float, float]
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def _clean(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
+    """Drop non-finite and all-zero rows, count both, return writable float32 arrays."""
+    xyz = np.asarray(xyz, dtype=np.float32)
+    finite = np.isfinite(xyz).all(axis=1)
+    zero = finite & ~xyz.any(axis=1)
+    keep = finite & ~zero
+    return Cloud(
+        stamp_ns,
+        np.ascontiguousarray(xyz[keep]),
+        np.ascontiguousarray(np.asarray(intensity, dtype=np.float32)[keep]),
+        np.ascontiguousarray(np.asarray(doppler, dtype=np.float32)[keep]),
+        rows_total=len(xyz),
+        rows_zero=int(zero.sum()),
+        rows_nonfinite=int((~finite).sum()),
+    )
+
+
+# --- PointCloud2 -----------------------------------------------------------------------------
+
+
+def pointcloud2_dtype(fields: list[Any], point_step: int, is_bigendian: bool) -> np.dtype:
+    """A structured dtype from PointField records (name, offset, datatype, count)."""
+    order = ">" if is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for field in fields:
+        code = POINTFIELD_DTYPES.get(int(field.datatype))
+        if code is None:
+            raise DecodeError(f"PointField {field.name!r} has unknown datatype {field.datatype}")
+        if field.name in names:
+            continue  # some drivers repeat a field; the first one wins, as in ROS tools
+        base = np.dtype(order + code)
+        names.append(field.name)
+        formats.append(base if int(field.count) <= 1 else (base, (int(field.count),)))
+        offsets.append(int(field.offset))
+    try:
+        return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    except ValueError as err:
+        raise DecodeError(f"PointField layout does not fit point_step {point_step}: {err}") from err
+
+
+def decode_pointcloud2(msg: Any) -> Cloud:
+    """sensor_msgs/PointCloud2 (any field layout, padding, endianness, height > 1)."""
+    stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+    height, width, point_step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if point_step <= 0 or row_step < width * point_step:
+        raise DecodeError(f"PointCloud2 point_step {point_step} x width {width} exceeds row_step {row_step}")
+    if data.size != height * row_step:
+        raise DecodeError(
+            f"PointCloud2 data holds {data.size} bytes but height {height} x row_step {row_step} "
+            f"= {height * row_step}"
+        )
+    names = {f.name for f in msg.fields}
+    if not {"x", "y", "z"} <= names:
+        raise DecodeError(f"PointCloud2 has no x/y/z fields (fields: {sorted(names)})")
+    dtype = pointcloud2_dtype(list(msg.fields), point_step, bool(msg.is_bigendian))
+    rows = data.reshape(height, row_step)[:, : width * point_step]
+    points = np.frombuffer(np.ascontiguousarray(rows).data, dtype=dtype, count=height * width)
+    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
+    intensity_name = next((n for n in INTENSITY_FIELDS if n in names), None)
+    intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
+    doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
+    doppler = points[doppler_name] if doppler_name else np.zeros(len(points), np.float32)
+    return _clean(stamp_ns, xyz, intensity, doppler)
+
+
+def livox2_pointcloud2_data(xyz: np.ndarray, intensity: np.ndarray, tag: np.ndarray,
+                            line: np.ndarray, timestamp_s: np.ndarray) -> np.ndarray:
+    """Pack points into livox_ros_driver2's 26-byte PointCloud2 rows (little endian)."""
+    dtype = np.dtype({"names": [f[0] for f in LIVOX2_POINTCLOUD2_FIELDS],
+                      "formats": ["<" + f[2] for f in LIVOX2_POINTCLOUD2_FIELDS],
+                      "offsets": [f[1] for f in LIVOX2_POINTCLOUD2_FIELDS], "itemsize": LIVOX2_POINT_STEP})
+    rows = np.zeros(len(xyz), dtype=dtype)
+    rows["x"], rows["y"], rows["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rows["intensity"], rows["tag"], rows["line"], rows["timestamp"] = intensity, tag, line, timestamp_s
+    return rows.view(np.uint8).reshape(-1)
+
+
+# --- Livox CustomMsg (raw bytes) --------------------------------------------------------------
+
+_U32 = struct.Struct("<I")
+
+
+def _align(offset: int, size: int) -> int:
+    return (offset + size - 1) // size * size
+
+
+def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -> Cloud:
+    """livox_ros_driver(2)/CustomMsg straight from its bytes: 19-byte ROS1, 20-byte CDR points."""
+    buf = memoryview(raw)
+    try:
+        if serialization == "ros1":
+            _seq, sec, nsec, frame_len = struct.unpack_from("<IIII", buf, 0)
+            pos = 16 + frame_len
+            _timebase, point_num = struct.unpack_from("<QI", buf, pos)
+            pos += 8 + 4 + 1 + 3
+            (count,) = _U32.unpack_from(buf, pos)
+            pos += 4
+            dtype = LIVOX_POINT_ROS1
+            nbytes = count * 19
+        else:
+            sec, nsec, frame_len = struct.unpack_from("<iII", buf, 4)
+            pos = 4 + 12 + frame_len  # frame_id includes its NUL
+            pos = 4 + _align(pos - 4, 8)
+            _timebase, point_num = struct.unpack_from("<QI", buf, pos)
+            pos += 8 + 4 + 1 + 3
+            pos = 4 + _align(pos - 4, 4)
+            (count,) = _U32.unpack_from(buf, pos)
+            pos += 4
+            dtype = LIVOX_POINT_CDR
+            nbytes = count * 20 - 1 if count else 0
+    except struct.error as err:
+        raise DecodeError(f"CustomMsg truncated in its header ({len(buf)} bytes)") from err
+    if pos + nbytes > len(buf):
+        raise DecodeError(
+            f"CustomMsg declares {count} points ({nbytes} bytes) but only {len(buf) - pos} bytes follow"
+        )
+    if count and dtype.itemsize == 20:
+        # The last CDR element has no trailing pad: copy into a padded buffer.
+        padded = np.zeros(count * 20, np.uint8)
+        padded[:nbytes] = np.frombuffer(buf, np.uint8, nbytes, pos)
+        points = padded.view(dtype)
+    else:
+        points = np.frombuffer(buf, dtype, count, pos)
+    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
+    cloud = _clean(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(count, np.float32))
+    del point_num  # drivers disagree on whether it counts zero rows; the array length is truth
+    return cloud
+
+
+def encode_livox_custom(stamp_ns: int, frame_id: str, xyz: np.ndarray, reflectivity: np.ndarray,
+                        serialization: Serialization, *, seq: int = 0, lidar_id: int = 0) -> bytes:
+    """Serialize a CustomMsg without per-point objects (line = 0, tag = 0, offset_time = 0)."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    count = len(xyz)
+    frame = frame_id.encode()
+    if serialization == "ros1":
+        points = np.zeros(count, LIVOX_POINT_ROS1)
+        head = struct.pack("<IIII", seq, sec, nsec, len(frame)) + frame
+        head += struct.pack("<QIB3x", stamp_ns, count, lidar_id) + _U32.pack(count)
+        tail_trim = 0
+    else:
+        points = np.zeros(count, LIVOX_POINT_CDR)
+        head = b"\x00\x01\x00\x00" + struct.pack("<iII", sec, nsec, len(frame) + 1) + frame + b"\x00"
+        head += b"\x00" * (_align(len(head) - 4, 8) - (len(head) - 4))
+        head += struct.pack("<QIB3x", stamp_ns, count, lidar_id)
+        head += b"\x00" * (_align(len(head) - 4, 4) - (len(head) - 4)) + _U32.pack(count)
+        tail_trim = 1 if count else 0
+    points["x"], points["y"], points["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    points["reflectivity"] = reflectivity
+    body = points.tobytes()
+    return head + (body[:-tail_trim] if tail_trim else body)
+
+
+# --- sensor_msgs/PointCloud (radar) -----------------------------------------------------------
+
+
+def decode_pointcloud(msg: Any) -> Cloud:
+    """sensor_msgs/PointCloud with channels; Doppler from a channel named like one."""
+    stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+    count = len(msg.points)
+    xyz = np.array([(p.x, p.y, p.z) for p in msg.points], dtype=np.float32).reshape(count, 3)
+    channels = {c.name.lower(): np.asarray(c.values, dtype=np.float32) for c in msg.channels}
+    for name, values in channels.items():
+        if len(values) != count:
+            raise DecodeError(f"PointCloud channel {name!r} has {len(values)} values for {count} points")
+    doppler = next((channels[n] for n in DOPPLER_CHANNELS if n in channels), np.zeros(count, np.float32))
+    intensity = next((channels[n] for n in ("power", "intensity", "snr") if n in channels),
+                     np.zeros(count, np.float32))
+    return _clean(stamp_ns, xyz, intensity, doppler)
+
+
+# --- ground truth -----------------------------------------------------------------------------
+
+
+def decode_ground_truth(msg: Any, msgtype: str) -> GroundTruthPoint:
+    stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+    if msgtype == POINT_STAMPED:
+        p = msg.point
+    elif msgtype == POSE_STAMPED:
+        p = msg.pose.position
+    elif msgtype == ODOMETRY:
+        p = msg.pose.pose.position
+    else:
+        raise DecodeError(f"{msgtype} is not a ground-truth type")
+    return GroundTruthPoint(stamp_ns, (float(p.x), float(p.y), float(p.z)))
+
+
+# --- dispatch ---------------------------------------------------------------------------------
+
+
+def decode_message(raw: bytes | memoryview, msgtype: str, serialization: Serialization
+                   ) -> Cloud | GroundTruthPoint:
+    """Decode one serialized message of a supported type; DecodeError on anything else."""
+    if msgtype in LIVOX_CUSTOM_TYPES:
+        return decode_livox_custom(raw, serialization)
+    store = typestore(serialization)
+    if msgtype not in (POINTCLOUD2, POINTCLOUD, POINT_STAMPED, POSE_STAMPED, ODOMETRY):
+        raise DecodeError(f"message type {msgtype} is not a point cloud or ground truth")
+    try:
+        if serialization == "ros1":
+            msg = store.deserialize_ros1(raw, msgtype)
+        else:
+            msg = store.deserialize_cdr(raw, msgtype)
+    except Exception as err:  # rosbags raises bare struct/index/value errors on bad bytes
+        raise DecodeError(f"{msgtype} bytes do not deserialize: {type(err).__name__}: {err}") from err
+    if msgtype == POINTCLOUD2:
+        return decode_pointcloud2(msg)
+    if msgtype == POINTCLOUD:
+        return decode_pointcloud(msg)
+    return decode_ground_truth(msg, msgtype)

@@ -1,0 +1,1 @@
+"""The synthetic MMAUD world: scene, drone flights and sensor models (pure numpy)."""

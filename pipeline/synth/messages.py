@@ -1,0 +1,71 @@
+"""Synthetic frames -> serialized ROS messages (ROS1 or CDR bytes), no file system."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.codec import LIVOX2_POINT_STEP, LIVOX2_POINTCLOUD2_FIELDS, POINTFIELD_CODES, encode_livox_custom, livox2_pointcloud2_data
+from pipeline.rosmsg import (
+    LIVOX_CUSTOM_TYPES,
+    POINT_STAMPED,
+    POINTCLOUD,
+    POINTCLOUD2,
+    Serialization,
+    typestore,
+)
+from pipeline.synth.world import Frame
+
+FRAME_IDS = {"mid360": "livox_frame", "avia": "livox_avia", "radar": "radar", "gt": "world"}
+
+
+def _header(serialization: Serialization, stamp_ns: int, frame_id: str, seq: int) -> object:
+    store = typestore(serialization)
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    stamp = store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+    header_type = store.types["std_msgs/msg/Header"]
+    if serialization == "ros1":
+        return header_type(seq=seq, stamp=stamp, frame_id=frame_id)
+    return header_type(stamp=stamp, frame_id=frame_id)
+
+
+def serialize_frame(frame: Frame, msgtype: str, serialization: Serialization) -> bytes:
+    """One frame as the bytes of `msgtype` (PointCloud2 / CustomMsg / PointCloud / PointStamped)."""
+    store = typestore(serialization)
+    frame_id = FRAME_IDS[frame.modality]
+    header = _header(serialization, frame.stamp_ns, frame_id, frame.index)
+    if msgtype in LIVOX_CUSTOM_TYPES:
+        return encode_livox_custom(frame.stamp_ns, frame_id, frame.xyz,
+                                   np.clip(frame.intensity, 0, 255).astype(np.uint8), serialization,
+                                   seq=frame.index)
+    types = store.types
+    if msgtype == POINTCLOUD2:
+        rows = len(frame.xyz)
+        line = (np.arange(rows) % 4).astype(np.uint8)
+        tag = np.where(frame.xyz.any(axis=1), 0, 0).astype(np.uint8)
+        offset_ns = np.arange(rows, dtype=np.float64) * (1e8 / max(rows, 1))
+        data = livox2_pointcloud2_data(frame.xyz, frame.intensity, tag, line, frame.stamp_ns + offset_ns)
+        fields = [types["sensor_msgs/msg/PointField"](name=name, offset=offset,
+                                                      datatype=POINTFIELD_CODES[code], count=1)
+                  for name, offset, code in LIVOX2_POINTCLOUD2_FIELDS]
+        msg = types[POINTCLOUD2](header=header, height=1, width=rows, fields=fields, is_bigendian=False,
+                                 point_step=LIVOX2_POINT_STEP, row_step=LIVOX2_POINT_STEP * rows,
+                                 data=data, is_dense=True)
+    elif msgtype == POINTCLOUD:
+        point = types["geometry_msgs/msg/Point32"]
+        channel = types["sensor_msgs/msg/ChannelFloat32"]
+        ranges = np.linalg.norm(frame.xyz, axis=1).astype(np.float32)
+        msg = types[POINTCLOUD](
+            header=header,
+            points=[point(x=float(x), y=float(y), z=float(z)) for x, y, z in frame.xyz],
+            channels=[channel(name="Doppler", values=frame.doppler.astype(np.float32)),
+                      channel(name="Range", values=ranges),
+                      channel(name="Power", values=frame.intensity.astype(np.float32))],
+        )
+    elif msgtype == POINT_STAMPED:
+        x, y, z = (float(v) for v in frame.xyz[0])
+        msg = types[POINT_STAMPED](header=header, point=types["geometry_msgs/msg/Point"](x=x, y=y, z=z))
+    else:
+        raise ValueError(f"synth cannot write {frame.modality} as {msgtype}")
+    if serialization == "ros1":
+        return bytes(store.serialize_ros1(msg, msgtype))
+    return bytes(store.serialize_cdr(msg, msgtype))

@@ -1,0 +1,139 @@
+"""Static scene, movers and ray casting for the synthetic LiDARs (rig frame, z up, metres)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.synth.config import SceneConfig
+
+
+@dataclass(frozen=True)
+class Scene:
+    ground_z_m: float
+    boxes: np.ndarray  # (B, 2, 3) lo/hi corners: buildings, tree trunks
+    spheres: np.ndarray  # (S, 4) centre xyz + radius: tree crowns
+    car_path: np.ndarray  # (2, 3) end points of the car's back-and-forth drive
+    person_path: np.ndarray  # (2, 3)
+    car_size_m: tuple[float, float, float] = (4.5, 1.8, 1.5)
+    person_size_m: tuple[float, float, float] = (0.5, 0.5, 1.8)
+
+
+def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
+    g = config.ground_z_m
+    boxes = []
+    for _ in range(config.n_buildings):
+        distance = rng.uniform(*config.building_distance_m)
+        azimuth = rng.uniform(-np.pi, np.pi)
+        half = rng.uniform(2.5, 10.0, size=2)
+        height = rng.uniform(5.0, 25.0)
+        centre = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
+        boxes.append([[*(centre - half), g], [*(centre + half), g + height]])
+    spheres = []
+    for _ in range(config.n_trees):
+        distance = rng.uniform(*config.tree_distance_m)
+        azimuth = rng.uniform(-np.pi, np.pi)
+        xy = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
+        trunk_m = rng.uniform(1.5, 4.0)
+        crown_m = rng.uniform(1.2, 3.0)
+        boxes.append([[*(xy - 0.15), g], [*(xy + 0.15), g + trunk_m]])
+        spheres.append([*xy, g + trunk_m + crown_m * 0.8, crown_m])
+    road_y = rng.choice([-1.0, 1.0]) * rng.uniform(9.0, 16.0)
+    car_path = np.array([[-35.0, road_y, g], [35.0, road_y, g]])
+    walk_az = rng.uniform(-np.pi, np.pi)
+    start = rng.uniform(5.0, 9.0) * np.array([np.cos(walk_az), np.sin(walk_az), 0.0])
+    person_path = np.array([start + [0, 0, g], start + [6.0, 4.0, g]])
+    return Scene(g, np.asarray(boxes, float).reshape(-1, 2, 3),
+                 np.asarray(spheres, float).reshape(-1, 4), car_path, person_path)
+
+
+def mover_boxes(scene: Scene, config: SceneConfig, t_s: float) -> np.ndarray:
+    """(2, 2, 3) boxes of the car and the person at time t (back-and-forth along their paths)."""
+    out = []
+    for path, speed, size in ((scene.car_path, config.car_speed_mps, scene.car_size_m),
+                              (scene.person_path, config.person_speed_mps, scene.person_size_m)):
+        length = float(np.linalg.norm(path[1] - path[0]))
+        phase = (t_s * speed / length) % 2.0
+        frac = phase if phase <= 1.0 else 2.0 - phase
+        base = path[0] + frac * (path[1] - path[0])
+        half = np.array([size[0] / 2, size[1] / 2, 0.0])
+        out.append([base - half, base + half + [0, 0, size[2]]])
+    return np.asarray(out)
+
+
+GROUND = 0  # raycast hit index: 0 ground, 1..B boxes, B+1..B+S spheres, -1 none
+
+
+def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Range to the first hit along unit rays from the origin, and which primitive was hit.
+
+    Returns (range_m (N,), hit (N,) int16: -1 none, 0 ground, 1..B box, B+1.. sphere).
+    Each primitive is only tested against the rays inside its azimuth sector (rays sorted
+    by azimuth once), which makes a 20k-ray frame a few milliseconds.
+    """
+    n = len(dirs)
+    dirs = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
+    best = np.full(n, np.inf)
+    hit = np.full(n, -1, np.int16)
+    down = dirs[:, 2] < -1e-6
+    best[down] = ground_z_m / dirs[down, 2]
+    hit[down] = GROUND
+    azimuth = np.arctan2(dirs[:, 1], dirs[:, 0])
+    order = np.argsort(azimuth, kind="stable")
+    sorted_az = azimuth[order]
+    for b, (lo, hi) in enumerate(boxes):
+        corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        rays = _sector(order, sorted_az, np.arctan2(corners[:, 1], corners[:, 0]))
+        if not len(rays):
+            continue
+        d = dirs[rays]
+        t0, t1 = lo / d, hi / d
+        t_near = np.minimum(t0, t1).max(axis=1)
+        t_far = np.maximum(t0, t1).min(axis=1)
+        t = np.where((t_far >= t_near) & (t_near > 0), t_near, np.inf)
+        closer = t < best[rays]
+        best[rays[closer]] = t[closer]
+        hit[rays[closer]] = 1 + b
+    for s, (cx, cy, cz, radius) in enumerate(spheres):
+        centre = np.array([cx, cy, cz])
+        dist = float(np.linalg.norm(centre))
+        if dist <= radius:
+            continue
+        half = np.arcsin(min(radius / np.hypot(cx, cy), 1.0)) if np.hypot(cx, cy) > radius else np.pi
+        az0 = np.arctan2(cy, cx)
+        rays = _sector(order, sorted_az, np.array([az0 - half, az0 + half]))
+        if not len(rays):
+            continue
+        proj = dirs[rays] @ centre
+        inside = radius**2 - (dist**2 - proj**2)
+        t = np.where((inside >= 0) & (proj > 0), proj - np.sqrt(np.maximum(inside, 0)), np.inf)
+        closer = t < best[rays]
+        best[rays[closer]] = t[closer]
+        hit[rays[closer]] = 1 + len(boxes) + s
+    return best, hit
+
+
+def _sector(order: np.ndarray, sorted_az: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Indices of rays whose azimuth lies in the smallest arc spanning `angles`."""
+    angles = np.sort(np.mod(angles, 2 * np.pi))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+    widest = int(np.argmax(gaps))  # the arc is the complement of the widest gap
+    start = angles[(widest + 1) % len(angles)]
+    width = 2 * np.pi - gaps[widest]
+    if width >= np.pi:  # a primitive around the sensor: test every ray
+        return order
+    start = (start + np.pi) % (2 * np.pi) - np.pi
+    stop = start + width
+    if stop <= np.pi:
+        i, j = np.searchsorted(sorted_az, [start, stop])
+        return order[i:j]
+    i = np.searchsorted(sorted_az, start)
+    j = np.searchsorted(sorted_az, stop - 2 * np.pi)
+    return np.concatenate([order[i:], order[:j]])
+
+
+def unit_vectors(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
+    ce = np.cos(elevation_rad)
+    return np.stack([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad)], axis=1)

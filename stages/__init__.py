@@ -1,0 +1,1 @@
+"""One module per stage: the file-system boundary over `pipeline`. The typer CLI sits on top."""

@@ -1,0 +1,1 @@
+"""File formats at the boundary: bags in and out, atomic writes, Parquet."""

@@ -1,0 +1,118 @@
+"""Rich progress for long work, also across worker processes."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
+from typing import Any, TypeVar
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+T = TypeVar("T")
+STDERR = Console(stderr=True)
+
+
+class RateColumn(TextColumn):
+    """Items per second, in the unit the task names."""
+
+    def __init__(self) -> None:
+        super().__init__("")
+
+    def render(self, task: Any) -> Any:  # noqa: D102
+        from rich.text import Text
+
+        speed = task.finished_speed or task.speed
+        unit = task.fields.get("unit", "it")
+        return Text(f"{speed:,.0f} {unit}/s" if speed else f"- {unit}/s", style="progress.data.speed")
+
+
+def make_progress(disable: bool = False) -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+        RateColumn(), TimeElapsedColumn(), TimeRemainingColumn(), console=STDERR, disable=disable,
+        transient=False,
+    )
+
+
+class Ticker:
+    """What a worker gets to report progress: `tick(n)` sends n more done units."""
+
+    def __init__(self, channel: Any, key: str) -> None:
+        self._channel, self._key, self._pending = channel, key, 0
+
+    def tick(self, n: int = 1) -> None:
+        self._pending += n
+        if self._pending >= 25:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._pending and self._channel is not None:
+            self._channel.put((self._key, self._pending))
+        self._pending = 0
+
+
+def run_tasks(fn: Callable[..., T], jobs: Sequence[tuple[str, int, tuple[Any, ...]]], *, workers: int,
+              description: str, unit: str, quiet: bool = False) -> list[T]:
+    """Run `fn(*args, ticker)` for each `(key, total_units, args)`; results in job order.
+
+    With workers > 1 the jobs run in separate processes; progress arrives over a queue. The
+    first failing job's exception is re-raised after the others are cancelled.
+    """
+    with make_progress(disable=quiet) as progress:
+        overall = progress.add_task(description, total=sum(j[1] for j in jobs), unit=unit)
+        if workers <= 1 or len(jobs) <= 1:
+            results = []
+            for key, _total, args in jobs:
+                results.append(fn(*args, _LocalTicker(progress, overall, key)))
+            return results
+        manager = mp.Manager()
+        channel = manager.Queue()
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(fn, *args, Ticker(channel, key)): i for i, (key, _t, args) in enumerate(jobs)}
+            pending = set(futures)
+            results_by_index: dict[int, T] = {}
+            while pending:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(channel, progress, overall)
+                for fut in done:
+                    err = fut.exception()
+                    if err is not None:
+                        for other in pending:
+                            other.cancel()
+                        raise err
+                    results_by_index[futures[fut]] = fut.result()
+            _drain(channel, progress, overall)
+        manager.shutdown()
+        return [results_by_index[i] for i in range(len(jobs))]
+
+
+class _LocalTicker(Ticker):
+    def __init__(self, progress: Progress, task: Any, key: str) -> None:
+        super().__init__(None, key)
+        self._progress, self._task = progress, task
+
+    def flush(self) -> None:
+        if self._pending:
+            self._progress.advance(self._task, self._pending)
+        self._pending = 0
+
+
+def _drain(channel: Any, progress: Progress, task: Any) -> None:
+    while True:
+        try:
+            _key, n = channel.get_nowait()
+        except queue.Empty:
+            return
+        progress.advance(task, n)
