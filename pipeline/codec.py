@@ -72,7 +72,7 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
     return int(sec) * 1_000_000_000 + int(nanosec)
 
 
-def _clean(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
+def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
     """Drop non-finite and all-zero rows, count both, return writable float32 arrays."""
     xyz = np.asarray(xyz, dtype=np.float32)
     finite = np.isfinite(xyz).all(axis=1)
@@ -135,7 +135,7 @@ def decode_pointcloud2(msg: Any) -> Cloud:
     intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
     doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
     doppler = points[doppler_name] if doppler_name else np.zeros(len(points), np.float32)
-    return _clean(stamp_ns, xyz, intensity, doppler)
+    return clean_cloud(stamp_ns, xyz, intensity, doppler)
 
 
 def livox2_pointcloud2_data(xyz: np.ndarray, intensity: np.ndarray, tag: np.ndarray,
@@ -197,7 +197,7 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
     else:
         points = np.frombuffer(buf, dtype, count, pos)
     xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
-    cloud = _clean(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(count, np.float32))
+    cloud = clean_cloud(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(count, np.float32))
     del point_num  # drivers disagree on whether it counts zero rows; the array length is truth
     return cloud
 
@@ -241,7 +241,7 @@ def decode_pointcloud(msg: Any) -> Cloud:
     doppler = next((channels[n] for n in DOPPLER_CHANNELS if n in channels), np.zeros(count, np.float32))
     intensity = next((channels[n] for n in ("power", "intensity", "snr") if n in channels),
                      np.zeros(count, np.float32))
-    return _clean(stamp_ns, xyz, intensity, doppler)
+    return clean_cloud(stamp_ns, xyz, intensity, doppler)
 
 
 # --- ground truth -----------------------------------------------------------------------------
@@ -272,10 +272,7 @@ def decode_message(raw: bytes | memoryview, msgtype: str, serialization: Seriali
     if msgtype not in (POINTCLOUD2, POINTCLOUD, POINT_STAMPED, POSE_STAMPED, ODOMETRY):
         raise DecodeError(f"message type {msgtype} is not a point cloud or ground truth")
     try:
-        if serialization == "ros1":
-            msg = store.deserialize_ros1(raw, msgtype)
-        else:
-            msg = store.deserialize_cdr(raw, msgtype)
+        msg = store.deserialize_ros1(raw, msgtype) if serialization == "ros1" else store.deserialize_cdr(raw, msgtype)
     except Exception as err:  # rosbags raises bare struct/index/value errors on bad bytes
         raise DecodeError(f"{msgtype} bytes do not deserialize: {type(err).__name__}: {err}") from err
     if msgtype == POINTCLOUD2:

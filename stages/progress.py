@@ -5,7 +5,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import queue
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
 from rich.console import Console
@@ -29,7 +29,7 @@ class RateColumn(TextColumn):
     def __init__(self) -> None:
         super().__init__("")
 
-    def render(self, task: Any) -> Any:  # noqa: D102
+    def render(self, task: Any) -> Any:
         from rich.text import Text
 
         speed = task.finished_speed or task.speed

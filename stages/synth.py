@@ -91,10 +91,18 @@ def run(out_dir: Path, *, preset: Preset = Preset.demo, seed: int = 0, fmt: BagF
         compression: Compression = Compression.bz2, workers: int = 2, duration_s: float | None = None,
         flights: list[str] | None = None, overrides: dict[str, Any] | None = None,
         quiet: bool = False) -> SynthSummary:
+    world = world_from_params(preset, seed, duration_s, overrides)
+    return run_world(world, out_dir, fmt=fmt, compression=compression, workers=workers, flights=flights,
+                     quiet=quiet, preset_name=str(preset))
+
+
+def run_world(world: WorldConfig, out_dir: Path, *, fmt: BagFormat, compression: Compression, workers: int,
+              flights: list[str] | None = None, quiet: bool = False, preset_name: str = "custom") -> SynthSummary:
+    """Write the flights of `world` (all, or those named by drone or flight name)."""
     if fmt != BagFormat.ros1 and compression != Compression.none:
         raise ConfigError(f"--compression {compression} applies to ROS1 bags only; "
                           f"use --compression none with --format {fmt}")
-    world = world_from_params(preset, seed, duration_s, overrides)
+    seed = world.seed
     indices = [i for i, f in enumerate(world.flights) if not flights or f.drone in flights or f.name in flights]
     if not indices:
         raise ConfigError(f"--flight matches none of {[f.name for f in world.flights]}")
@@ -105,7 +113,7 @@ def run(out_dir: Path, *, preset: Preset = Preset.demo, seed: int = 0, fmt: BagF
     entries = run_tasks(write_flight, jobs, workers=workers, description="synth", unit="msg", quiet=quiet)
     manifest = {
         "generator": "mmaud-pipe synth",
-        "preset": str(preset), "seed": seed, "format": str(fmt), "compression": str(compression),
+        "preset": preset_name, "seed": seed, "format": str(fmt), "compression": str(compression),
         "topics": world.topics.__dict__, "types": world.types.__dict__, "class_ids": world.class_ids,
         "flights": entries,
     }

@@ -62,6 +62,10 @@ class SceneConfig:
     building_distance_m: tuple[float, float] = (14.0, 55.0)
     n_trees: int = 12
     tree_distance_m: tuple[float, float] = (5.0, 40.0)
+    # In front of the rig (|azimuth| below this) the field is open up to the given depth,
+    # as on the MMAUD rooftop: trees and buildings there stand farther out.
+    open_sector_rad: float = 0.75
+    open_sector_depth_m: float = 35.0
     n_birds: int = 2
     bird_cross_section_m2: float = 0.04
     person_speed_mps: float = 1.4

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.codec import LIVOX2_POINT_STEP, LIVOX2_POINTCLOUD2_FIELDS, POINTFIELD_CODES, encode_livox_custom, livox2_pointcloud2_data
+from pipeline.codec import (
+    LIVOX2_POINT_STEP,
+    LIVOX2_POINTCLOUD2_FIELDS,
+    POINTFIELD_CODES,
+    encode_livox_custom,
+    livox2_pointcloud2_data,
+)
 from pipeline.rosmsg import (
     LIVOX_CUSTOM_TYPES,
     POINT_STAMPED,

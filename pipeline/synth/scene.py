@@ -26,6 +26,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     for _ in range(config.n_buildings):
         distance = rng.uniform(*config.building_distance_m)
         azimuth = rng.uniform(-np.pi, np.pi)
+        if abs(azimuth) < config.open_sector_rad:  # the open field the drones fly over
+            distance = max(distance, config.open_sector_depth_m + 12.0)
         half = rng.uniform(2.5, 10.0, size=2)
         height = rng.uniform(5.0, 25.0)
         centre = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
@@ -34,6 +36,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     for _ in range(config.n_trees):
         distance = rng.uniform(*config.tree_distance_m)
         azimuth = rng.uniform(-np.pi, np.pi)
+        if abs(azimuth) < config.open_sector_rad:
+            distance = max(distance, config.open_sector_depth_m)
         xy = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
         trunk_m = rng.uniform(1.5, 4.0)
         crown_m = rng.uniform(1.2, 3.0)
@@ -43,7 +47,7 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     car_path = np.array([[-35.0, road_y, g], [35.0, road_y, g]])
     walk_az = rng.uniform(-np.pi, np.pi)
     start = rng.uniform(5.0, 9.0) * np.array([np.cos(walk_az), np.sin(walk_az), 0.0])
-    person_path = np.array([start + [0, 0, g], start + [6.0, 4.0, g]])
+    person_path = np.array([start + np.array([0, 0, g]), start + np.array([6.0, 4.0, g])])
     return Scene(g, np.asarray(boxes, float).reshape(-1, 2, 3),
                  np.asarray(spheres, float).reshape(-1, 4), car_path, person_path)
 

@@ -1,0 +1,82 @@
+"""Every on-disk column, dtype, version and path template, declared once (docs/FORMAT.md)."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from pipeline.errors import FormatError
+
+# --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
+EXTRACT_FORMAT = "mmaud-pipe/extracted"
+EXTRACT_VERSION = 1
+EXTRACT_FILE = "{sequence}.parquet"
+EXTRACT_SUMMARY_FILE = "{sequence}.summary.json"
+EXTRACT_RUN_SUMMARY = "extract_summary.json"
+EXTRACT_ROW_GROUP_ROWS = 64
+
+_POINTS = pa.list_(pa.float32())  # flat x0 y0 z0 x1 ... metres; variable length
+
+
+def _cloud_fields(modality: str, doppler: bool) -> list[pa.Field]:
+    fields = [
+        pa.field(f"{modality}_stamp_ns", pa.int64(), nullable=True),
+        pa.field(f"{modality}_offset_ns", pa.int64()),
+        pa.field(f"{modality}_valid", pa.bool_()),
+        pa.field(f"{modality}_num_points", pa.int32()),
+        pa.field(f"{modality}_xyz", _POINTS),
+        pa.field(f"{modality}_intensity", pa.list_(pa.float32())),
+    ]
+    if doppler:
+        fields.append(pa.field(f"{modality}_doppler", pa.list_(pa.float32())))
+    return fields
+
+
+EXTRACT_SCHEMA = pa.schema(
+    [
+        pa.field("sequence", pa.string()),
+        pa.field("frame_index", pa.int32()),
+        pa.field("stamp_ns", pa.int64()),
+        pa.field("drone", pa.string()),
+        pa.field("class_id", pa.int16()),
+        *_cloud_fields("mid360", doppler=False),
+        *_cloud_fields("avia", doppler=False),
+        *_cloud_fields("radar", doppler=True),
+        pa.field("gt_stamp_ns", pa.int64(), nullable=True),
+        pa.field("gt_offset_ns", pa.int64()),
+        pa.field("gt_valid", pa.bool_()),
+        pa.field("gt_x_m", pa.float64(), nullable=True),
+        pa.field("gt_y_m", pa.float64(), nullable=True),
+        pa.field("gt_z_m", pa.float64(), nullable=True),
+    ]
+)
+
+# Spill files: decoded streams before alignment (Arrow IPC, memory-mapped when read back).
+SPILL_CLOUD_SCHEMA = pa.schema(
+    [
+        pa.field("stamp_ns", pa.int64()),
+        pa.field("bag_ns", pa.int64()),
+        pa.field("xyz", _POINTS),
+        pa.field("intensity", pa.list_(pa.float32())),
+        pa.field("doppler", pa.list_(pa.float32())),
+    ]
+)
+SPILL_GT_SCHEMA = pa.schema(
+    [pa.field("stamp_ns", pa.int64()), pa.field("bag_ns", pa.int64()),
+     pa.field("x_m", pa.float64()), pa.field("y_m", pa.float64()), pa.field("z_m", pa.float64())]
+)
+
+
+def with_format_metadata(schema: pa.Schema, fmt: str, version: int, extra: dict[str, str]) -> pa.Schema:
+    meta = {"format": fmt, "format_version": str(version), **extra}
+    return schema.with_metadata({k.encode(): v.encode() for k, v in sorted(meta.items())})
+
+
+def check_format(metadata: dict[bytes, bytes] | None, fmt: str, version: int, where: str, fix: str) -> None:
+    """FormatError naming the fix when a file is not `fmt` at `version`."""
+    meta = metadata or {}
+    found_fmt = meta.get(b"format", b"").decode()
+    found_version = meta.get(b"format_version", b"").decode()
+    if found_fmt != fmt:
+        raise FormatError(f"{where}: not a {fmt} file (format {found_fmt or 'missing'}); {fix}")
+    if found_version != str(version):
+        raise FormatError(f"{where}: {fmt} version {found_version}, this mmaud-pipe reads version {version}; {fix}")

@@ -1,0 +1,123 @@
+"""The `mmaud-pipe` command line: a thin typer layer over `stages`."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.errors import PipelineError
+from pipeline.synth.config import Preset
+from stages.io.bagwrite import BagFormat, Compression
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
+    help="Convert MMAUD-style recordings (ROS bags, challenge folders) into aligned, clustered, "
+         "versioned training shards; train and score the LiDAR + radar fusion model.",
+)
+OUT = Console()
+ERR = Console(stderr=True)
+
+ParamsOption = Annotated[Path | None, typer.Option("--params", exists=True, dir_okay=False,
+                                                    help="params.yaml to read (default: ./params.yaml if present)")]
+QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+
+
+def _fail(err: PipelineError) -> None:
+    ERR.print(f"[red]error:[/red] {err}", markup=True, highlight=False, soft_wrap=True)
+    raise typer.Exit(err.exit_code)
+
+
+@app.command()
+def synth(
+    out_dir: Annotated[Path, typer.Argument(help="Directory for the bags and manifest.json.")],
+    preset: Annotated[Preset, typer.Option(help="demo: 4 short flights; full: real density and length.")] = Preset.demo,
+    seed: Annotated[int, typer.Option(help="Same seed and options give byte-identical files.")] = 0,
+    fmt: Annotated[BagFormat, typer.Option("--format", help="Bag format.")] = BagFormat.ros1,
+    compression: Annotated[Compression, typer.Option(help="ROS1 chunk compression (MMAUD ships bz2).")] = (
+        Compression.bz2),
+    workers: Annotated[int, typer.Option(min=1, help="Flights written in parallel.")] = 2,
+    duration_s: Annotated[float | None, typer.Option(help="Override every flight's length (s).")] = None,
+    flight: Annotated[list[str] | None, typer.Option(help="Only these drones / flight names (repeatable).")] = None,
+    params: ParamsOption = None,
+    quiet: QuietOption = False,
+) -> None:
+    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag."""
+    from stages import synth as stage
+    from stages.params import load_params
+
+    try:
+        overrides = load_params(params).get("synth", {}) if params else {}
+        summary = stage.run(out_dir, preset=preset, seed=seed, fmt=fmt, compression=compression, workers=workers,
+                            duration_s=duration_s, flights=flight, overrides=overrides, quiet=quiet)
+    except PipelineError as err:
+        _fail(err)
+    for f in summary.flights:
+        OUT.print(f"{f['name']}: {f['drone']} (class {f['class_id']}, {f['split']}), {len(f['files'])} files")
+
+
+@app.command()
+def info(
+    bags: Annotated[list[Path], typer.Argument(help="Bags: .bag, .mcap, .db3 or rosbag2 directories.")],
+    topic: Annotated[list[str] | None, typer.Option(help="MODALITY=TOPIC (repeatable).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Format, compression, duration, topics with types, counts, rates and modality."""
+    from stages import info as stage
+    from stages.params import parse_topic_overrides
+
+    try:
+        reports = stage.run(bags, parse_topic_overrides(topic or []))
+    except PipelineError as err:
+        _fail(err)
+    if as_json:
+        sys.stdout.write(json.dumps(reports, indent=2) + "\n")
+        return
+    for r in reports:
+        OUT.print(f"[bold]{r['path']}[/bold]  {r['format']}, compression {r['compression']}, "
+                  f"{r['duration_s']:.1f} s, {r['messages']} messages")
+        table = Table("topic", "type", "count", "rate Hz", "modality")
+        for t in r["topics"]:
+            table.add_row(t["topic"], t["type"], str(t["count"]), f"{t['rate_hz']:.2f}", t["modality"])
+        OUT.print(table)
+
+
+@app.command()
+def extract(
+    inputs: Annotated[list[Path], typer.Argument(help="Bags, folders of bags, or challenge folders; the last "
+                                                      "argument is OUT_DIR.")],
+    topic: Annotated[list[str] | None, typer.Option(help="MODALITY=TOPIC, overrides params (repeatable).")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Processes decompressing ROS1 chunks.")] = None,
+    force: Annotated[bool, typer.Option(help="Redo sequences that are already extracted.")] = False,
+    params: ParamsOption = None,
+    quiet: QuietOption = False,
+) -> None:
+    """Decode and align recordings into OUT_DIR/<sequence>.parquet (one row per Mid-360 frame)."""
+    from stages import extract as stage
+    from stages.params import load_params, parse_topic_overrides
+
+    if len(inputs) < 2:
+        ERR.print("error: give at least one input and the output directory: extract INPUT... OUT_DIR")
+        raise typer.Exit(2)
+    *sources, out_dir = inputs
+    try:
+        values = dict(load_params(params).get("extract", {}))
+        values["topics"] = {**(values.get("topics") or {}), **parse_topic_overrides(topic or [])}
+        if workers is not None:
+            values["workers"] = workers
+        summary = stage.run(sources, out_dir, stage.ExtractParams.from_dict(values), quiet=quiet, force=force)
+    except PipelineError as err:
+        _fail(err)
+    for name in summary["sequences"]:
+        s = summary["per_sequence"][name]
+        note = " (already done)" if name in summary["skipped_already_done"] else ""
+        OUT.print(f"{name}: {s['rows']} rows, matched {s['matched_rows']}{note}")
+
+
+def main() -> None:  # pragma: no cover
+    app()

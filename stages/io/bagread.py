@@ -1,0 +1,183 @@
+"""Bag readers behind one interface: ROS1 .bag (none/lz4/bz2), rosbag2 (directory, bare
+.db3 / .mcap) through rosbags, and ROS1-profile MCAP (which rosbags refuses) through `mcap`.
+
+A `BagSource` lists topics and yields `(topic, bag_time_ns, raw_bytes)`; decoding is
+`pipeline.codec`'s job. ROS1 bags can also be read in time slices aligned to chunk starts, so
+several processes decompress disjoint chunks in parallel.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1.reader import Header, ReaderError, RecordType
+
+from pipeline.errors import InputError
+from pipeline.rosmsg import Serialization, normalize_msgtype
+
+
+class TopicInfo(NamedTuple):
+    topic: str
+    msgtype: str
+    count: int
+
+
+@dataclass
+class BagSource:
+    path: Path
+    kind: str  # "ros1", "rosbag2-sqlite3", "rosbag2-mcap", "mcap-ros1"
+    serialization: Serialization
+    compression: str
+    start_ns: int
+    end_ns: int
+    topics: dict[str, TopicInfo]
+    chunk_starts_ns: list[int]  # ROS1 only: start time of every chunk, ascending
+
+    @property
+    def duration_s(self) -> float:
+        return max(self.end_ns - self.start_ns, 0) / 1e9
+
+    def messages(self, topics: list[str], start_ns: int | None = None, stop_ns: int | None = None
+                 ) -> Iterator[tuple[str, int, bytes]]:
+        """Raw messages of `topics` in bag-time order, optionally within [start, stop)."""
+        try:
+            yield from _iter_messages(self, topics, start_ns, stop_ns)
+        except InputError:
+            raise
+        except (ReaderError, struct.error, OSError, EOFError, ValueError, KeyError, IndexError,
+                AssertionError) as err:
+            raise InputError(f"{self.path}: damaged bag while reading messages ({type(err).__name__}: "
+                             f"{err}); re-record or reindex it (rosbag reindex)") from err
+        except Exception as err:  # bz2/lz4/sqlite/mcap raise their own types on corrupt data
+            raise InputError(f"{self.path}: cannot read messages ({type(err).__name__}: {err}); the file "
+                             "looks corrupt or truncated") from err
+
+
+def detect_kind(path: Path) -> str:
+    if path.is_dir():
+        if not (path / "metadata.yaml").exists():
+            raise InputError(f"{path}: a directory without metadata.yaml is not a rosbag2 bag")
+        storage = {p.suffix for p in path.iterdir()}
+        return "rosbag2-mcap" if ".mcap" in storage else "rosbag2-sqlite3"
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".bag":
+        return "ros1"
+    if suffix == ".db3":
+        return "rosbag2-sqlite3"
+    if suffix == ".mcap":
+        return "mcap-ros1" if _mcap_profile(path) == "ros1" else "rosbag2-mcap"
+    raise InputError(f"{path}: unknown bag type (expected .bag, .db3, .mcap or a rosbag2 directory)")
+
+
+def _mcap_profile(path: Path) -> str:
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as fh:
+            return make_reader(fh).get_header().profile
+    except Exception as err:
+        raise InputError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from err
+
+
+@contextmanager
+def open_bag(path: Path) -> Iterator[BagSource]:
+    """Open any supported bag; InputError with the file name on anything unreadable."""
+    kind = detect_kind(path)
+    try:
+        source = _describe(path, kind)
+    except InputError:
+        raise
+    except Exception as err:
+        raise InputError(f"{path}: cannot open {kind} bag ({type(err).__name__}: {err}); the file looks "
+                         "truncated or corrupt: re-copy it, or `rosbag reindex` a ROS1 bag") from err
+    yield source
+
+
+def _describe(path: Path, kind: str) -> BagSource:
+    if kind == "ros1":
+        with Ros1Reader(path) as reader:
+            compression = _ros1_compression(reader)
+            topics = {t: TopicInfo(t, normalize_msgtype(i.msgtype or "?"), i.msgcount)
+                      for t, i in reader.topics.items()}
+            starts = sorted(c.start_time for c in reader.chunk_infos)
+            if not reader.chunk_infos:
+                return BagSource(path, kind, "ros1", compression, 0, 0, topics, [])
+            return BagSource(path, kind, "ros1", compression, reader.start_time, reader.end_time, topics, starts)
+    if kind == "mcap-ros1":
+        from mcap.reader import make_reader
+
+        with path.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+            if summary is None:
+                raise InputError(f"{path}: MCAP file has no summary section (truncated?); "
+                                 "rewrite it with `mcap recover`")
+            counts = summary.statistics.channel_message_counts if summary.statistics else {}
+            topics = {}
+            for cid, ch in summary.channels.items():
+                schema = summary.schemas.get(ch.schema_id)
+                topics[ch.topic] = TopicInfo(ch.topic, normalize_msgtype(schema.name if schema else "?"),
+                                             counts.get(cid, 0))
+            stats = summary.statistics
+            start = stats.message_start_time if stats else 0
+            end = stats.message_end_time if stats else 0
+            chunk_comp = {c.compression for c in summary.chunk_indexes} or {""}
+            return BagSource(path, kind, "ros1", ",".join(sorted(chunk_comp)) or "none", start, end, topics, [])
+    with AnyReader([path]) as reader:
+        topics = {t: TopicInfo(t, normalize_msgtype(i.msgtype or "?"), i.msgcount) for t, i in reader.topics.items()}
+        return BagSource(path, kind, "cdr", "none", reader.start_time, reader.end_time, topics, [])
+
+
+def _ros1_compression(reader: Ros1Reader) -> str:
+    kinds = set()
+    assert reader.bio is not None
+    for info in reader.chunk_infos[:8]:
+        reader.bio.seek(info.pos)
+        kinds.add(Header.read(reader.bio, RecordType.CHUNK).get_string("compression"))
+    return ",".join(sorted(kinds)) or "none"
+
+
+def _iter_messages(source: BagSource, topics: list[str], start_ns: int | None, stop_ns: int | None
+                   ) -> Iterator[tuple[str, int, bytes]]:
+    wanted = set(topics)
+    if source.kind == "ros1":
+        with Ros1Reader(source.path) as reader:
+            conns = [c for c in reader.connections if c.topic in wanted]
+            if not conns:
+                return
+            for conn, time_ns, raw in reader.messages(conns, start=start_ns, stop=stop_ns):
+                yield conn.topic, time_ns, raw
+        return
+    if source.kind == "mcap-ros1":
+        from mcap.reader import make_reader
+
+        with source.path.open("rb") as fh:
+            reader = make_reader(fh)
+            for _schema, channel, message in reader.iter_messages(topics=sorted(wanted), start_time=start_ns,
+                                                                  end_time=stop_ns):
+                yield channel.topic, message.log_time, bytes(message.data)
+        return
+    with AnyReader([source.path]) as reader:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        if not conns:
+            return
+        for conn, time_ns, raw in reader.messages(conns, start=start_ns, stop=stop_ns):
+            yield conn.topic, time_ns, raw
+
+
+def time_slices(source: BagSource, parts: int) -> list[tuple[int | None, int | None]]:
+    """Split a ROS1 bag into `parts` bag-time ranges whose boundaries are chunk starts."""
+    starts = source.chunk_starts_ns
+    if parts <= 1 or len(starts) < 2 * parts:
+        return [(None, None)]
+    cuts = [starts[len(starts) * i // parts] for i in range(1, parts)]
+    bounds = [None, *cuts, None]
+    return [(bounds[i], bounds[i + 1]) for i in range(parts)]

@@ -1,0 +1,55 @@
+"""Helpers that write tiny hand-made bags with known contents (rosbags writers)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.rosmsg import typestore
+from stages.io.bagwrite import BagFormat, Compression, write_bag
+
+ROS1 = typestore("ros1")
+
+
+def header(stamp_ns: int, frame_id: str = "rig", seq: int = 0):
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    return ROS1.types["std_msgs/msg/Header"](seq=seq, stamp=ROS1.types["builtin_interfaces/msg/Time"](
+        sec=sec, nanosec=nsec), frame_id=frame_id)
+
+
+def pointcloud2(stamp_ns: int, points: np.ndarray, *, fields: list[tuple[str, int, int]], point_step: int,
+                height: int = 1, bigendian: bool = False, row_pad: int = 0):
+    """PointCloud2 from a structured array `points` whose dtype matches `fields`."""
+    T = ROS1.types
+    width = len(points) // height
+    row_step = width * point_step + row_pad
+    raw = np.frombuffer(points.tobytes(), np.uint8).reshape(height, width * point_step)
+    data = np.concatenate([raw, np.zeros((height, row_pad), np.uint8)], axis=1).reshape(-1)
+    return T["sensor_msgs/msg/PointCloud2"](
+        header=header(stamp_ns), height=height, width=width,
+        fields=[T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
+        is_bigendian=bigendian, point_step=point_step, row_step=row_step, data=data, is_dense=False)
+
+
+def point_stamped(stamp_ns: int, xyz: tuple[float, float, float]):
+    T = ROS1.types
+    return T["geometry_msgs/msg/PointStamped"](header=header(stamp_ns, "world"),
+                                               point=T["geometry_msgs/msg/Point"](x=xyz[0], y=xyz[1], z=xyz[2]))
+
+
+def write_ros1(path: Path, records: list[tuple[str, str, int, object]], compression: str = "none") -> Path:
+    """records: (topic, msgtype, bag_time_ns, message object), written in the given order."""
+    topics = {}
+    for topic, msgtype, _, _ in records:
+        topics.setdefault(topic, msgtype)
+    raw = [(t, ns, bytes(ROS1.serialize_ros1(m, mt))) for t, mt, ns, m in records]
+    write_bag(path, BagFormat.ros1, Compression(compression), topics, raw)
+    return path
+
+
+def xyz_cloud(stamp_ns: int, xyz: np.ndarray):
+    """A plain little-endian float32 x,y,z PointCloud2."""
+    pts = np.zeros(len(xyz), np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")]))
+    pts["x"], pts["y"], pts["z"] = xyz.T
+    return pointcloud2(stamp_ns, pts, fields=[("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], point_step=12)

@@ -1,0 +1,57 @@
+"""Shared fixtures: tiny synthetic worlds and bags with known answers."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from pipeline.synth.config import Preset, preset_config
+
+SYSTEM_PYTHON = "/usr/bin/python3"
+
+
+def genuine_rosbag_available() -> bool:
+    if not Path(SYSTEM_PYTHON).exists():
+        return False
+    probe = subprocess.run([SYSTEM_PYTHON, "-c", "import rosbag, sensor_msgs.point_cloud2"],
+                           capture_output=True, check=False)
+    return probe.returncode == 0
+
+
+needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),
+                                  reason="Debian python3-rosbag not installed (scripts/setup.sh installs it)")
+
+
+def tiny_world(seed: int = 0, duration_s: float = 6.0):
+    """The demo world, shorter and sparser, for fast tests (2 s GT gap kept)."""
+    world = preset_config(Preset.demo, seed=seed, duration_s=duration_s)
+    lidar = replace(world.lidar, mid360_rows=96 * 20, avia_rows=1200)
+    gt = replace(world.gt, start_delay_s=0.8, end_early_s=0.6, gap_s=1.0)
+    return replace(world, lidar=lidar, gt=gt)
+
+
+@pytest.fixture(scope="session")
+def tiny_bags(tmp_path_factory) -> dict[str, Path]:
+    """Tiny synthetic bags of one flight (mavic3) in every format; key -> directory."""
+    from stages import synth
+
+    root = tmp_path_factory.mktemp("bags")
+    out = {}
+    for key, fmt, comp in (("ros1-none", "ros1", "none"), ("ros1-lz4", "ros1", "lz4"), ("ros1-bz2", "ros1", "bz2"),
+                           ("rosbag2-mcap", "rosbag2-mcap", "none"), ("rosbag2-sqlite3", "rosbag2-sqlite3", "none")):
+        out[key] = root / key
+        synth.run_world(tiny_world(), out[key], fmt=synth.BagFormat(fmt), compression=synth.Compression(comp),
+                        workers=1, flights=["mavic3"], quiet=True)
+    return out
+
+
+@pytest.fixture
+def clean_dir(tmp_path) -> Path:
+    d = tmp_path / "out"
+    if d.exists():
+        shutil.rmtree(d)
+    return d
