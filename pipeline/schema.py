@@ -80,3 +80,37 @@ def check_format(metadata: dict[bytes, bytes] | None, fmt: str, version: int, wh
         raise FormatError(f"{where}: not a {fmt} file (format {found_fmt or 'missing'}); {fix}")
     if found_version != str(version):
         raise FormatError(f"{where}: {fmt} version {found_version}, this mmaud-pipe reads version {version}; {fix}")
+
+
+# --- shards: zero-padded training samples ------------------------------------------------
+SHARD_FORMAT = "mmaud-pipe/shards"
+SHARD_VERSION = 1
+SHARD_FILE = "{split}/{sequence}-{index:05d}.parquet"
+SHARD_MANIFEST = "manifest.json"
+SHARD_MAX_ROWS = 4096
+SHARD_ROW_GROUP_ROWS = 64
+MAX_CLUSTERS = 8  # kept Mid-360 clusters stored per frame (x, y, z, drone probability)
+
+
+def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
+    """Points as little-endian float32 in fixed_size_binary: the fastest Parquet read path."""
+    return pa.schema([
+        pa.field("sequence", pa.string()),
+        pa.field("frame_index", pa.int32()),
+        pa.field("stamp_ns", pa.int64()),
+        pa.field("split", pa.string()),
+        pa.field("drone", pa.string()),
+        pa.field("class_id", pa.int16()),
+        pa.field("gt_valid", pa.bool_()),
+        pa.field("gt_x_m", pa.float64()),
+        pa.field("gt_y_m", pa.float64()),
+        pa.field("gt_z_m", pa.float64()),
+        pa.field("lidar_count", pa.int16()),
+        pa.field("lidar_avia_count", pa.int16()),
+        pa.field("lidar_points", pa.binary(lidar_pad * 12)),
+        pa.field("radar_count", pa.int16()),
+        pa.field("radar_points", pa.binary(radar_pad * 12)),
+        pa.field("radar_doppler", pa.binary(radar_pad * 4)),
+        pa.field("cluster_count", pa.int8()),
+        pa.field("clusters", pa.binary(MAX_CLUSTERS * 16)),
+    ])

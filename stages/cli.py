@@ -121,3 +121,43 @@ def extract(
 
 def main() -> None:  # pragma: no cover
     app()
+
+
+@app.command()
+def cluster(
+    extracted_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="extract's output.")],
+    shards_dir: Annotated[Path, typer.Argument(help="Where the shards, manifest and filter weights go.")],
+    metrics: Annotated[Path | None, typer.Option(help="Write filter and cluster metrics (JSON) here.")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Sequences clustered in parallel.")] = None,
+    params: ParamsOption = None,
+    quiet: QuietOption = False,
+) -> None:
+    """Background removal, HDBSCAN, the LSTM cluster filter, zero-padded Parquet shards."""
+    from stages import cluster as stage
+    from stages.params import load_params
+
+    try:
+        values = dict(load_params(params).get("cluster", {}))
+        if workers is not None:
+            values["workers"] = workers
+        summary = stage.run(extracted_dir, shards_dir, stage.ClusterParams.from_dict(values),
+                            metrics_path=metrics, quiet=quiet)
+    except PipelineError as err:
+        _fail(err)
+    test = summary["filter"].get("test", {})
+    OUT.print(f"{summary['samples']} samples in {summary['shards']} shards; filter on test: "
+              f"precision {test.get('precision')}, recall {test.get('recall')}, F1 {test.get('f1')}; "
+              f"overflow {summary['overflow']}")
+
+
+@app.command()
+def verify(shards_dir: Annotated[Path, typer.Argument(help="A shards directory with manifest.json.")]) -> None:
+    """Check every shard against the manifest (sha256, rows, format version, schema)."""
+    from stages.io.shards import verify as check
+
+    problems = check(shards_dir)
+    for line in problems:
+        ERR.print(f"[red]mismatch:[/red] {line}", highlight=False, soft_wrap=True)
+    if problems:
+        raise typer.Exit(5)
+    OUT.print(f"{shards_dir}: all shards match the manifest")

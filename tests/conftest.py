@@ -55,3 +55,32 @@ def clean_dir(tmp_path) -> Path:
     if d.exists():
         shutil.rmtree(d)
     return d
+
+
+def small_world(seed: int = 0, duration_s: float = 8.0):
+    """Demo density and distances (the drone forms Mid-360 clusters), short flights."""
+    world = preset_config(Preset.demo, seed=seed, duration_s=duration_s)
+    gt = replace(world.gt, start_delay_s=0.8, end_early_s=0.6, gap_s=1.0)
+    return replace(world, lidar=replace(world.lidar, avia_rows=1200), gt=gt)
+
+
+@pytest.fixture(scope="session")
+def small_extracted(tmp_path_factory) -> Path:
+    """Extracted Parquet of the four short demo flights."""
+    from stages import extract, synth
+
+    root = tmp_path_factory.mktemp("small")
+    synth.run_world(small_world(), root / "bags", fmt=synth.BagFormat.ros1, compression=synth.Compression.none,
+                    workers=2, quiet=True)
+    extract.run([root / "bags"], root / "extracted", extract.ExtractParams(workers=1), quiet=True)
+    return root / "extracted"
+
+
+@pytest.fixture(scope="session")
+def small_shards(small_extracted, tmp_path_factory) -> Path:
+    from stages import cluster
+
+    out = tmp_path_factory.mktemp("shards") / "shards"
+    cluster.run(small_extracted, out, cluster.ClusterParams(workers=1, filter=cluster.FilterParams(epochs=20)),
+                quiet=True)
+    return out

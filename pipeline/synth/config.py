@@ -145,20 +145,26 @@ class WorldConfig:
 _DAY0_NS = 1_692_846_880 * 1_000_000_000  # 2023-08-24, the MMAUD V1 recording day
 
 
-def _flights(duration_s: float) -> tuple[FlightConfig, ...]:
+def _flights(duration_s: float, distance_m: tuple[float, float], height_m: tuple[float, float]
+             ) -> tuple[FlightConfig, ...]:
     plan = [("11-14-40", "mavic2", "train"), ("11-31-05", "mavic3", "train"),
             ("11-52-17", "phantom4", "train"), ("12-20-44", "m300", "test")]
     return tuple(
         FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split,
-                     duration_s=duration_s, start_ns=_DAY0_NS + i * 3_600_000_000_000)
+                     duration_s=duration_s, start_ns=_DAY0_NS + i * 3_600_000_000_000,
+                     distance_m=distance_m, height_m=height_m)
         for i, (clock, drone, split) in enumerate(plan)
     )
 
 
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
     """`demo`: four 60 s flights at half Mid-360 / quarter Avia row density (fast to write).
-    `full`: real density (19,968 / 24,000 rows) and 180 s flights, for benchmarks."""
+    `full`: real density (19,968 / 24,000 rows) and 180 s flights, for benchmarks.
+
+    Demo flights stay within ~3-14 m: at half density the Mid-360 forms a drone cluster
+    only there (hits ~ density x area / range^2); farther out it is mostly missed, as in MMAUD.
+    """
     if preset == Preset.demo:
         lidar = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
-        return WorldConfig(flights=_flights(duration_s or 60.0), seed=seed, lidar=lidar)
-    return WorldConfig(flights=_flights(duration_s or 180.0), seed=seed)
+        return WorldConfig(flights=_flights(duration_s or 60.0, (3.0, 12.0), (2.0, 8.0)), seed=seed, lidar=lidar)
+    return WorldConfig(flights=_flights(duration_s or 180.0, (4.0, 24.0), (3.0, 14.0)), seed=seed)

@@ -29,7 +29,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         if abs(azimuth) < config.open_sector_rad:  # the open field the drones fly over
             distance = max(distance, config.open_sector_depth_m + 12.0)
         half = rng.uniform(2.5, 10.0, size=2)
-        height = rng.uniform(5.0, 25.0)
+        # Roofs stay below ~40 degrees elevation: the zenith-pointing Avia sees open sky.
+        height = min(rng.uniform(5.0, 25.0), 0.8 * (distance - half.max()) + g)
         centre = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
         boxes.append([[*(centre - half), g], [*(centre + half), g + height]])
     spheres = []
@@ -41,6 +42,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         xy = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
         trunk_m = rng.uniform(1.5, 4.0)
         crown_m = rng.uniform(1.2, 3.0)
+        # Crown tops stay below ~40 degrees elevation too (the Avia's cone starts at 51).
+        trunk_m = max(0.5, min(trunk_m, 0.8 * (distance - crown_m) - g - 1.8 * crown_m))
         boxes.append([[*(xy - 0.15), g], [*(xy + 0.15), g + trunk_m]])
         spheres.append([*xy, g + trunk_m + crown_m * 0.8, crown_m])
     road_y = rng.choice([-1.0, 1.0]) * rng.uniform(9.0, 16.0)

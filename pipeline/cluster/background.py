@@ -1,0 +1,71 @@
+"""Static-background removal for Mid-360 frames: a voxel occupancy map of the sequence.
+
+A voxel is static when its points appear in at least `static_min_fraction` of the time
+windows (`window_frames` frames each) of the sequence: the scan is non-repetitive, so walls
+fill their voxels in almost every window, while a drone, even one that lingers for a few
+seconds, occupies a voxel in few windows. Counting windows rather than frames keeps a
+hovering drone out of the background. Points in a static voxel or its 26 neighbours are
+removed. A height crop drops the ground and a range crop drops far sky noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], np.int64)
+_BIAS = 1 << 20  # voxel indices shifted positive before packing into one int64 key
+
+
+@dataclass(frozen=True)
+class BackgroundParams:
+    voxel_m: float = 0.5
+    window_frames: int = 20
+    static_min_fraction: float = 0.5
+    static_min_windows: int = 3
+    ground_z_m: float = -1.5
+    ground_margin_m: float = 0.3
+    max_range_m: float = 90.0
+    enabled: bool = True
+
+
+def voxel_keys(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
+    v = np.floor(xyz / voxel_m).astype(np.int64) + _BIAS
+    return (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+
+
+def crop(xyz: np.ndarray, params: BackgroundParams) -> np.ndarray:
+    """Mask of points above the ground margin and inside the range limit."""
+    above = xyz[:, 2] > params.ground_z_m + params.ground_margin_m
+    near = (xyz**2).sum(axis=1) <= params.max_range_m**2
+    return above & near
+
+
+def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
+    """Sorted keys of static voxels, dilated by one voxel in every direction."""
+    if not frames:
+        return np.empty(0, np.int64)
+    windows = range(0, len(frames), params.window_frames)
+    per_window = [np.unique(np.concatenate([voxel_keys(f[crop(f, params)], params.voxel_m)
+                                            for f in frames[w : w + params.window_frames]]))
+                  for w in windows]
+    keys, counts = np.unique(np.concatenate(per_window), return_counts=True)
+    needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * len(per_window))))
+    static = keys[counts >= needed]
+    if not len(static):
+        return static
+    parts = [(static >> 42) & 0x1FFFFF, (static >> 21) & 0x1FFFFF, static & 0x1FFFFF]
+    v = np.stack(parts, axis=1)
+    dilated = (v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)
+    return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
+
+
+def foreground_mask(xyz: np.ndarray, static_keys: np.ndarray, params: BackgroundParams) -> np.ndarray:
+    """Points that survive the crops and are not in (or next to) a static voxel."""
+    keep = crop(xyz, params)
+    if not params.enabled or not len(static_keys):
+        return keep
+    keys = voxel_keys(xyz, params.voxel_m)
+    pos = np.searchsorted(static_keys, keys).clip(0, len(static_keys) - 1)
+    return keep & (static_keys[pos] != keys)

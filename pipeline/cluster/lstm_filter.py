@@ -1,0 +1,102 @@
+"""The LSTM cluster filter: a track's 9-D feature sequence -> drone or not (two classes)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence
+
+from pipeline.cluster.clusters import FEATURE_DIM
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    hidden_size: int = 32
+    num_layers: int = 1
+    epochs: int = 40
+    batch_size: int = 64
+    learning_rate: float = 3e-3
+    keep_threshold: float = 0.5
+    seed: int = 0
+
+
+class ClusterLSTM(nn.Module):
+    """LSTM(9 -> hidden, layers) over a track, last hidden state -> 2 logits."""
+
+    def __init__(self, hidden_size: int, num_layers: int) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(FEATURE_DIM, hidden_size, num_layers=num_layers, batch_first=True)
+        self.head = nn.Linear(hidden_size, 2)
+        self.register_buffer("feature_mean", torch.zeros(FEATURE_DIM))
+        self.register_buffer("feature_std", torch.ones(FEATURE_DIM))
+
+    def forward(self, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        # features (B, T, 9), lengths (B,) -> logits (B, 2)
+        x = (features - self.feature_mean) / self.feature_std
+        packed = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        _, (h, _) = self.lstm(packed)
+        return self.head(h[-1])
+
+
+def pad_sequences(sequences: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    lengths = torch.tensor([len(s) for s in sequences], dtype=torch.int64)
+    out = torch.zeros(len(sequences), int(lengths.max()) if len(sequences) else 1, FEATURE_DIM)
+    for i, s in enumerate(sequences):
+        out[i, : len(s)] = torch.from_numpy(np.array(s, np.float32))
+    return out, lengths
+
+
+def train_filter(sequences: list[np.ndarray], labels: np.ndarray, params: FilterParams) -> ClusterLSTM:
+    """Class-weighted cross-entropy, Adam; deterministic on CPU for a given seed."""
+    torch.manual_seed(params.seed)
+    model = ClusterLSTM(params.hidden_size, params.num_layers)
+    stacked = np.concatenate(sequences)
+    model.feature_mean.copy_(torch.from_numpy(stacked.mean(axis=0).astype(np.float32)))
+    model.feature_std.copy_(torch.from_numpy(stacked.std(axis=0).astype(np.float32) + 1e-3))
+    y = torch.from_numpy(np.asarray(labels, np.int64))
+    counts = torch.bincount(y, minlength=2).float().clamp(min=1)
+    loss_fn = nn.CrossEntropyLoss(weight=counts.sum() / (2 * counts))
+    optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
+    x_all, len_all = pad_sequences(sequences)
+    generator = torch.Generator().manual_seed(params.seed)
+    model.train()
+    for _ in range(params.epochs):
+        order = torch.randperm(len(sequences), generator=generator)
+        for start in range(0, len(order), params.batch_size):
+            idx = order[start : start + params.batch_size]
+            optimiser.zero_grad()
+            loss = loss_fn(model(x_all[idx], len_all[idx]), y[idx])
+            loss.backward()
+            optimiser.step()
+    model.eval()
+    return model
+
+
+@torch.no_grad()
+def drone_probability(model: ClusterLSTM, sequences: list[np.ndarray], batch: int = 1024) -> np.ndarray:
+    if not sequences:
+        return np.zeros(0, np.float32)
+    out = []
+    for start in range(0, len(sequences), batch):
+        x, lengths = pad_sequences(sequences[start : start + batch])
+        out.append(torch.softmax(model(x, lengths), dim=1)[:, 1].numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
+def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> dict[str, float | int]:
+    labels, predicted = np.asarray(labels, bool), np.asarray(predicted, bool)
+    tp = int((labels & predicted).sum())
+    fp = int((~labels & predicted).sum())
+    fn = int((labels & ~predicted).sum())
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return {"tracks": len(labels), "positives": int(labels.sum()), "tp": tp, "fp": fp, "fn": fn,
+            "precision": round(precision, 4), "recall": round(recall, 4), "f1": round(f1, 4)}
+
+
+def config_dict(params: FilterParams) -> dict[str, object]:
+    return {"model": "ClusterLSTM", "input_size": FEATURE_DIM, **asdict(params)}

@@ -1,0 +1,92 @@
+"""Shards -> writable torch tensors with padding masks (used by train and score)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from pipeline.padding import mask
+from pipeline.schema import MAX_CLUSTERS
+
+
+@dataclass
+class SampleBatch:
+    """Tensors of N samples. Points are (N, pad, 3); masks True for real points."""
+
+    lidar: torch.Tensor
+    lidar_mask: torch.Tensor
+    radar: torch.Tensor
+    radar_mask: torch.Tensor
+    radar_doppler: torch.Tensor
+    target: torch.Tensor  # (N, 3) ground-truth xyz, zeros where gt_valid is False
+    gt_valid: torch.Tensor  # (N,) bool
+    clusters: torch.Tensor  # (N, MAX_CLUSTERS, 4) kept Mid-360 cluster centroid + probability
+    cluster_count: torch.Tensor  # (N,)
+    stamp_ns: np.ndarray  # (N,) int64
+    sequence: np.ndarray  # (N,) str
+    class_id: np.ndarray  # (N,) int16
+
+    def __len__(self) -> int:
+        return len(self.stamp_ns)
+
+    def select(self, index: np.ndarray | torch.Tensor) -> SampleBatch:
+        idx = torch.as_tensor(index)
+        np_idx = idx.numpy()
+        return SampleBatch(
+            *(getattr(self, f)[idx] for f in ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler",
+                                               "target", "gt_valid", "clusters", "cluster_count")),
+            self.stamp_ns[np_idx], self.sequence[np_idx], self.class_id[np_idx])
+
+
+def _fixed_binary(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
+    """fixed_size_binary column -> writable float32 array (copy: Arrow buffers are read-only)."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    width = array.type.byte_width
+    data = np.frombuffer(array.buffers()[1], np.uint8)[array.offset * width : (array.offset + len(array)) * width]
+    return data.view("<f4").reshape(len(array), *shape).copy()
+
+
+def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleBatch:
+    lidar_count = table.column("lidar_count").to_numpy().astype(np.int64)
+    radar_count = table.column("radar_count").to_numpy().astype(np.int64)
+    gt = np.stack([table.column(f"gt_{a}_m").to_numpy() for a in "xyz"], axis=1).astype(np.float32)
+    return SampleBatch(
+        lidar=torch.from_numpy(_fixed_binary(table.column("lidar_points"), (lidar_pad, 3))),
+        lidar_mask=torch.from_numpy(mask(lidar_count, lidar_pad)),
+        radar=torch.from_numpy(_fixed_binary(table.column("radar_points"), (radar_pad, 3))),
+        radar_mask=torch.from_numpy(mask(radar_count, radar_pad)),
+        radar_doppler=torch.from_numpy(_fixed_binary(table.column("radar_doppler"), (radar_pad,))),
+        target=torch.from_numpy(gt),
+        gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
+        clusters=torch.from_numpy(_fixed_binary(table.column("clusters"), (MAX_CLUSTERS, 4))),
+        cluster_count=torch.from_numpy(table.column("cluster_count").to_numpy().astype(np.int64)),
+        stamp_ns=table.column("stamp_ns").to_numpy().copy(),
+        sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
+        class_id=table.column("class_id").to_numpy().copy(),
+    )
+
+
+def concat(batches: list[SampleBatch]) -> SampleBatch:
+    fields = ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler", "target", "gt_valid", "clusters",
+              "cluster_count")
+    tensors = [torch.cat([getattr(b, f) for b in batches]) for f in fields]
+    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in ("stamp_ns", "sequence", "class_id")]
+    return SampleBatch(*tensors, *arrays)
+
+
+class ShardDataset(torch.utils.data.Dataset):
+    """Map-style dataset over a SampleBatch; items are dicts of tensors (default collate works)."""
+
+    def __init__(self, batch: SampleBatch) -> None:
+        self.batch = batch
+
+    def __len__(self) -> int:
+        return len(self.batch)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        b = self.batch
+        return {"lidar": b.lidar[i], "lidar_mask": b.lidar_mask[i], "radar": b.radar[i],
+                "radar_mask": b.radar_mask[i], "target": b.target[i], "gt_valid": b.gt_valid[i]}
