@@ -105,7 +105,7 @@ def test_padding_is_zero_and_reduction_is_deterministic():
 def test_shards_round_trip_to_tensors_exactly(small_shards, small_extracted):
     manifest = read_manifest(small_shards)
     batch = load_split(small_shards, "test")
-    assert batch.lidar.shape[1:] == (manifest["lidar_pad"], 3) and batch.lidar.flags if False else True
+    assert batch.lidar.shape[1:] == (manifest["lidar_pad"], 3)
     assert (batch.lidar[~batch.lidar_mask] == 0).all() and (batch.radar[~batch.radar_mask] == 0).all()
     batch.lidar[0, 0, 0] = 1.0  # writable (copied out of Arrow's read-only buffers)
     path = small_shards / next(e["path"] for e in manifest["shards"] if e["split"] == "test")
@@ -165,7 +165,7 @@ def test_wrong_version_and_corrupt_shards_give_clear_errors(small_shards, tmp_pa
     manifest = json.loads((old / "manifest.json").read_text())
     manifest["format_version"] = 0
     (old / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(FormatError, match="version 0.*mmaud-pipe cluster"):
+    with pytest.raises(FormatError, match=r"version 0.*mmaud-pipe cluster"):
         load_split(old, "test")
     broken = _copy(small_shards, tmp_path / "broken")
     shard = sorted((broken / "test").glob("*.parquet"))[0]

@@ -30,7 +30,8 @@ def cluster_frame(points: np.ndarray, params: HdbscanParams) -> FrameClusters:
 
     n = len(points)
     if n < max(params.min_cluster_size, params.min_samples + 1, 2):
-        return FrameClusters(np.full(n, -1, np.int64), np.zeros((0, FEATURE_DIM), np.float32), np.zeros((0, 3), np.float32))
+        empty = np.zeros((0, FEATURE_DIM), np.float32)
+        return FrameClusters(np.full(n, -1, np.int64), empty, empty[:, :3].copy())
     model = hdbscan.HDBSCAN(min_cluster_size=params.min_cluster_size, min_samples=params.min_samples,
                             cluster_selection_epsilon=params.cluster_selection_epsilon_m,
                             allow_single_cluster=params.allow_single_cluster, core_dist_n_jobs=1)
