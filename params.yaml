@@ -21,3 +21,41 @@ extract:
   class_ids: {mavic2: 0, mavic3: 1, phantom4: 2, avata: 3, m300: 4}
   on_bad_message: error
   workers: 2
+
+cluster:
+  lidar_pad: 64
+  radar_pad: 32
+  radar_max_range_m: 80.0
+  splits: {train: [mavic2, mavic3, phantom4], test: [m300]}
+  workers: 2
+  background: {voxel_m: 0.5, window_frames: 20, static_min_fraction: 0.5, static_min_windows: 3,
+               ground_z_m: -1.5, ground_margin_m: 0.3, max_range_m: 90.0, enabled: true}
+  hdbscan: {min_cluster_size: 3, min_samples: 2, cluster_selection_epsilon_m: 0.5, allow_single_cluster: true}
+  tracks: {block_frames: 20, gate_m: 1.0, max_speed_mps: 12.0, max_gap_frames: 2, label_distance_m: 1.5}
+  filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
+           keep_threshold: 0.5, seed: 0}
+
+train:
+  epochs: 30
+  batch_size: 32
+  learning_rate: 0.001
+  smooth_l1_beta: 1.0
+  seed: 0
+  device: cpu
+  threads: 2
+  scale_m: 5.0
+  dropout: 0.1
+  variants:
+    fusion_paper: {attention: paper, modalities: fusion, loss: smooth_l1}
+    fusion_token: {attention: token, modalities: fusion, loss: smooth_l1}
+    fusion_rmse: {attention: paper, modalities: fusion, loss: rmse}
+    lidar_only: {modalities: lidar, loss: smooth_l1}
+    radar_only: {modalities: radar, loss: smooth_l1}
+
+score:
+  main: fusion_paper
+  split: test
+  outlier_jump_m: 2.0
+  smoothing_window: 5
+  kalman: {accel_noise_mps2: 2.0, measurement_noise_m: 0.3, gate_chi2: 11.34, max_coast_s: 2.0,
+           init_velocity_std_mps: 3.0}

@@ -26,6 +26,7 @@ class SampleBatch:
     clusters: torch.Tensor  # (N, MAX_CLUSTERS, 4) kept Mid-360 cluster centroid + probability
     cluster_count: torch.Tensor  # (N,)
     stamp_ns: np.ndarray  # (N,) int64
+    gt_stamp_ns: np.ndarray  # (N,) int64, the ground truth's own stamp
     sequence: np.ndarray  # (N,) str
     class_id: np.ndarray  # (N,) int16
 
@@ -38,7 +39,7 @@ class SampleBatch:
         return SampleBatch(
             *(getattr(self, f)[idx] for f in ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler",
                                                "target", "gt_valid", "clusters", "cluster_count")),
-            self.stamp_ns[np_idx], self.sequence[np_idx], self.class_id[np_idx])
+            self.stamp_ns[np_idx], self.gt_stamp_ns[np_idx], self.sequence[np_idx], self.class_id[np_idx])
 
 
 def _fixed_binary(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
@@ -64,6 +65,7 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         clusters=torch.from_numpy(_fixed_binary(table.column("clusters"), (MAX_CLUSTERS, 4))),
         cluster_count=torch.from_numpy(table.column("cluster_count").to_numpy().astype(np.int64)),
         stamp_ns=table.column("stamp_ns").to_numpy().copy(),
+        gt_stamp_ns=table.column("gt_stamp_ns").to_numpy().copy(),
         sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
         class_id=table.column("class_id").to_numpy().copy(),
     )
@@ -73,7 +75,7 @@ def concat(batches: list[SampleBatch]) -> SampleBatch:
     fields = ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler", "target", "gt_valid", "clusters",
               "cluster_count")
     tensors = [torch.cat([getattr(b, f) for b in batches]) for f in fields]
-    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in ("stamp_ns", "sequence", "class_id")]
+    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in ("stamp_ns", "gt_stamp_ns", "sequence", "class_id")]
     return SampleBatch(*tensors, *arrays)
 
 

@@ -102,6 +102,7 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("drone", pa.string()),
         pa.field("class_id", pa.int16()),
         pa.field("gt_valid", pa.bool_()),
+        pa.field("gt_stamp_ns", pa.int64()),  # the ground truth's own stamp (0 when invalid)
         pa.field("gt_x_m", pa.float64()),
         pa.field("gt_y_m", pa.float64()),
         pa.field("gt_z_m", pa.float64()),

@@ -161,3 +161,51 @@ def verify(shards_dir: Annotated[Path, typer.Argument(help="A shards directory w
     if problems:
         raise typer.Exit(5)
     OUT.print(f"{shards_dir}: all shards match the manifest")
+
+
+@app.command()
+def train(
+    shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
+    model_dir: Annotated[Path, typer.Argument(help="Where weights, config and curves go.")],
+    variant: Annotated[str, typer.Option(help="A key of params train.variants.")] = "fusion_paper",
+    epochs: Annotated[int | None, typer.Option(min=1, help="Override the epochs.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu (default) or cuda.")] = None,
+    params: ParamsOption = None,
+    quiet: QuietOption = False,
+) -> None:
+    """Train one fusion-model variant on the training split of the shards."""
+    from stages import train as stage
+    from stages.params import load_params
+
+    try:
+        values = dict(load_params(params).get("train", {}))
+        if epochs is not None:
+            values["epochs"] = epochs
+        if device is not None:
+            values["device"] = device
+        summary = stage.run(shards_dir, model_dir, stage.variant_from_params(values, variant), quiet=quiet)
+    except PipelineError as err:
+        _fail(err)
+    OUT.print(f"{summary['variant']}: {summary['samples']} training samples, final {summary['final']}")
+
+
+@app.command()
+def score(
+    shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
+    models_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="One sub-directory per variant.")],
+    out_dir: Annotated[Path, typer.Argument(help="Predictions, submission CSV and plots.")],
+    metrics: Annotated[Path | None, typer.Option(help="metrics JSON (e.g. metrics/score.json).")] = None,
+    report: Annotated[Path | None, typer.Option(help="Markdown tables (e.g. metrics/score.md).")] = None,
+    plots_dir: Annotated[Path | None, typer.Option(help="PNG plots (default OUT_DIR/plots).")] = None,
+    params: ParamsOption = None,
+) -> None:
+    """Score every variant and the Kalman baseline on the test split; tables, plots, CSV."""
+    from stages import score as stage
+    from stages.params import load_params
+
+    try:
+        summary = stage.run(shards_dir, models_dir, out_dir, stage.ScoreParams.from_dict(
+            load_params(params).get("score", {})), metrics_path=metrics, report_path=report, plots_dir=plots_dir)
+    except PipelineError as err:
+        _fail(err)
+    OUT.print(stage.render_report(summary))

@@ -58,6 +58,7 @@ class ClusterParams:
     filter: FilterParams = field(default_factory=FilterParams)
     lidar_pad: int = 64
     radar_pad: int = 32
+    radar_max_range_m: float = 80.0  # range gate: the radar's far ghosts (100-400 m) never reach a shard
     # split -> drone names or sequence-name globs; unmatched sequences go to "other"
     splits: dict[str, list[str]] = field(default_factory=lambda: {
         "train": ["mavic2", "mavic3", "phantom4"], "test": ["m300"]})
@@ -160,7 +161,7 @@ def _frame_rows(seq: SequenceClusters, split: str, keep_prob: list[np.ndarray], 
                 overflow: dict[str, int]) -> pa.Table:
     """One shard row per frame: Avia + kept Mid-360 cluster points, radar, GT, kept centroids."""
     table = read_extracted(seq.path, ["sequence", "frame_index", "stamp_ns", "drone", "class_id", "gt_valid",
-                                      "gt_x_m", "gt_y_m", "gt_z_m", "avia_xyz", "radar_xyz", "radar_doppler"])
+                                      "gt_stamp_ns", "gt_x_m", "gt_y_m", "gt_z_m", "avia_xyz", "radar_xyz", "radar_doppler"])
     avia = list_column_frames(table.column("avia_xyz"), 3)
     radar = list_column_frames(table.column("radar_xyz"), 3)
     doppler = list_column_frames(table.column("radar_doppler"), 1)
@@ -184,6 +185,9 @@ def _frame_rows(seq: SequenceClusters, split: str, keep_prob: list[np.ndarray], 
         avia_count[f] = min(len(avia[f]), lidar_count[f])
         overflow["lidar"] += int(over)
         radar_in = np.concatenate([radar[f], doppler[f]], axis=1)
+        in_range = (radar[f] ** 2).sum(axis=1) <= params.radar_max_range_m**2
+        overflow["radar_range_gated"] += int((~in_range).sum())
+        radar_in = radar_in[in_range]
         padded, radar_count[f], over = pad(radar_in, params.radar_pad)
         radar_points[f], radar_doppler[f] = padded[:, :3], padded[:, 3]
         overflow["radar"] += int(over)
@@ -204,6 +208,7 @@ def _frame_rows(seq: SequenceClusters, split: str, keep_prob: list[np.ndarray], 
         "stamp_ns": table.column("stamp_ns"), "split": pa.array([split] * n, pa.string()),
         "drone": table.column("drone"), "class_id": table.column("class_id"),
         "gt_valid": pa.array(gt_valid),
+        "gt_stamp_ns": pa.array(table.column("gt_stamp_ns").fill_null(0).to_numpy(), pa.int64()),
         **{f"gt_{a}_m": pa.array(np.nan_to_num(table.column(f"gt_{a}_m").to_numpy(zero_copy_only=False)
                                                .astype(np.float64), nan=0.0)) for a in "xyz"},
         "lidar_count": pa.array(lidar_count), "lidar_avia_count": pa.array(avia_count),
@@ -294,7 +299,7 @@ def run(extracted_dir: Path, shards_dir: Path, params: ClusterParams, *, metrics
     shards_dir.mkdir(parents=True, exist_ok=True)
     clean_stale_temporaries(shards_dir)
     fingerprint = params.fingerprint()
-    overflow = {"lidar": 0, "radar": 0, "clusters": 0}
+    overflow = {"lidar": 0, "radar": 0, "clusters": 0, "radar_range_gated": 0}
     shard_entries: list[dict[str, Any]] = []
     wanted = set()
     for s in sequences:

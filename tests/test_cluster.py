@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -66,6 +67,9 @@ def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, 
 @pytest.fixture(scope="module")
 def labelled():
     world = preset_config(Preset.demo, seed=0, duration_s=25.0)
+    # close flights, so that enough frames carry a drone cluster to measure rates on
+    world = replace(world, flights=tuple(replace(f, distance_m=(3.0, 12.0), height_m=(2.0, 8.0))
+                                         for f in world.flights))
     bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackParams()
     return {name: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i, name in ((1, "mavic3"), (3, "m300"))}
 

@@ -25,7 +25,7 @@ DRONE_TYPES: dict[str, DroneType] = {
     "mavic3": DroneType("mavic3", 0.10, (0.35, 0.29, 0.11), 3.5, 10.0),
     "phantom4": DroneType("phantom4", 0.12, (0.35, 0.35, 0.20), 3.0, 8.0),
     "avata": DroneType("avata", 0.06, (0.18, 0.18, 0.08), 4.0, 10.0),
-    "m300": DroneType("m300", 0.45, (0.81, 0.67, 0.43), 1.8, 4.0),
+    "m300": DroneType("m300", 0.45, (0.81, 0.67, 0.43), 2.5, 5.0),
 }
 
 # MMAUD V1 drone types; the challenge uses its own map (0 Mavic 3, 1 M30, 2 M300, 3 Phantom 4).
@@ -68,6 +68,7 @@ class SceneConfig:
     open_sector_depth_m: float = 35.0
     n_birds: int = 2
     bird_cross_section_m2: float = 0.04
+    bird_visit_s: tuple[float, float] = (8.0, 20.0)  # each bird is around for one such stretch
     person_speed_mps: float = 1.4
     car_speed_mps: float = 5.0
     sky_noise_per_frame: float = 3.0  # far returns (100-430 m) per Mid-360 frame
@@ -161,10 +162,11 @@ def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None
     """`demo`: four 60 s flights at half Mid-360 / quarter Avia row density (fast to write).
     `full`: real density (19,968 / 24,000 rows) and 180 s flights, for benchmarks.
 
-    Demo flights stay within ~3-14 m: at half density the Mid-360 forms a drone cluster
-    only there (hits ~ density x area / range^2); farther out it is mostly missed, as in MMAUD.
+    Demo flights swing between ~5 and ~30 m: at half density the Mid-360 forms a drone
+    cluster only in the near part (hits ~ density x area / range^2) and mostly misses it
+    farther out, as in MMAUD, so the radar has to carry the far part.
     """
     if preset == Preset.demo:
         lidar = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
-        return WorldConfig(flights=_flights(duration_s or 60.0, (3.0, 12.0), (2.0, 8.0)), seed=seed, lidar=lidar)
+        return WorldConfig(flights=_flights(duration_s or 60.0, (8.0, 20.0), (4.0, 12.0)), seed=seed, lidar=lidar)
     return WorldConfig(flights=_flights(duration_s or 180.0, (4.0, 24.0), (3.0, 14.0)), seed=seed)

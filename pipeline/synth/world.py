@@ -55,12 +55,12 @@ class Frame(NamedTuple):
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Smooth random flight: a centre plus two sinusoids per axis, speed capped."""
+    """Smooth random flight: a centre plus K sinusoids per axis, speed capped."""
 
     centre_m: np.ndarray  # (3,)
-    amplitude_m: np.ndarray  # (2, 3)
-    omega_rad_s: np.ndarray  # (2, 3)
-    phase_rad: np.ndarray  # (2, 3)
+    amplitude_m: np.ndarray  # (K, 3)
+    omega_rad_s: np.ndarray  # (K, 3)
+    phase_rad: np.ndarray  # (K, 3)
     ground_z_m: float
 
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
@@ -80,10 +80,14 @@ def make_trajectory(flight: FlightConfig, drone: DroneType, ground_z_m: float,
     distance = rng.uniform(*flight.distance_m)
     azimuth = rng.uniform(-0.6, 0.6)  # mostly in front of the radar
     centre = np.array([distance * np.cos(azimuth), distance * np.sin(azimuth), rng.uniform(*flight.height_m)])
-    amplitude = np.stack([rng.uniform(0.25, 0.5, 3), rng.uniform(0.1, 0.25, 3)]) * [distance, distance, 4.0]
-    amplitude[:, 2] = np.minimum(amplitude[:, 2], max(centre[2] - ground_z_m - 2.5, 0.5) / 2)
-    omega = drone.typical_speed_mps / np.maximum(amplitude, 0.5) * rng.uniform(0.5, 1.0, (2, 3))
-    phase = rng.uniform(0, 2 * np.pi, (2, 3))
+    # Two slow sweeps plus a quicker manoeuvre (6-12 s period): turns a constant-velocity
+    # tracker cannot coast through when the LiDAR loses the drone.
+    amplitude = np.stack([rng.uniform(0.25, 0.5, 3), rng.uniform(0.1, 0.25, 3), rng.uniform(0.08, 0.16, 3)])
+    amplitude *= [distance, distance, 4.0]
+    amplitude[:, 2] = np.minimum(amplitude[:, 2], max(centre[2] - ground_z_m - 2.5, 0.5) / 3)
+    omega = drone.typical_speed_mps / np.maximum(amplitude, 0.5) * rng.uniform(0.5, 1.0, (3, 3))
+    omega[2] = 2 * np.pi / rng.uniform(6.0, 12.0, 3)
+    phase = rng.uniform(0, 2 * np.pi, (3, 3))
     traj = Trajectory(centre, amplitude, omega, phase, ground_z_m)
     probe = np.linspace(0, flight.duration_s, 2000)
     top_speed = float(np.linalg.norm(traj.velocity(probe), axis=1).max())
@@ -103,11 +107,13 @@ class FlightSim:
         setup = np.random.default_rng([world.seed, flight_index, 99])
         self.scene: Scene = build_scene(world.scene, setup)
         self.trajectory = make_trajectory(self.flight, self.drone, world.scene.ground_z_m, setup)
-        self._birds = [
-            (setup.uniform(8, 30), setup.uniform(-np.pi, np.pi), setup.uniform(3, 20),
-             setup.uniform(5, 10) / setup.uniform(8, 30), setup.uniform(0, 2 * np.pi))
-            for _ in range(world.scene.n_birds)
-        ]
+        self._birds = []
+        for _ in range(world.scene.n_birds):
+            visit_s = setup.uniform(*world.scene.bird_visit_s)
+            arrive_s = setup.uniform(0, max(self.flight.duration_s - visit_s, 0.0))
+            self._birds.append((setup.uniform(8, 30), setup.uniform(-np.pi, np.pi), setup.uniform(3, 20),
+                                setup.uniform(5, 10) / setup.uniform(8, 30), setup.uniform(0, 2 * np.pi),
+                                arrive_s, arrive_s + visit_s))
 
     # --- time base ----------------------------------------------------------------------
     def schedule(self, modality: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -155,7 +161,9 @@ class FlightSim:
 
     def bird_positions(self, t_s: float) -> np.ndarray:
         out = []
-        for radius, az0, height, omega, phase in self._birds:
+        for radius, az0, height, omega, phase, arrive_s, leave_s in self._birds:
+            if not arrive_s <= t_s < leave_s:
+                continue  # the odd bird: around for a stretch of the flight, then gone
             az = az0 + omega * t_s
             out.append([radius * np.cos(az) + 3 * np.sin(phase + 0.3 * t_s), radius * np.sin(az),
                         height + 1.5 * np.sin(0.5 * t_s + phase)])

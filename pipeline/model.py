@@ -1,0 +1,149 @@
+"""The fusion network of the paper (section 2.2), in one file.
+
+Two PointNet encoders with channel attention (same structure, separate weights), a
+bidirectional cross-attention between the modalities, the element-wise sum of the four
+vectors, and a two-layer head -> xyz.
+
+Cross-attention comes in two forms (`attention`):
+- "paper": Q = W_Q f_L, K = W_K f_R, V = W_V f_R on the pooled 256-d vectors. With one key the
+  softmax is exactly 1, so A_{L->R} = W_V f_R (and symmetrically); built as written anyway.
+- "token": the pooled query of one modality attends over the other modality's per-point
+  tokens, padding masked, so the attention weights are not degenerate.
+
+Inputs are centred on a reference point (median of the real LiDAR points, else of the radar
+points) and divided by `scale_m`; the head predicts the offset from that reference. Centring
+removes where the cloud is, so an embedding of the reference (divided by `reference_scale_m`)
+is added to the fused vector: without it two one-point clouds at different places look the
+same to the network.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    attention: str = "paper"  # "paper" | "token"
+    modalities: str = "fusion"  # "fusion" | "lidar" | "radar"
+    width: int = 256
+    head_hidden: int = 128
+    reduction: int = 4  # channel-attention squeeze factor
+    dropout: float = 0.1
+    scale_m: float = 5.0
+    reference_scale_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.attention not in ("paper", "token"):
+            raise ValueError(f"attention must be 'paper' or 'token', not {self.attention!r}")
+        if self.modalities not in ("fusion", "lidar", "radar"):
+            raise ValueError(f"modalities must be fusion, lidar or radar, not {self.modalities!r}")
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    # x (B, N, C), mask (B, N) -> (B, C); zeros where a cloud is empty
+    m = mask.unsqueeze(-1).to(x.dtype)
+    return (x * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+
+def masked_median(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    # per-axis median of the real points (B, N, C) -> (B, C); zeros where a cloud is empty
+    med = x.masked_fill(~mask.unsqueeze(-1), float("nan")).nanmedian(dim=1).values
+    return med.nan_to_num(0.0)
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    # padding never wins the max; an empty cloud pools to zeros
+    filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).amax(1)
+    return torch.where(mask.any(1, keepdim=True), filled, torch.zeros_like(filled))
+
+
+class PointEncoder(nn.Module):
+    """Per-point MLP 3->64->128->256, channel attention, masked global max pool."""
+
+    def __init__(self, width: int, reduction: int) -> None:
+        super().__init__()
+        self.fc1, self.fc2, self.fc3 = nn.Linear(3, 64), nn.Linear(64, 128), nn.Linear(128, width)
+        self.att_down = nn.Linear(2 * width, width // reduction)  # W4 on z = [z_avg, z_max]
+        self.att_up = nn.Linear(width // reduction, width)  # W5
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.fc3(F.relu(self.fc2(F.relu(self.fc1(points)))))  # (B, N, W)
+        z = torch.cat([masked_mean(h, mask), masked_max(h, mask)], dim=1)  # (B, 2W)
+        a = torch.sigmoid(self.att_up(F.relu(self.att_down(z))))  # (B, W)
+        tokens = h * a.unsqueeze(1)  # (B, N, W)
+        return masked_max(tokens, mask), tokens  # f_m (B, W), per-point tokens
+
+
+class CrossAttention(nn.Module):
+    """softmax(Q K^T / sqrt(d)) V with Q from one modality, K and V from the other."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.q, self.k, self.v = nn.Linear(width, width), nn.Linear(width, width), nn.Linear(width, width)
+        self.scale = 1.0 / math.sqrt(width)
+
+    def forward(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        # query (B, W); keys (B, T, W); key_mask (B, T) -> (B, W)
+        q = self.q(query).unsqueeze(1)  # (B, 1, W)
+        k, v = self.k(keys), self.v(keys)  # (B, T, W)
+        scores = (q @ k.transpose(1, 2)) * self.scale  # (B, 1, T)
+        scores = scores.masked_fill(~key_mask.unsqueeze(1), float("-inf"))
+        weights = torch.softmax(scores, dim=-1).nan_to_num(0.0)  # no keys -> no attention
+        return (weights @ v).squeeze(1)
+
+
+class FusionNet(nn.Module):
+    def __init__(self, config: FusionConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.lidar = PointEncoder(w, config.reduction) if config.modalities != "radar" else None
+        self.radar = PointEncoder(w, config.reduction) if config.modalities != "lidar" else None
+        if config.modalities == "fusion":
+            self.lidar_to_radar = CrossAttention(w)
+            self.radar_to_lidar = CrossAttention(w)
+        self.reference_embedding = nn.Linear(3, w)
+        self.head = nn.Sequential(nn.Linear(w, config.head_hidden), nn.ReLU(), nn.Dropout(config.dropout),
+                                  nn.Linear(config.head_hidden, 3))
+
+    @staticmethod
+    def reference(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
+                  radar_mask: torch.Tensor) -> torch.Tensor:
+        """(B, 3): median of the real LiDAR points, else of the radar points, else the origin.
+        The median, not the mean: one clutter return must not drag the frame of reference."""
+        has_lidar = lidar_mask.any(1, keepdim=True)
+        return torch.where(has_lidar, masked_median(lidar, lidar_mask), masked_median(radar, radar_mask))
+
+    def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
+                radar_mask: torch.Tensor) -> torch.Tensor:
+        # lidar (B, NL, 3), radar (B, NR, 3), masks True for real points -> xyz (B, 3) metres
+        ref = self.reference(lidar, lidar_mask, radar, radar_mask)  # (B, 3)
+        s = self.config.scale_m
+        parts = []
+        if self.lidar is not None:
+            f_l, tok_l = self.lidar((lidar - ref.unsqueeze(1)) / s * lidar_mask.unsqueeze(-1), lidar_mask)
+            parts.append(f_l)
+        if self.radar is not None:
+            f_r, tok_r = self.radar((radar - ref.unsqueeze(1)) / s * radar_mask.unsqueeze(-1), radar_mask)
+            parts.append(f_r)
+        if self.config.modalities == "fusion":
+            if self.config.attention == "paper":
+                one = torch.ones(len(f_l), 1, dtype=torch.bool, device=f_l.device)
+                a_lr = self.lidar_to_radar(f_l, f_r.unsqueeze(1), one)
+                a_rl = self.radar_to_lidar(f_r, f_l.unsqueeze(1), one)
+            else:
+                a_lr = self.lidar_to_radar(f_l, tok_r, radar_mask)
+                a_rl = self.radar_to_lidar(f_r, tok_l, lidar_mask)
+            parts += [a_lr, a_rl]
+        fused = torch.stack(parts).sum(0)  # f = f_L + f_R + A_{L->R} + A_{R->L}
+        fused = fused + self.reference_embedding(ref / self.config.reference_scale_m)
+        return ref + self.head(fused) * s

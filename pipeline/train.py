@@ -1,0 +1,106 @@
+"""Training loop for the fusion network on a SampleBatch (CPU by default, seeded)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from pipeline.dataset import SampleBatch
+from pipeline.model import FusionConfig, FusionNet
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    loss: str = "smooth_l1"  # or "rmse"
+    smooth_l1_beta: float = 1.0
+    learning_rate: float = 1e-3
+    batch_size: int = 32
+    epochs: int = 50
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 2  # fixed, so results do not depend on the machine's core count
+    validation_fraction: float = 0.1
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def trainable(batch: SampleBatch) -> np.ndarray:
+    """Samples with ground truth and at least one point in some modality."""
+    has_points = batch.lidar_mask.any(1) | batch.radar_mask.any(1)
+    return np.flatnonzero((batch.gt_valid & has_points).numpy())
+
+
+def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor):
+    """Cut padding to the batch's own longest cloud (the biggest CPU saving; masks keep it exact)."""
+    nl = max(int(lidar_mask.sum(1).max()), 1)
+    nr = max(int(radar_mask.sum(1).max()), 1)
+    return lidar[:, :nl], lidar_mask[:, :nl], radar[:, :nr], radar_mask[:, :nr]
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> torch.Tensor:
+    if params.loss == "smooth_l1":
+        return F.smooth_l1_loss(pred, target, beta=params.smooth_l1_beta)
+    if params.loss == "rmse":
+        return torch.sqrt(F.mse_loss(pred, target) + 1e-12)
+    raise ValueError(f"loss must be smooth_l1 or rmse, not {params.loss!r}")
+
+
+@torch.no_grad()
+def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.ndarray:
+    """(N, 3) predictions for every sample (samples with no points get the model's output at the origin)."""
+    model.eval()
+    out = []
+    device = next(model.parameters()).device
+    for start in range(0, len(batch), batch_size):
+        sl = slice(start, start + batch_size)
+        args = trim(batch.lidar[sl], batch.lidar_mask[sl], batch.radar[sl], batch.radar_mask[sl])
+        out.append(model(*(a.to(device) for a in args)).cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
+
+
+def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
+          on_epoch: Callable[[int, float, float], None] | None = None) -> tuple[FusionNet, list[dict[str, float]]]:
+    """Adam on the trainable samples; a seeded hold-out reports validation RMSE per epoch."""
+    torch.manual_seed(params.seed)
+    torch.set_num_threads(params.threads)
+    torch.use_deterministic_algorithms(True)
+    device = torch.device(params.device)
+    rng = np.random.default_rng(params.seed)
+    index = rng.permutation(trainable(batch))
+    n_val = int(len(index) * params.validation_fraction)
+    val_idx, train_idx = index[:n_val], index[n_val:]
+    if len(train_idx) == 0:
+        raise ValueError("no trainable samples (ground truth and points) in the training split")
+    model = FusionNet(config).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
+    generator = torch.Generator().manual_seed(params.seed)
+    data = batch.select(train_idx)
+    curve = []
+    for epoch in range(params.epochs):
+        model.train()
+        order = torch.randperm(len(train_idx), generator=generator)
+        total, count = 0.0, 0
+        for start in range(0, len(order), params.batch_size):
+            idx = order[start : start + params.batch_size]
+            args = trim(data.lidar[idx], data.lidar_mask[idx], data.radar[idx], data.radar_mask[idx])
+            pred = model(*(a.to(device) for a in args))
+            loss = loss_fn(pred, data.target[idx].to(device), params)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * len(idx)
+            count += len(idx)
+        val_rmse = float("nan")
+        if n_val:
+            pred = predict(model, batch.select(val_idx))
+            val_rmse = float(np.sqrt(((pred - batch.target[val_idx].numpy()) ** 2).sum(1).mean()))
+        curve.append({"epoch": epoch + 1, "train_loss": round(total / count, 6), "val_rmse_m": round(val_rmse, 6)})
+        if on_epoch:
+            on_epoch(epoch + 1, total / count, val_rmse)
+    model.eval()
+    return model, curve
