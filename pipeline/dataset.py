@@ -75,7 +75,8 @@ def concat(batches: list[SampleBatch]) -> SampleBatch:
     fields = ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler", "target", "gt_valid", "clusters",
               "cluster_count")
     tensors = [torch.cat([getattr(b, f) for b in batches]) for f in fields]
-    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in ("stamp_ns", "gt_stamp_ns", "sequence", "class_id")]
+    names = ("stamp_ns", "gt_stamp_ns", "sequence", "class_id")
+    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in names]
     return SampleBatch(*tensors, *arrays)
 
 

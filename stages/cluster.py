@@ -161,7 +161,8 @@ def _frame_rows(seq: SequenceClusters, split: str, keep_prob: list[np.ndarray], 
                 overflow: dict[str, int]) -> pa.Table:
     """One shard row per frame: Avia + kept Mid-360 cluster points, radar, GT, kept centroids."""
     table = read_extracted(seq.path, ["sequence", "frame_index", "stamp_ns", "drone", "class_id", "gt_valid",
-                                      "gt_stamp_ns", "gt_x_m", "gt_y_m", "gt_z_m", "avia_xyz", "radar_xyz", "radar_doppler"])
+                                      "gt_stamp_ns", "gt_x_m", "gt_y_m", "gt_z_m", "avia_xyz", "radar_xyz",
+                                      "radar_doppler"])
     avia = list_column_frames(table.column("avia_xyz"), 3)
     radar = list_column_frames(table.column("radar_xyz"), 3)
     doppler = list_column_frames(table.column("radar_doppler"), 1)
