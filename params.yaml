@@ -4,6 +4,7 @@ synth:
   seed: 0
   format: ros1
   compression: bz2
+  duration_s: null  # null: the preset's flight length (demo 60 s, full 180 s)
   # topics / types / class_ids may be overridden here, e.g.
   # topics: {mid360: /livox/lidar, avia: /livox/avia, radar: /radar_enhanced_pcl, gt: /leica/point/relative}
 

@@ -36,27 +36,33 @@ def _fail(err: PipelineError) -> None:
 @app.command()
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Directory for the bags and manifest.json.")],
-    preset: Annotated[Preset, typer.Option(help="demo: 4 short flights; full: real density and length.")] = Preset.demo,
-    seed: Annotated[int, typer.Option(help="Same seed and options give byte-identical files.")] = 0,
-    fmt: Annotated[BagFormat, typer.Option("--format", help="Bag format.")] = BagFormat.ros1,
-    compression: Annotated[Compression, typer.Option(help="ROS1 chunk compression (MMAUD ships bz2).")] = (
-        Compression.bz2),
+    preset: Annotated[Preset | None, typer.Option(help="demo: 4 short flights; full: real density and length.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Same seed and options give byte-identical files.")] = None,
+    fmt: Annotated[BagFormat | None, typer.Option("--format", help="Bag format.")] = None,
+    compression: Annotated[Compression | None, typer.Option(help="ROS1 chunk compression (MMAUD: bz2).")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Flights written in parallel.")] = 2,
     duration_s: Annotated[float | None, typer.Option(help="Override every flight's length (s).")] = None,
     flight: Annotated[list[str] | None, typer.Option(help="Only these drones / flight names (repeatable).")] = None,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
-    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag."""
+    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag.
+
+    Values come from params.yaml's `synth:` section; options given here override them."""
     from stages import synth as stage
     from stages.params import load_params
 
     try:
-        overrides = load_params(params).get("synth", {}) if params else {}
-        summary = stage.run(out_dir, preset=preset, seed=seed, fmt=fmt, compression=compression, workers=workers,
-                            duration_s=duration_s, flights=flight, overrides=overrides, quiet=quiet)
-    except PipelineError as err:
-        _fail(err)
+        values = dict(load_params(params).get("synth", {}))
+        chosen = {"preset": preset, "seed": seed, "format": fmt, "compression": compression, "duration_s": duration_s}
+        values.update({k: v for k, v in chosen.items() if v is not None})
+        overrides = {k: values[k] for k in ("topics", "types", "class_ids") if k in values}
+        summary = stage.run(out_dir, preset=Preset(values.get("preset", "demo")), seed=int(values.get("seed", 0)),
+                            fmt=BagFormat(values.get("format", "ros1")),
+                            compression=Compression(values.get("compression", "bz2")), workers=workers,
+                            duration_s=values.get("duration_s"), flights=flight, overrides=overrides, quiet=quiet)
+    except (PipelineError, ValueError) as err:
+        _fail(err if isinstance(err, PipelineError) else PipelineError(f"params synth: {err}"))
     for f in summary.flights:
         OUT.print(f"{f['name']}: {f['drone']} (class {f['class_id']}, {f['split']}), {len(f['files'])} files")
 

@@ -40,7 +40,7 @@ def world_from_params(preset: Preset, seed: int, duration_s: float | None,
     """The preset, with topics / message types / class ids from params.yaml's `synth` section."""
     world = preset_config(preset, seed=seed, duration_s=duration_s)
     overrides = overrides or {}
-    unknown = set(overrides) - {"topics", "types", "class_ids", "flight_seconds"}
+    unknown = set(overrides) - {"topics", "types", "class_ids"}
     if unknown:
         raise ConfigError(f"params synth: unknown keys {sorted(unknown)}; allowed: topics, types, class_ids")
     if "topics" in overrides:

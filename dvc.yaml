@@ -1,0 +1,124 @@
+# The pipeline graph. Values live in params.yaml (tracked at leaf keys); paths live here.
+stages:
+  synth:
+    cmd: mmaud-pipe synth data/raw/demo --quiet
+    deps:
+      - pipeline/synth
+      - pipeline/codec.py
+      - pipeline/rosmsg.py
+      - stages/synth.py
+      - stages/io/bagwrite.py
+      - stages/io/atomic.py
+    params:
+      - synth
+    outs:
+      - data/raw/demo
+
+  extract:
+    cmd: mmaud-pipe extract data/raw/demo data/extracted --quiet
+    deps:
+      - data/raw/demo
+      - pipeline/codec.py
+      - pipeline/align.py
+      - pipeline/topics.py
+      - pipeline/schema.py
+      - pipeline/rosmsg.py
+      - stages/extract.py
+      - stages/io/bagread.py
+      - stages/io/challenge.py
+      - stages/io/atomic.py
+    params:
+      - extract.topics
+      - extract.required
+      - extract.tolerance_ms
+      - extract.group_pattern
+      - extract.drone_pattern
+      - extract.class_ids
+      - extract.on_bad_message
+    outs:
+      - data/extracted
+
+  cluster:
+    cmd: mmaud-pipe cluster data/extracted data/shards --metrics metrics/cluster.json --quiet
+    deps:
+      - data/extracted
+      - pipeline/cluster
+      - pipeline/padding.py
+      - pipeline/schema.py
+      - stages/cluster.py
+      - stages/io/tables.py
+    params:
+      - cluster.lidar_pad
+      - cluster.radar_pad
+      - cluster.radar_max_range_m
+      - cluster.splits
+      - cluster.background
+      - cluster.hdbscan
+      - cluster.tracks
+      - cluster.filter
+    outs:
+      - data/shards
+    metrics:
+      - metrics/cluster.json:
+          cache: false
+
+  train:
+    foreach: ${train.variants}
+    do:
+      cmd: mmaud-pipe train data/shards data/models/${key} --variant ${key} --quiet
+      deps:
+        - data/shards
+        - pipeline/model.py
+        - pipeline/train.py
+        - pipeline/dataset.py
+        - stages/train.py
+        - stages/io/shards.py
+      params:
+        - train.epochs
+        - train.batch_size
+        - train.learning_rate
+        - train.smooth_l1_beta
+        - train.seed
+        - train.device
+        - train.threads
+        - train.scale_m
+        - train.dropout
+        - train.variants.${key}
+      outs:
+        - data/models/${key}
+
+  score:
+    cmd: mmaud-pipe score data/shards data/models data/score --metrics metrics/score.json --report metrics/score.md --plots-dir plots
+    deps:
+      - data/shards
+      - data/models/fusion_paper
+      - data/models/fusion_token
+      - data/models/fusion_rmse
+      - data/models/lidar_only
+      - data/models/radar_only
+      - pipeline/tracking.py
+      - pipeline/metrics.py
+      - stages/score.py
+      - stages/plots.py
+    params:
+      - score
+    outs:
+      - data/score
+      - plots:
+          cache: false
+      - metrics/score.md:
+          cache: false
+    metrics:
+      - metrics/score.json:
+          cache: false
+
+plots:
+  - training curves:
+      template: linear
+      x: epoch
+      y:
+        data/models/fusion_paper/curve.json: val_rmse_m
+        data/models/fusion_token/curve.json: val_rmse_m
+        data/models/fusion_rmse/curve.json: val_rmse_m
+        data/models/lidar_only/curve.json: val_rmse_m
+        data/models/radar_only/curve.json: val_rmse_m
