@@ -8,6 +8,7 @@ are read from `fields`, `point_step`, `row_step` and `is_bigendian`, never assum
 from __future__ import annotations
 
 import struct
+from functools import lru_cache
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -74,18 +75,32 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
 
 def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
     """Drop non-finite and all-zero rows, count both, return writable float32 arrays."""
-    xyz = np.asarray(xyz, dtype=np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
-    zero = finite & ~xyz.any(axis=1)
+    xyz = np.asarray(xyz)
+    return clean_columns(stamp_ns, xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, doppler)
+
+
+def clean_columns(stamp_ns: int, x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray,
+                  doppler: np.ndarray) -> Cloud:
+    """`clean_cloud` on per-axis (possibly strided) views: one pass per axis, copies only kept rows.
+
+    |x| + |y| + |z| is 0 exactly for (0, 0, 0) rows and non-finite exactly when an axis is.
+    """
+    magnitude = np.abs(x).astype(np.float32, copy=False)
+    magnitude += np.abs(y)
+    magnitude += np.abs(z)
+    finite = np.isfinite(magnitude)
+    zero = magnitude == 0
     keep = finite & ~zero
+    n_keep = int(keep.sum())
+    xyz = np.empty((n_keep, 3), np.float32)
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = x[keep], y[keep], z[keep]
     return Cloud(
-        stamp_ns,
-        np.ascontiguousarray(xyz[keep]),
-        np.ascontiguousarray(np.asarray(intensity, dtype=np.float32)[keep]),
-        np.ascontiguousarray(np.asarray(doppler, dtype=np.float32)[keep]),
-        rows_total=len(xyz),
+        stamp_ns, xyz,
+        np.asarray(intensity, dtype=np.float32)[keep],
+        np.asarray(doppler, dtype=np.float32)[keep] if len(doppler) else np.zeros(n_keep, np.float32),
+        rows_total=len(magnitude),
         rows_zero=int(zero.sum()),
-        rows_nonfinite=int((~finite).sum()),
+        rows_nonfinite=int(len(magnitude) - finite.sum()),
     )
 
 
@@ -94,18 +109,25 @@ def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: 
 
 def pointcloud2_dtype(fields: list[Any], point_step: int, is_bigendian: bool) -> np.dtype:
     """A structured dtype from PointField records (name, offset, datatype, count)."""
+    key = tuple((str(f.name), int(f.offset), int(f.datatype), int(f.count)) for f in fields)
+    return _pointcloud2_dtype(key, point_step, is_bigendian)
+
+
+@lru_cache(maxsize=64)
+def _pointcloud2_dtype(fields: tuple[tuple[str, int, int, int], ...], point_step: int, is_bigendian: bool
+                       ) -> np.dtype:
     order = ">" if is_bigendian else "<"
     names, formats, offsets = [], [], []
-    for field in fields:
-        code = POINTFIELD_DTYPES.get(int(field.datatype))
+    for name, offset, datatype, count in fields:
+        code = POINTFIELD_DTYPES.get(datatype)
         if code is None:
-            raise DecodeError(f"PointField {field.name!r} has unknown datatype {field.datatype}")
-        if field.name in names:
+            raise DecodeError(f"PointField {name!r} has unknown datatype {datatype}")
+        if name in names:
             continue  # some drivers repeat a field; the first one wins, as in ROS tools
         base = np.dtype(order + code)
-        names.append(field.name)
-        formats.append(base if int(field.count) <= 1 else (base, (int(field.count),)))
-        offsets.append(int(field.offset))
+        names.append(name)
+        formats.append(base if count <= 1 else (base, (count,)))
+        offsets.append(offset)
     try:
         return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
     except ValueError as err:
@@ -129,13 +151,23 @@ def decode_pointcloud2(msg: Any) -> Cloud:
         raise DecodeError(f"PointCloud2 has no x/y/z fields (fields: {sorted(names)})")
     dtype = pointcloud2_dtype(list(msg.fields), point_step, bool(msg.is_bigendian))
     rows = data.reshape(height, row_step)[:, : width * point_step]
-    points = np.frombuffer(np.ascontiguousarray(rows).data, dtype=dtype, count=height * width)
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
+    packed = rows if row_step == width * point_step else np.ascontiguousarray(rows)
+    points = np.frombuffer(packed.reshape(-1).data, dtype=dtype, count=height * width)
+    x_off = dtype.fields["x"][1]
+    if all(dtype.fields[a][0] == np.dtype("<f4") and dtype.fields[a][1] == x_off + 4 * i
+           for i, a in enumerate("xyz")):
+        # The common layout (x, y, z consecutive little-endian float32): one aligned block copy
+        # instead of three unaligned strided reads (point_step 26 misaligns every other point).
+        block = packed.reshape(height * width, point_step)[:, x_off : x_off + 12]
+        xyz = np.ascontiguousarray(block).view("<f4")
+        points_x, points_y, points_z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    else:
+        points_x, points_y, points_z = points["x"], points["y"], points["z"]
     intensity_name = next((n for n in INTENSITY_FIELDS if n in names), None)
     intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
     doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
-    doppler = points[doppler_name] if doppler_name else np.zeros(len(points), np.float32)
-    return clean_cloud(stamp_ns, xyz, intensity, doppler)
+    doppler = points[doppler_name] if doppler_name else np.zeros(0, np.float32)
+    return clean_columns(stamp_ns, points_x, points_y, points_z, intensity, doppler)
 
 
 def livox2_pointcloud2_data(xyz: np.ndarray, intensity: np.ndarray, tag: np.ndarray,
@@ -196,8 +228,8 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
         points = padded.view(dtype)
     else:
         points = np.frombuffer(buf, dtype, count, pos)
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
-    cloud = clean_cloud(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(count, np.float32))
+    cloud = clean_columns(stamp_to_ns(sec, nsec), points["x"], points["y"], points["z"], points["reflectivity"],
+                          np.zeros(0, np.float32))
     del point_num  # drivers disagree on whether it counts zero rows; the array length is truth
     return cloud
 

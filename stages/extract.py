@@ -14,7 +14,7 @@ import json
 import re
 import shutil
 import tempfile
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,53 +247,111 @@ def decode_challenge(sequence: Path, spill_dir: Path, part: str, ticker: Ticker)
 # --- align and write ------------------------------------------------------------------------
 
 
-def _read_spills(spill_dir: Path, parts: list[str], modality: str) -> pa.Table | None:
-    tables = []
-    for part in parts:
-        path = spill_dir / f"{part}.{modality}.arrow"
-        if path.exists():
-            tables.append(pa.ipc.open_file(pa.memory_map(str(path))).read_all())
-    return pa.concat_tables(tables) if tables else None
+class SpillStream:
+    """One modality's spill files, read a record batch at a time on demand.
 
+    Stamps (and the small ground-truth columns) are read up front; point lists are fetched
+    per output row group from the few batches it needs, so memory stays at a few batches
+    however long the recording is.
+    """
 
-def _take_lists(column: pa.ChunkedArray, index: np.ndarray) -> pa.ListArray:
-    """Rows `index` of a list column; -1 gives an empty list."""
-    lists = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    valid = index >= 0
-    taken = lists.take(pa.array(index[valid])) if valid.any() else lists.slice(0, 0)
-    lengths = np.zeros(len(index), np.int32)
-    taken_offsets = np.asarray(taken.offsets)
-    lengths[valid] = np.diff(taken_offsets)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-    values = taken.flatten()
-    return pa.ListArray.from_arrays(pa.array(offsets), values)
+    CACHED_BATCHES = 4
+
+    def __init__(self, paths: list[Path], schema: pa.Schema) -> None:
+        self.schema = schema
+        self._files = [pa.OSFile(str(p)) for p in paths]
+        self._readers = [pa.ipc.open_file(f) for f in self._files]
+        self._batches = [(r, b) for r, reader in enumerate(self._readers) for b in range(reader.num_record_batches)]
+        scalar_names = [n for n in schema.names if not pa.types.is_list(schema.field(n).type)]
+        scalars: dict[str, list[np.ndarray]] = {n: [] for n in scalar_names}
+        sizes = []
+        for r, b in self._batches:
+            batch = self._readers[r].get_batch(b)
+            sizes.append(batch.num_rows)
+            for name in scalars:
+                scalars[name].append(batch.column(name).to_numpy())
+        self.columns = {n: (np.concatenate(v) if v else np.zeros(0, schema.field(n).type.to_pandas_dtype()))
+                        for n, v in scalars.items()}
+        self.starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._cache: OrderedDict[int, pa.RecordBatch] = OrderedDict()
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+    def _batch(self, i: int) -> pa.RecordBatch:
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        r, b = self._batches[i]
+        batch = self._readers[r].get_batch(b)
+        self._cache[i] = batch
+        if len(self._cache) > self.CACHED_BATCHES:
+            self._cache.popitem(last=False)
+        return batch
+
+    def scalar(self, name: str, rows: np.ndarray) -> np.ndarray:
+        column = self.columns[name]
+        return column[np.maximum(rows, 0)] if len(column) else np.zeros(len(rows), column.dtype)
+
+    def lists(self, name: str, rows: np.ndarray) -> pa.ListArray:
+        """Rows of a list column; -1 gives an empty list."""
+        valid = rows >= 0
+        lengths = np.zeros(len(rows), np.int32)
+        pieces = []
+        if valid.any():
+            wanted = rows[valid]
+            batch_of = np.searchsorted(self.starts, wanted, side="right") - 1
+            needed = np.unique(batch_of)
+            arrays = [self._batch(int(i)).column(name) for i in needed]
+            base = np.concatenate([[0], np.cumsum([len(a) for a in arrays])])
+            local = base[np.searchsorted(needed, batch_of)] + (wanted - self.starts[batch_of])
+            taken = pa.concat_arrays(arrays).take(pa.array(local))
+            lengths[valid] = np.diff(np.asarray(taken.offsets))
+            pieces.append(taken.flatten())
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+        values = pieces[0] if pieces else pa.array([], pa.float32())
+        return pa.ListArray.from_arrays(pa.array(offsets), values)
 
 
 def align_and_write(seq: SequenceInput, spill_dir: Path, parts: list[str], params: ExtractParams,
                     drone: str | None, class_id: int, out_path: Path, counts: dict[str, Any]) -> dict[str, Any]:
-    streams: dict[str, pa.Table] = {}
+    streams: dict[str, SpillStream] = {}
     kept: dict[str, np.ndarray] = {}
     stream_stats: dict[str, Any] = {}
     for modality in MODALITIES:
-        table = _read_spills(spill_dir, parts, modality)
-        if table is None or table.num_rows == 0:
-            streams[modality] = (SPILL_GT_SCHEMA if modality == "gt" else SPILL_CLOUD_SCHEMA).empty_table()
+        paths = [spill_dir / f"{part}.{modality}.arrow" for part in parts]
+        schema = SPILL_GT_SCHEMA if modality == "gt" else SPILL_CLOUD_SCHEMA
+        stream = streams[modality] = SpillStream([p for p in paths if p.exists()], schema)
+        if len(stream) == 0:
             continue
-        order = order_stream(table.column("stamp_ns").to_numpy())
-        streams[modality], kept[modality] = table, order.keep
-        stream_stats[modality] = {"frames": table.num_rows, "out_of_order": order.out_of_order,
+        order = order_stream(stream.columns["stamp_ns"])
+        kept[modality] = order.keep
+        stream_stats[modality] = {"frames": len(stream), "out_of_order": order.out_of_order,
                                   "duplicate_stamps": order.duplicates}
+    try:
+        return _align_streams(seq, streams, kept, stream_stats, params, drone, class_id, out_path, counts)
+    finally:
+        for stream in streams.values():
+            stream.close()
+
+
+def _align_streams(seq: SequenceInput, streams: dict[str, SpillStream], kept: dict[str, np.ndarray],
+                   stream_stats: dict[str, Any], params: ExtractParams, drone: str | None, class_id: int,
+                   out_path: Path, counts: dict[str, Any]) -> dict[str, Any]:
     if "mid360" not in kept:
         raise InputError(f"sequence {seq.name}: no Mid-360 frames decoded from {', '.join(map(str, seq.paths))}")
-    ref_table = streams["mid360"]
     ref_rows = kept["mid360"]
-    ref_ns = ref_table.column("stamp_ns").to_numpy()[ref_rows]
+    ref_ns = streams["mid360"].columns["stamp_ns"][ref_rows]
     matches: dict[str, tuple[np.ndarray, np.ndarray]] = {"mid360": (ref_rows, np.zeros(len(ref_rows), np.int64))}
     for modality in ("avia", "radar", "gt"):
         if modality not in kept:
             matches[modality] = (np.full(len(ref_ns), -1, np.int64), np.zeros(len(ref_ns), np.int64))
             continue
-        stamps = streams[modality].column("stamp_ns").to_numpy()[kept[modality]]
+        stamps = streams[modality].columns["stamp_ns"][kept[modality]]
         tol_ns = int(params.tolerance_ms.get(modality, 50.0) * 1e6)
         match = nearest(ref_ns, stamps, tol_ns)
         rows = np.where(match.index >= 0, kept[modality][np.maximum(match.index, 0)], -1)
@@ -326,7 +384,7 @@ def align_and_write(seq: SequenceInput, spill_dir: Path, parts: list[str], param
 
 
 def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int, ref_ns: np.ndarray,
-               matches: dict[str, tuple[np.ndarray, np.ndarray]], streams: dict[str, pa.Table],
+               matches: dict[str, tuple[np.ndarray, np.ndarray]], streams: dict[str, SpillStream],
                schema: pa.Schema) -> pa.Table:
     n = len(ref_ns)
     cols: dict[str, pa.Array] = {
@@ -339,25 +397,20 @@ def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int
     for modality in MODALITIES:
         rows, offset = matches[modality]
         valid = rows >= 0
-        table = streams[modality]
-
-        def values(name: str, table: pa.Table = table, rows: np.ndarray = rows) -> np.ndarray:
-            column = table.column(name).to_numpy()
-            return column[np.maximum(rows, 0)] if len(column) else np.zeros(len(rows), column.dtype)
-
-        cols[f"{modality}_stamp_ns"] = pa.array(values("stamp_ns"), pa.int64(), mask=~valid)
+        stream = streams[modality]
+        cols[f"{modality}_stamp_ns"] = pa.array(stream.scalar("stamp_ns", rows), pa.int64(), mask=~valid)
         cols[f"{modality}_offset_ns"] = pa.array(offset, pa.int64())
         cols[f"{modality}_valid"] = pa.array(valid)
         if modality == "gt":
             for axis in ("x", "y", "z"):
-                cols[f"gt_{axis}_m"] = pa.array(values(f"{axis}_m"), pa.float64(), mask=~valid)
+                cols[f"gt_{axis}_m"] = pa.array(stream.scalar(f"{axis}_m", rows), pa.float64(), mask=~valid)
             continue
-        xyz = _take_lists(table.column("xyz"), rows)
+        xyz = stream.lists("xyz", rows)
         cols[f"{modality}_num_points"] = pa.array((np.diff(np.asarray(xyz.offsets)) // 3).astype(np.int32))
         cols[f"{modality}_xyz"] = xyz
-        cols[f"{modality}_intensity"] = _take_lists(table.column("intensity"), rows)
+        cols[f"{modality}_intensity"] = stream.lists("intensity", rows)
         if f"{modality}_doppler" in schema.names:
-            cols[f"{modality}_doppler"] = _take_lists(table.column("doppler"), rows)
+            cols[f"{modality}_doppler"] = stream.lists("doppler", rows)
     return pa.table([cols[name] for name in schema.names], schema=schema)
 
 
@@ -420,7 +473,7 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
                                  (path, topic_modality, start, stop, spill_dir, f"p{b:02d}{s:02d}",
                                   params.on_bad_message)))
         results = run_tasks(fn, jobs, workers=params.workers, description=f"extract {seq.name}",
-                            unit="msg", quiet=quiet)
+                            unit="msg", quiet=quiet, start_method="fork")
         counts = _empty_counts()
         for r in results:
             for key in counts:

@@ -62,39 +62,52 @@ class Ticker:
         self._pending = 0
 
 
+_CHANNEL: Any = None
+
+
+def _set_channel(channel: Any) -> None:
+    global _CHANNEL
+    _CHANNEL = channel
+
+
+def _call(fn: Callable[..., T], key: str, args: tuple[Any, ...]) -> T:
+    return fn(*args, Ticker(_CHANNEL, key))
+
+
 def run_tasks(fn: Callable[..., T], jobs: Sequence[tuple[str, int, tuple[Any, ...]]], *, workers: int,
-              description: str, unit: str, quiet: bool = False) -> list[T]:
+              description: str, unit: str, quiet: bool = False, start_method: str = "spawn") -> list[T]:
     """Run `fn(*args, ticker)` for each `(key, total_units, args)`; results in job order.
 
-    With workers > 1 the jobs run in separate processes; progress arrives over a queue. The
-    first failing job's exception is re-raised after the others are cancelled.
+    With workers > 1 the jobs run in separate processes (`start_method`: "fork" starts in
+    milliseconds and suits numpy/pyarrow work; "spawn" is safe after torch has started its
+    threads); progress arrives over a queue handed to each worker at start. The first failing
+    job's exception is re-raised after the others are cancelled.
     """
     with make_progress(disable=quiet) as progress:
         overall = progress.add_task(description, total=sum(j[1] for j in jobs), unit=unit)
         if workers <= 1 or len(jobs) <= 1:
-            results = []
-            for key, _total, args in jobs:
-                results.append(fn(*args, _LocalTicker(progress, overall, key)))
-            return results
-        manager = mp.Manager()
-        channel = manager.Queue()
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = {pool.submit(fn, *args, Ticker(channel, key)): i for i, (key, _t, args) in enumerate(jobs)}
+            return [fn(*args, _LocalTicker(progress, overall, key)) for key, _total, args in jobs]
+        ctx = mp.get_context(start_method)
+        channel = ctx.Queue()
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_set_channel,
+                                 initargs=(channel,)) as pool:
+            futures = {pool.submit(_call, fn, key, args): i for i, (key, _t, args) in enumerate(jobs)}
             pending = set(futures)
             results_by_index: dict[int, T] = {}
-            while pending:
-                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                _drain(channel, progress, overall)
-                for fut in done:
-                    err = fut.exception()
-                    if err is not None:
-                        for other in pending:
-                            other.cancel()
-                        raise err
-                    results_by_index[futures[fut]] = fut.result()
+            try:
+                while pending:
+                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    _drain(channel, progress, overall)
+                    for fut in done:
+                        err = fut.exception()
+                        if err is not None:
+                            raise err
+                        results_by_index[futures[fut]] = fut.result()
+            finally:
+                for other in pending:
+                    other.cancel()
             _drain(channel, progress, overall)
-        manager.shutdown()
+        channel.close()
         return [results_by_index[i] for i in range(len(jobs))]
 
 

@@ -1,0 +1,89 @@
+"""dvc repro end to end, sharing through a remote, and partial reruns (slow: CI runs it)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _run(args: list[str], cwd: Path) -> str:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env["DVC_NO_ANALYTICS"] = "1"
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, f"{' '.join(args)} failed:\n{result.stdout}\n{result.stderr}"
+    return result.stdout + result.stderr
+
+
+def _tiny_params(path: Path) -> None:
+    params = yaml.safe_load(path.read_text())
+    params["synth"]["duration_s"] = 6.0
+    params["cluster"]["filter"]["epochs"] = 5
+    params["train"]["epochs"] = 2
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def _lock_outs(repo: Path) -> dict[str, str]:
+    lock = yaml.safe_load((repo / "dvc.lock").read_text())
+    return {name: [o["md5"] for o in stage.get("outs", [])] for name, stage in lock["stages"].items()}
+
+
+def _ran(output: str) -> set[str]:
+    return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
+
+
+@pytest.fixture(scope="module")
+def first_clone(tmp_path_factory) -> Path:
+    if shutil.which("git") is None:
+        pytest.skip("git not installed")
+    root = tmp_path_factory.mktemp("dvc")
+    clone = root / "first"
+    _run(["git", "clone", "-q", str(REPO), str(clone)], root)
+    _run(["git", "config", "user.email", "ci@example.invalid"], clone)
+    _run(["git", "config", "user.name", "ci"], clone)
+    _tiny_params(clone / "params.yaml")
+    _run(["git", "commit", "-qam", "tiny params for the test"], clone)
+    out = _run(["dvc", "repro"], clone)
+    assert {"synth", "extract", "cluster", "score"} <= _ran(out)
+    assert "Data and pipelines are up to date" in _run(["dvc", "repro"], clone)
+    _run(["dvc", "remote", "add", "-d", "local", str(root / "remote")], clone)
+    _run(["dvc", "push", "--run-cache"], clone)
+    _run(["git", "add", "-A"], clone)
+    _run(["git", "commit", "-qm", "lock"], clone)
+    return clone
+
+
+def test_second_clone_pulls_and_needs_no_work(first_clone, tmp_path):
+    second = tmp_path / "second"
+    _run(["git", "clone", "-q", str(first_clone), str(second)], tmp_path)
+    _run(["dvc", "pull", "--run-cache"], second)
+    status = _run(["dvc", "status"], second)
+    assert "up to date" in status.lower(), status
+    assert "Data and pipelines are up to date" in _run(["dvc", "repro"], second)
+    assert (second / "data" / "shards" / "manifest.json").exists()
+    _run(["mmaud-pipe", "verify", "data/shards"], second)
+    # one cluster param changes: only cluster, the trainings and score rerun
+    params = yaml.safe_load((second / "params.yaml").read_text())
+    params["cluster"]["hdbscan"]["min_cluster_size"] = 4
+    (second / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    ran = _ran(_run(["dvc", "repro"], second))
+    assert "synth" not in ran and "extract" not in ran
+    assert {"cluster", "score"} <= ran and any(r.startswith("train@") for r in ran)
+
+
+def test_independent_runs_record_identical_hashes(first_clone, tmp_path):
+    third = tmp_path / "third"
+    _run(["git", "clone", "-q", str(first_clone), str(third)], tmp_path)
+    _run(["dvc", "repro", "--force", "cluster"], third)  # rebuilds synth, extract, cluster from scratch
+    first, again = _lock_outs(first_clone), _lock_outs(third)
+    for stage in ("synth", "extract", "cluster"):
+        assert first[stage] == again[stage], stage
