@@ -85,9 +85,10 @@ def clean_columns(stamp_ns: int, x: np.ndarray, y: np.ndarray, z: np.ndarray, in
 
     |x| + |y| + |z| is 0 exactly for (0, 0, 0) rows and non-finite exactly when an axis is.
     """
-    magnitude = np.abs(x).astype(np.float32, copy=False)
-    magnitude += np.abs(y)
-    magnitude += np.abs(z)
+    with np.errstate(invalid="ignore", over="ignore"):  # inf + -inf is the NaN we count
+        magnitude = np.abs(x).astype(np.float32, copy=False)
+        magnitude += np.abs(y)
+        magnitude += np.abs(z)
     finite = np.isfinite(magnitude)
     zero = magnitude == 0
     keep = finite & ~zero

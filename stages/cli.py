@@ -29,7 +29,8 @@ QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress ba
 
 
 def _fail(err: PipelineError) -> None:
-    ERR.print(f"[red]error:[/red] {err}", markup=True, highlight=False, soft_wrap=True)
+    one_line = " ".join(str(err).split())  # library messages sometimes span lines
+    ERR.print(f"[red]error:[/red] {one_line}", markup=True, highlight=False, soft_wrap=True)
     raise typer.Exit(err.exit_code)
 
 

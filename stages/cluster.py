@@ -33,6 +33,8 @@ from pipeline.cluster.tracks import Track, TrackParams, build_tracks, track_feat
 from pipeline.errors import ConfigError, InputError
 from pipeline.padding import pad
 from pipeline.schema import (
+    EXTRACT_FILE,
+    EXTRACT_RUN_SUMMARY,
     MAX_CLUSTERS,
     SHARD_FILE,
     SHARD_FORMAT,
@@ -103,6 +105,23 @@ class SequenceClusters:
     tracks: list[Track]
     track_labels: np.ndarray
     stats: dict[str, Any]
+
+
+def finished_extraction(extracted_dir: Path) -> list[Path]:
+    """The sequence files a finished `extract` run lists; an error if it did not finish."""
+    summary_path = extracted_dir / EXTRACT_RUN_SUMMARY
+    try:
+        sequences = json.loads(summary_path.read_text())["sequences"]
+    except FileNotFoundError as err:
+        raise InputError(f"{summary_path}: missing, so extract did not finish; rerun `mmaud-pipe extract`") from err
+    except (OSError, ValueError, KeyError) as err:
+        raise InputError(f"{summary_path}: unreadable ({err}); rerun `mmaud-pipe extract --force`") from err
+    files = [extracted_dir / EXTRACT_FILE.format(sequence=name) for name in sequences]
+    missing = [f.name for f in files if not f.exists()]
+    if missing or not files:
+        raise InputError(f"{extracted_dir}: extract's summary lists {missing or 'no sequences'} that are not "
+                         "there; rerun `mmaud-pipe extract`")
+    return files
 
 
 def split_of(sequence: str, drone: str | None, splits: dict[str, list[str]]) -> str:
@@ -257,9 +276,10 @@ def _save_filter(model: Any, directory: Path, params: ClusterParams, metrics: di
 
 def run(extracted_dir: Path, shards_dir: Path, params: ClusterParams, *, metrics_path: Path | None = None,
         quiet: bool = False) -> dict[str, Any]:
-    files = sorted(p for p in extracted_dir.glob("*.parquet") if not p.name.startswith("."))
-    if not files:
-        raise InputError(f"{extracted_dir}: no extracted .parquet files; run `mmaud-pipe extract` first")
+    files = finished_extraction(extracted_dir)
+    # The manifest marks finished shards: gone until this run finishes (a killed run leaves
+    # shards without a manifest, which every reader refuses).
+    remove(shards_dir / SHARD_MANIFEST)
     import torch
 
     torch.set_num_threads(1)

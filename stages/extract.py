@@ -41,7 +41,7 @@ from pipeline.schema import (
 )
 from pipeline.topics import MODALITIES, resolve_topics
 from stages.io import challenge
-from stages.io.atomic import atomic_path, clean_stale_temporaries, write_bytes_atomic
+from stages.io.atomic import atomic_path, clean_stale_temporaries, remove, write_bytes_atomic
 from stages.io.bagread import BagSource, detect_kind, open_bag, time_slices
 from stages.progress import Ticker, run_tasks
 
@@ -204,6 +204,8 @@ def decode_bag_slice(path: Path, topic_modality: dict[str, str], start_ns: int |
         for topic, bag_ns, raw in source.messages(topics, start_ns, stop_ns):
             modality = topic_modality[topic]
             try:
+                if not 0 <= bag_ns < 2**63:
+                    raise DecodeError(f"bag time {bag_ns} is outside the int64 nanosecond range")
                 frame = decode_message(raw, types[topic], source.serialization)
             except DecodeError as err:
                 if on_bad_message == "skip":
@@ -359,7 +361,7 @@ def _align_streams(seq: SequenceInput, streams: dict[str, SpillStream], kept: di
     schema = with_format_metadata(EXTRACT_SCHEMA, EXTRACT_FORMAT, EXTRACT_VERSION, {
         "sequence": seq.name, "params": params.fingerprint(),
         "sources": json.dumps([p.name for p in seq.paths])})
-    with atomic_path(out_path) as tmp, pq.ParquetWriter(str(tmp), schema, compression="zstd", compression_level=3,
+    with atomic_path(out_path) as tmp, pq.ParquetWriter(str(tmp), schema, compression="zstd", compression_level=1,
                           use_dictionary=["sequence", "drone"], write_statistics=True) as writer:
         for start in range(0, len(ref_ns), EXTRACT_ROW_GROUP_ROWS):
             sl = slice(start, start + EXTRACT_ROW_GROUP_ROWS)
@@ -491,6 +493,9 @@ def run(inputs: list[Path], out_dir: Path, params: ExtractParams, *, quiet: bool
         raise InputError(f"no bags or challenge sequences in {', '.join(map(str, inputs))}")
     out_dir.mkdir(parents=True, exist_ok=True)
     clean_stale_temporaries(out_dir)
+    # The run summary marks a finished run: gone until this run finishes, so a killed run
+    # never looks complete to `cluster` (finished sequences stay and are skipped on rerun).
+    remove(out_dir / EXTRACT_RUN_SUMMARY)
     for stale in out_dir.glob(".spill-*"):
         shutil.rmtree(stale, ignore_errors=True)
     summaries, skipped = [], []

@@ -53,3 +53,21 @@ def xyz_cloud(stamp_ns: int, xyz: np.ndarray):
     pts = np.zeros(len(xyz), np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")]))
     pts["x"], pts["y"], pts["z"] = xyz.T
     return pointcloud2(stamp_ns, pts, fields=[("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], point_step=12)
+
+
+def ros1_to_mcap(bag: Path, out: Path) -> Path:
+    """What `mcap convert x.bag` writes: a ROS1-profile MCAP with ros1msg schemas."""
+    from mcap.writer import Writer
+    from rosbags.rosbag1 import Reader
+
+    with Reader(bag) as reader, out.open("wb") as fh:
+        writer = Writer(fh)
+        writer.start(profile="ros1", library="mmaud-pipe tests")
+        channels = {}
+        for conn in reader.connections:
+            schema = writer.register_schema(conn.msgtype.replace("/msg/", "/"), "ros1msg", conn.msgdef.data.encode())
+            channels[conn.id] = writer.register_channel(conn.topic, "ros1", schema)
+        for conn, t_ns, raw in reader.messages():
+            writer.add_message(channels[conn.id], log_time=t_ns, data=raw, publish_time=t_ns)
+        writer.finish()
+    return out

@@ -16,7 +16,7 @@ from pipeline.align import nearest, order_stream
 from pipeline.synth.world import FlightSim
 from stages import extract
 from stages.cli import app
-from tests.bagtools import point_stamped, pointcloud2, write_ros1, xyz_cloud
+from tests.bagtools import point_stamped, pointcloud2, ros1_to_mcap, write_ros1, xyz_cloud
 from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
 
 SEQ = "2023-08-24-11-31-05_mavic3"
@@ -82,24 +82,11 @@ def test_rerun_skips_finished_sequences(tiny_bags, tmp_path):
 
 def test_ros1_profile_mcap_matches_the_ros1_bag(tiny_bags, tmp_path):
     """ROS1-profile MCAP (what `mcap convert x.bag` writes) is read with `mcap`, not rosbags."""
-    from mcap.writer import Writer
-    from rosbags.rosbag1 import Reader
-
     src = tiny_bags["ros1-none"]
     mcap_dir = tmp_path / "mcap"
     mcap_dir.mkdir()
     for bag in sorted(src.glob("*.bag")):
-        with Reader(bag) as reader, (mcap_dir / f"{bag.stem}.mcap").open("wb") as fh:
-            writer = Writer(fh)
-            writer.start(profile="ros1", library="test")
-            channels = {}
-            for conn in reader.connections:
-                schema = writer.register_schema(conn.msgtype.replace("/msg/", "/"), "ros1msg",
-                                                conn.msgdef.data.encode())
-                channels[conn.id] = writer.register_channel(conn.topic, "ros1", schema)
-            for conn, t_ns, raw in reader.messages():
-                writer.add_message(channels[conn.id], log_time=t_ns, data=raw, publish_time=t_ns)
-            writer.finish()
+        ros1_to_mcap(bag, mcap_dir / f"{bag.stem}.mcap")
     extract.run([src], tmp_path / "a", PARAMS, quiet=True)
     extract.run([mcap_dir], tmp_path / "b", PARAMS, quiet=True)
     a = pq.read_table(tmp_path / "a" / f"{SEQ}.parquet")
