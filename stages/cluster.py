@@ -277,9 +277,6 @@ def _save_filter(model: Any, directory: Path, params: ClusterParams, metrics: di
 def run(extracted_dir: Path, shards_dir: Path, params: ClusterParams, *, metrics_path: Path | None = None,
         quiet: bool = False) -> dict[str, Any]:
     files = finished_extraction(extracted_dir)
-    # The manifest marks finished shards: gone until this run finishes (a killed run leaves
-    # shards without a manifest, which every reader refuses).
-    remove(shards_dir / SHARD_MANIFEST)
     import torch
 
     torch.set_num_threads(1)
@@ -319,6 +316,10 @@ def run(extracted_dir: Path, shards_dir: Path, params: ClusterParams, *, metrics
                       for split, v in sorted(metrics_by_split.items())}
     shards_dir.mkdir(parents=True, exist_ok=True)
     clean_stale_temporaries(shards_dir)
+    # All reading and training is done: only now does the old manifest go. It comes back
+    # last, so a run killed while writing leaves shards without a manifest, which every
+    # reader refuses, and a run that failed on its inputs leaves the earlier shards intact.
+    remove(shards_dir / SHARD_MANIFEST)
     fingerprint = params.fingerprint()
     overflow = {"lidar": 0, "radar": 0, "clusters": 0, "radar_range_gated": 0}
     shard_entries: list[dict[str, Any]] = []

@@ -41,7 +41,7 @@ from pipeline.schema import (
 )
 from pipeline.topics import MODALITIES, resolve_topics
 from stages.io import challenge
-from stages.io.atomic import atomic_path, clean_stale_temporaries, remove, write_bytes_atomic
+from stages.io.atomic import atomic_path, clean_stale_temporaries, write_bytes_atomic
 from stages.io.bagread import BagSource, detect_kind, open_bag, time_slices
 from stages.progress import Ticker, run_tasks
 
@@ -493,9 +493,6 @@ def run(inputs: list[Path], out_dir: Path, params: ExtractParams, *, quiet: bool
         raise InputError(f"no bags or challenge sequences in {', '.join(map(str, inputs))}")
     out_dir.mkdir(parents=True, exist_ok=True)
     clean_stale_temporaries(out_dir)
-    # The run summary marks a finished run: gone until this run finishes, so a killed run
-    # never looks complete to `cluster` (finished sequences stay and are skipped on rerun).
-    remove(out_dir / EXTRACT_RUN_SUMMARY)
     for stale in out_dir.glob(".spill-*"):
         shutil.rmtree(stale, ignore_errors=True)
     summaries, skipped = [], []
@@ -519,6 +516,8 @@ def run(inputs: list[Path], out_dir: Path, params: ExtractParams, *, quiet: bool
                    "per_sequence": {s["sequence"]: {k: s[k] for k in ("rows", "matched_rows", "offset_abs_ms",
                                                                        "streams", "bad_messages_skipped")}
                                     for s in summaries}}
+    # The run summary is written last and lists the sequences of the last finished run:
+    # `cluster` reads only those, so a killed run never looks complete to it.
     write_bytes_atomic(out_dir / EXTRACT_RUN_SUMMARY,
                        (json.dumps(run_summary, indent=2, sort_keys=True) + "\n").encode())
     run_summary["skipped_already_done"] = skipped

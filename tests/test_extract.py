@@ -345,3 +345,16 @@ def test_skip_mode_counts_bad_messages_instead(tmp_path):
     extract.run([tmp_path / "mixed.bag"], tmp_path / "out", extract.ExtractParams(on_bad_message="skip"), quiet=True)
     summary = json.loads((tmp_path / "out" / "mixed.summary.json").read_text())
     assert summary["bad_messages_skipped"] == {"mid360": 1} and summary["rows"] == 3
+
+
+def test_sequence_names_from_files_stay_inside_the_output(tmp_path):
+    from stages.extract import _safe_name
+
+    from pipeline.errors import InputError
+
+    for hostile in ("../../etc/passwd", "/abs/path", "a/b\\c", "seq 1;rm", ".hidden"):
+        name = _safe_name(hostile)
+        assert "/" not in name and "\\" not in name and not name.startswith(".")
+        assert (tmp_path / f"{name}.parquet").resolve().parent == tmp_path.resolve()
+    with pytest.raises(InputError):
+        _safe_name("..")
