@@ -217,12 +217,7 @@ def decode_bag_slice(path: Path, topic_modality: dict[str, str], start_ns: int |
             if frame.stamp_ns == 0:  # driver left header.stamp unset: fall back to bag time
                 frame = frame._replace(stamp_ns=bag_ns)
                 counts["stamp_from_bag_time"][modality] += 1
-            counts["messages"][modality] += 1
-            if isinstance(frame, Cloud):
-                counts["rows_total"][modality] += frame.rows_total
-                counts["rows_zero"][modality] += frame.rows_zero
-                counts["rows_nonfinite"][modality] += frame.rows_nonfinite
-            spill.add(modality, bag_ns, frame)
+            _keep(spill, counts, modality, bag_ns, frame)
             ticker.tick()
     spill.close()
     ticker.flush()
@@ -234,16 +229,21 @@ def decode_challenge(sequence: Path, spill_dir: Path, part: str, ticker: Ticker)
     spill = _Spill(spill_dir, part)
     for modality in MODALITIES:
         for stamp_ns, frame in challenge.read_frames(sequence, modality):
-            counts["messages"][modality] += 1
-            if isinstance(frame, Cloud):
-                counts["rows_total"][modality] += frame.rows_total
-                counts["rows_zero"][modality] += frame.rows_zero
-                counts["rows_nonfinite"][modality] += frame.rows_nonfinite
-            spill.add(modality, stamp_ns, frame)
+            _keep(spill, counts, modality, stamp_ns, frame)
             ticker.tick()
     spill.close()
     ticker.flush()
     return counts
+
+
+def _keep(spill: _Spill, counts: dict[str, Any], modality: str, bag_ns: int, frame: Cloud | GroundTruthPoint) -> None:
+    """Count a decoded frame (and the rows it dropped) and spill it."""
+    counts["messages"][modality] += 1
+    if isinstance(frame, Cloud):
+        counts["rows_total"][modality] += frame.rows_total
+        counts["rows_zero"][modality] += frame.rows_zero
+        counts["rows_nonfinite"][modality] += frame.rows_nonfinite
+    spill.add(modality, bag_ns, frame)
 
 
 # --- align and write ------------------------------------------------------------------------

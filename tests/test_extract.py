@@ -348,9 +348,8 @@ def test_skip_mode_counts_bad_messages_instead(tmp_path):
 
 
 def test_sequence_names_from_files_stay_inside_the_output(tmp_path):
-    from stages.extract import _safe_name
-
     from pipeline.errors import InputError
+    from stages.extract import _safe_name
 
     for hostile in ("../../etc/passwd", "/abs/path", "a/b\\c", "seq 1;rm", ".hidden"):
         name = _safe_name(hostile)

@@ -36,27 +36,22 @@ def write_bag(path: Path, fmt: BagFormat, compression: Compression,
 
     Raw bytes must be ROS1-serialized for `ros1` and CDR for rosbag2. Returns the count.
     """
-    count = 0
     if fmt == BagFormat.ros1:
         store = typestore("ros1")
-        writer = Ros1Writer(path)
+        writer: Ros1Writer | Ros2Writer = Ros1Writer(path)
         if compression != Compression.none:
             writer.set_compression(Ros1Writer.CompressionFormat[compression.name.upper()])
-        with writer:
-            conns = {t: writer.add_connection(t, mt, typestore=store) for t, mt in topics.items()}
-            for topic, time_ns, raw in messages:
-                writer.write(conns[topic], time_ns, raw)
-                count += 1
-        return count
-    store = typestore("cdr")
-    plugin = StoragePlugin.MCAP if fmt == BagFormat.rosbag2_mcap else StoragePlugin.SQLITE3
-    writer2 = Ros2Writer(path, version=9, storage_plugin=plugin)
-    if compression != Compression.none:
-        raise ValueError("rosbag2 output is written uncompressed (mcap chunks are zstd/lz4 in the "
-                         "ROS 2 tool chain); use --compression none")
-    with writer2:
-        conns2 = {t: writer2.add_connection(t, mt, typestore=store) for t, mt in topics.items()}
+    else:
+        if compression != Compression.none:
+            raise ValueError("rosbag2 output is written uncompressed (mcap chunks are zstd/lz4 in the "
+                             "ROS 2 tool chain); use --compression none")
+        store = typestore("cdr")
+        plugin = StoragePlugin.MCAP if fmt == BagFormat.rosbag2_mcap else StoragePlugin.SQLITE3
+        writer = Ros2Writer(path, version=9, storage_plugin=plugin)
+    count = 0
+    with writer:
+        conns = {t: writer.add_connection(t, mt, typestore=store) for t, mt in topics.items()}
         for topic, time_ns, raw in messages:
-            writer2.write(conns2[topic], time_ns, raw)
+            writer.write(conns[topic], time_ns, raw)
             count += 1
     return count
