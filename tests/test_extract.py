@@ -357,3 +357,42 @@ def test_sequence_names_from_files_stay_inside_the_output(tmp_path):
         assert (tmp_path / f"{name}.parquet").resolve().parent == tmp_path.resolve()
     with pytest.raises(InputError):
         _safe_name("..")
+
+
+def test_topic_detection_by_type_hints_and_ambiguity():
+    from pipeline.errors import TopicError
+    from pipeline.topics import resolve_topics
+
+    available = {"/livox/lidar": "sensor_msgs/msg/PointCloud2", "/livox/avia": "livox_ros_driver/msg/CustomMsg",
+                 "/radar_pcl": "sensor_msgs/msg/PointCloud", "/leica/point/relative": "geometry_msgs/msg/PointStamped"}
+    assert resolve_topics(available, {}, ("mid360",), "bag") == {
+        "mid360": "/livox/lidar", "avia": "/livox/avia", "radar": "/radar_pcl", "gt": "/leica/point/relative"}
+    two_clouds = {"/front/points": "sensor_msgs/msg/PointCloud2", "/rear/points": "sensor_msgs/msg/PointCloud2"}
+    with pytest.raises(TopicError, match=r"ambiguous between /front/points, /rear/points.*--topic mid360"):
+        resolve_topics(two_clouds, {}, ("mid360",), "bag")
+    assert resolve_topics(two_clouds, {"mid360": "/rear/points"}, ("mid360",), "bag")["mid360"] == "/rear/points"
+
+
+@pytest.mark.parametrize("msgtype", ["geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry"])
+def test_pose_and_odometry_ground_truth(tmp_path, msgtype):
+    from tests.bagtools import ROS1, header
+
+    t0 = 1_700_000_000_000_000_000
+    T = ROS1.types
+    pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=1.5, y=-2.0, z=7.25),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1))
+    if msgtype.endswith("PoseStamped"):
+        gt = T[msgtype](header=header(t0 + 10_000_000), pose=pose)
+    else:
+        cov = np.zeros(36)
+        twist = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
+                                             angular=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0))
+        gt = T[msgtype](header=header(t0 + 10_000_000), child_frame_id="drone",
+                        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+                        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
+    cloud = xyz_cloud(t0, np.ones((2, 3)))
+    write_ros1(tmp_path / "pose.bag", [("/livox/lidar", "sensor_msgs/msg/PointCloud2", t0, cloud),
+                                       ("/gt", msgtype, t0 + 20_000_000, gt)])
+    extract.run([tmp_path / "pose.bag"], tmp_path / "out", extract.ExtractParams(), quiet=True)
+    row = pq.read_table(tmp_path / "out" / "pose.parquet").to_pylist()[0]
+    assert (row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]) == (1.5, -2.0, 7.25) and row["gt_offset_ns"] == 10_000_000
