@@ -74,35 +74,31 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
 
 
 def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
-    """Drop non-finite and all-zero rows, count both, return writable float32 arrays."""
-    xyz = np.asarray(xyz)
-    return clean_columns(stamp_ns, xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, doppler)
+    """Drop non-finite and all-zero rows, count both, return writable float32 arrays.
 
-
-def clean_columns(stamp_ns: int, x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray,
-                  doppler: np.ndarray) -> Cloud:
-    """`clean_cloud` on per-axis (possibly strided) views: one pass per axis, copies only kept rows.
-
-    |x| + |y| + |z| is 0 exactly for (0, 0, 0) rows and non-finite exactly when an axis is.
+    sum |xyz| over a row is 0 exactly for (0, 0, 0) rows and non-finite exactly when an axis is.
     """
-    with np.errstate(invalid="ignore", over="ignore"):  # inf + -inf is the NaN we count
-        magnitude = np.abs(x).astype(np.float32, copy=False)
-        magnitude += np.abs(y)
-        magnitude += np.abs(z)
+    xyz = np.asarray(xyz)
+    with np.errstate(invalid="ignore", over="ignore"):
+        magnitude = np.abs(xyz[:, 0]) + np.abs(xyz[:, 1]) + np.abs(xyz[:, 2])
     finite = np.isfinite(magnitude)
     zero = magnitude == 0
-    keep = finite & ~zero
-    n_keep = int(keep.sum())
-    xyz = np.empty((n_keep, 3), np.float32)
-    xyz[:, 0], xyz[:, 1], xyz[:, 2] = x[keep], y[keep], z[keep]
+    keep = np.flatnonzero(finite & ~zero)  # take() on indices: ~10x faster than boolean row masks
+    kept_xyz = xyz.take(keep, axis=0).astype(np.float32, copy=False)
     return Cloud(
-        stamp_ns, xyz,
-        np.asarray(intensity, dtype=np.float32)[keep],
-        np.asarray(doppler, dtype=np.float32)[keep] if len(doppler) else np.zeros(n_keep, np.float32),
+        stamp_ns, kept_xyz,
+        np.asarray(intensity, dtype=np.float32).take(keep),
+        np.asarray(doppler, dtype=np.float32).take(keep) if len(doppler) else np.zeros(len(keep), np.float32),
         rows_total=len(magnitude),
         rows_zero=int(zero.sum()),
         rows_nonfinite=int(len(magnitude) - finite.sum()),
     )
+
+
+def _xyz_block(rows: np.ndarray, offset: int) -> np.ndarray:
+    """(N, 3) float32 from consecutive little-endian x, y, z at `offset` of each (N, step) byte row:
+    one aligned block copy instead of three unaligned strided reads."""
+    return np.ascontiguousarray(rows[:, offset : offset + 12]).view("<f4")
 
 
 # --- PointCloud2 -----------------------------------------------------------------------------
@@ -154,21 +150,17 @@ def decode_pointcloud2(msg: Any) -> Cloud:
     rows = data.reshape(height, row_step)[:, : width * point_step]
     packed = rows if row_step == width * point_step else np.ascontiguousarray(rows)
     points = np.frombuffer(packed.reshape(-1).data, dtype=dtype, count=height * width)
-    x_off = dtype.fields["x"][1]
-    if all(dtype.fields[a][0] == np.dtype("<f4") and dtype.fields[a][1] == x_off + 4 * i
-           for i, a in enumerate("xyz")):
-        # The common layout (x, y, z consecutive little-endian float32): one aligned block copy
-        # instead of three unaligned strided reads (point_step 26 misaligns every other point).
-        block = packed.reshape(height * width, point_step)[:, x_off : x_off + 12]
-        xyz = np.ascontiguousarray(block).view("<f4")
-        points_x, points_y, points_z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    else:
-        points_x, points_y, points_z = points["x"], points["y"], points["z"]
     intensity_name = next((n for n in INTENSITY_FIELDS if n in names), None)
     intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
     doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
     doppler = points[doppler_name] if doppler_name else np.zeros(0, np.float32)
-    return clean_columns(stamp_ns, points_x, points_y, points_z, intensity, doppler)
+    x_off = dtype.fields["x"][1]
+    if all(dtype.fields[a][0] == np.dtype("<f4") and dtype.fields[a][1] == x_off + 4 * i
+           for i, a in enumerate("xyz")):
+        xyz = _xyz_block(packed.reshape(height * width, point_step), x_off)  # the common layout
+    else:
+        xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
+    return clean_cloud(stamp_ns, xyz, intensity, doppler)
 
 
 def livox2_pointcloud2_data(xyz: np.ndarray, intensity: np.ndarray, tag: np.ndarray,
@@ -224,13 +216,13 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
         )
     if count and dtype.itemsize == 20:
         # The last CDR element has no trailing pad: copy into a padded buffer.
-        padded = np.zeros(count * 20, np.uint8)
-        padded[:nbytes] = np.frombuffer(buf, np.uint8, nbytes, pos)
-        points = padded.view(dtype)
+        raw_rows = np.zeros(count * 20, np.uint8)
+        raw_rows[:nbytes] = np.frombuffer(buf, np.uint8, nbytes, pos)
     else:
-        points = np.frombuffer(buf, dtype, count, pos)
-    cloud = clean_columns(stamp_to_ns(sec, nsec), points["x"], points["y"], points["z"], points["reflectivity"],
-                          np.zeros(0, np.float32))
+        raw_rows = np.frombuffer(buf, np.uint8, count * dtype.itemsize, pos)
+    points = raw_rows.view(dtype)
+    xyz = _xyz_block(raw_rows.reshape(count, dtype.itemsize), 4)
+    cloud = clean_cloud(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(0, np.float32))
     del point_num  # drivers disagree on whether it counts zero rows; the array length is truth
     return cloud
 

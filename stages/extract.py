@@ -362,7 +362,7 @@ def _align_streams(seq: SequenceInput, streams: dict[str, SpillStream], kept: di
         "sequence": seq.name, "params": params.fingerprint(),
         "sources": json.dumps([p.name for p in seq.paths])})
     with atomic_path(out_path) as tmp, pq.ParquetWriter(str(tmp), schema, compression="zstd", compression_level=1,
-                          use_dictionary=["sequence", "drone"], write_statistics=True) as writer:
+                          use_dictionary=["sequence", "drone"], write_statistics=["stamp_ns", "frame_index"]) as writer:
         for start in range(0, len(ref_ns), EXTRACT_ROW_GROUP_ROWS):
             sl = slice(start, start + EXTRACT_ROW_GROUP_ROWS)
             writer.write_table(_row_group(seq.name, drone, class_id, start, ref_ns[sl],
