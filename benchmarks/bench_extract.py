@@ -73,7 +73,7 @@ def main() -> None:
     for c in ("none", "bz2"):
         peer = float(subprocess.run(["/usr/bin/python3", "-c", PEER, str(sensor_bag(bags[c]))], capture_output=True,
                                     text=True, check=True).stdout.strip())
-        ours = best_of(lambda c=c: run_extract(bags[c], 1), repeats=2 if c == "none" else 1)
+        ours = best_of(lambda c=c: run_extract(bags[c], 1), repeats=3 if c == "none" else 1)
         results[f"a_{c}"] = {"rosbag_read_points_s": round(peer, 2), "extract_s": round(ours, 2),
                              "speedup": round(peer / ours, 1)}
     # (b) the raw-chunk bound
@@ -82,11 +82,11 @@ def main() -> None:
         ours = best_of(lambda c=c: run_extract(bags[c], 1), repeats=2)
         results[f"b_{c}"] = {"raw_chunks_s": round(bound, 2), "extract_s": round(ours, 2),
                              "overhead_pct": round(100 * (ours / bound - 1), 1)}
-    # (c) bz2 in parallel
-    one = run_extract(bags["bz2"], 1)
-    two = run_extract(bags["bz2"], 2)
-    results["c_bz2_workers"] = {"workers_1_s": round(one, 2), "workers_2_s": round(two, 2),
-                                "speedup": round(one / two, 2)}
+    # (c) bz2 in parallel: interleaved pairs, the median pair ratio (robust to a noisy neighbour)
+    pairs = [(run_extract(bags["bz2"], 1), run_extract(bags["bz2"], 2)) for _ in range(3)]
+    ratios = sorted(one / two for one, two in pairs)
+    results["c_bz2_workers"] = {"pairs_s": [[round(a, 2), round(b, 2)] for a, b in pairs],
+                                "median_speedup": round(ratios[1], 2)}
     # (d) memory: 4x longer bag, same code, fresh processes
     short, long = full_density_bag(s / 2, "none"), full_density_bag(2 * s, "none")
     code = ("from pathlib import Path; import tempfile; from stages import extract; "
