@@ -10,7 +10,7 @@ from typing import Any
 from pipeline.errors import ConfigError
 from pipeline.model import FusionConfig, FusionNet
 from pipeline.train import TrainParams, train
-from stages.io.atomic import atomic_path, sha256_file, write_bytes_atomic
+from stages.io.atomic import atomic_path, sha256_file
 from stages.io.shards import load_split, read_manifest
 from stages.plots import training_curve
 from stages.progress import make_progress
@@ -50,17 +50,19 @@ def variant_from_params(values: dict[str, Any], name: str) -> Variant:
 
 def save_model(model: FusionNet, variant: Variant, manifest_hash: str, curve: list[dict[str, float]],
                model_dir: Path) -> dict[str, str]:
+    """Weights, config, curve and plot written into a temporary directory that then replaces
+    `model_dir` whole: a killed run never pairs new weights with an old config."""
     from safetensors.torch import save_file
 
-    model_dir.mkdir(parents=True, exist_ok=True)
     config = {"variant": variant.name, "model": variant.model.to_dict(), "train": variant.train.to_dict(),
               "shard_manifest_sha256": manifest_hash}
-    with atomic_path(model_dir / WEIGHTS) as tmp:
-        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp),
+    with atomic_path(model_dir) as tmp:
+        tmp.mkdir()
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / WEIGHTS),
                   metadata={"config": json.dumps(config, sort_keys=True)})
-    write_bytes_atomic(model_dir / CONFIG, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
-    write_bytes_atomic(model_dir / CURVE, (json.dumps(curve, indent=1) + "\n").encode())
-    training_curve(curve, f"{variant.name}: training", model_dir / "curve.png")
+        (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+        (tmp / CURVE).write_text(json.dumps(curve, indent=1) + "\n")
+        training_curve(curve, f"{variant.name}: training", tmp / "curve.png")
     return {n: sha256_file(model_dir / n) for n in (WEIGHTS, CONFIG)}
 
 
