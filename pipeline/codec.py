@@ -191,7 +191,7 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
         if serialization == "ros1":
             _seq, sec, nsec, frame_len = struct.unpack_from("<IIII", buf, 0)
             pos = 16 + frame_len
-            _timebase, point_num = struct.unpack_from("<QI", buf, pos)
+            _timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
             pos += 8 + 4 + 1 + 3
             (count,) = _U32.unpack_from(buf, pos)
             pos += 4
@@ -201,7 +201,7 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
             sec, nsec, frame_len = struct.unpack_from("<iII", buf, 4)
             pos = 4 + 12 + frame_len  # frame_id includes its NUL
             pos = 4 + _align(pos - 4, 8)
-            _timebase, point_num = struct.unpack_from("<QI", buf, pos)
+            _timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
             pos += 8 + 4 + 1 + 3
             pos = 4 + _align(pos - 4, 4)
             (count,) = _U32.unpack_from(buf, pos)
@@ -223,7 +223,6 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
     points = raw_rows.view(dtype)
     xyz = _xyz_block(raw_rows.reshape(count, dtype.itemsize), 4)
     cloud = clean_cloud(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(0, np.float32))
-    del point_num  # drivers disagree on whether it counts zero rows; the array length is truth
     return cloud
 
 

@@ -126,9 +126,6 @@ def extract(
         OUT.print(f"{name}: {s['rows']} rows, matched {s['matched_rows']}{note}")
 
 
-def main() -> None:  # pragma: no cover
-    app()
-
 
 @app.command()
 def cluster(

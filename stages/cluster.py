@@ -237,8 +237,7 @@ def _frame_rows(seq: SequenceClusters, split: str, keep_prob: list[np.ndarray], 
         "radar_doppler": fixed(radar_doppler, params.radar_pad * 4),
         "cluster_count": pa.array(cluster_count), "clusters": fixed(clusters, MAX_CLUSTERS * 16),
     }
-    return pa.table([pa.chunked_array(cols[f.name]) if isinstance(cols[f.name], pa.ChunkedArray)
-                     else cols[f.name] for f in schema], schema=schema)
+    return pa.table([cols[f.name] for f in schema], schema=schema)
 
 
 def write_shards(rows: pa.Table, seq_name: str, split: str, shards_dir: Path, params: ClusterParams,

@@ -26,7 +26,6 @@ import pyarrow.parquet as pq
 from pipeline.align import nearest, offset_percentiles_ms, order_stream
 from pipeline.codec import Cloud, GroundTruthPoint, decode_message
 from pipeline.errors import ConfigError, DecodeError, InputError
-from pipeline.rosmsg import GROUND_TRUTH_TYPES
 from pipeline.schema import (
     EXTRACT_FILE,
     EXTRACT_FORMAT,
@@ -42,7 +41,7 @@ from pipeline.schema import (
 from pipeline.topics import MODALITIES, resolve_topics
 from stages.io import challenge
 from stages.io.atomic import atomic_path, clean_stale_temporaries, write_bytes_atomic
-from stages.io.bagread import BagSource, detect_kind, open_bag, time_slices
+from stages.io.bagread import BagSource, open_bag, time_slices
 from stages.progress import Ticker, run_tasks
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
@@ -459,9 +458,11 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
     with tempfile.TemporaryDirectory(prefix=".spill-", dir=out_dir) as spill_name:
         spill_dir = Path(spill_name)
         jobs: list[tuple[str, int, tuple[Any, ...]]] = []
+        parts: list[str] = []  # spill-file prefixes, in time order (bag by bag, slice by slice)
         if seq.kind == "challenge":
             total = sum(len(challenge.modality_files(seq.paths[0], m)) for m in MODALITIES)
-            jobs.append((seq.name, total, (seq.paths[0], spill_dir, "p0000")))
+            parts.append("p0000")
+            jobs.append((seq.name, total, (seq.paths[0], spill_dir, parts[-1])))
             fn: Any = decode_challenge
         else:
             plan, sources = _bag_plan(seq, params)
@@ -471,16 +472,15 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
                 slices = time_slices(source, params.workers) if source.kind == "ros1" else [(None, None)]
                 total = sum(source.topics[t].count for t in topic_modality)
                 for s, (start, stop) in enumerate(slices):
+                    parts.append(f"p{b:04d}-{s:04d}")
                     jobs.append((f"{path.name}[{s}]", total // len(slices),
-                                 (path, topic_modality, start, stop, spill_dir, f"p{b:02d}{s:02d}",
-                                  params.on_bad_message)))
+                                 (path, topic_modality, start, stop, spill_dir, parts[-1], params.on_bad_message)))
         results = run_tasks(fn, jobs, workers=params.workers, description=f"extract {seq.name}",
                             unit="msg", quiet=quiet, start_method="fork")
         counts = _empty_counts()
         for r in results:
             for key in counts:
                 counts[key].update(r[key])
-        parts = [j[2][-2] if seq.kind == "bags" else j[2][-1] for j in jobs]
         return align_and_write(seq, spill_dir, parts, params, drone, class_id,
                                out_dir / EXTRACT_FILE.format(sequence=seq.name), counts)
 
@@ -523,5 +523,3 @@ def run(inputs: list[Path], out_dir: Path, params: ExtractParams, *, quiet: bool
     run_summary["skipped_already_done"] = skipped
     return run_summary
 
-
-__all__ = ["GROUND_TRUTH_TYPES", "ExtractParams", "detect_kind", "run"]

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, InputError
-from pipeline.metrics import trajectory_metrics
+from pipeline.metrics import summarize, trajectory_errors
 from pipeline.tracking import KalmanParams, fill_gaps, fix_outliers, kalman_track, moving_average
 from pipeline.train import predict
 from stages import plots
@@ -98,7 +98,7 @@ def run(shards_dir: Path, models_dir: Path, out_dir: Path, params: ScoreParams, 
             for post, pos in post_process(filled, params).items():
                 per_post[post][idx] = pos
         tracks[name] = per_post
-    baseline = {p: np.full((len(batch), 3), np.nan) for p in ("none",)}
+    baseline = {"none": np.full((len(batch), 3), np.nan)}  # the baseline has no post-processing variants
     baseline_ready = np.zeros(len(batch), bool)
     for idx in sequences.values():
         pos, ready = kalman_track(batch.stamp_ns[idx], baseline_candidates(batch, idx), params.kalman)
@@ -106,13 +106,13 @@ def run(shards_dir: Path, models_dir: Path, out_dir: Path, params: ScoreParams, 
         baseline_ready[idx] = ready
     tracks["kalman_baseline"] = baseline
 
-    def metrics_of(pos: np.ndarray) -> dict[str, float]:
-        parts = {s: trajectory_metrics(batch.stamp_ns[idx], pos[idx], batch.gt_stamp_ns[idx], truth[idx],
+    def metrics_of(pos: np.ndarray) -> dict[str, Any]:
+        """Per sequence and pooled (velocities never across sequence boundaries)."""
+        errors = {s: trajectory_errors(batch.stamp_ns[idx], pos[idx], batch.gt_stamp_ns[idx], truth[idx],
                                        valid[idx] & np.isfinite(pos[idx]).all(1)) for s, idx in sequences.items()}
-        allidx = np.concatenate(list(sequences.values()))
-        overall = _pooled(batch, pos, truth, valid, sequences)
-        overall["samples"] = int((valid[allidx] & np.isfinite(pos[allidx]).all(1)).sum())
-        return {"overall": overall, "per_sequence": parts}
+        pooled = summarize(np.concatenate([e[0] for e in errors.values()]),
+                           np.concatenate([e[1] for e in errors.values()]))
+        return {"overall": pooled, "per_sequence": {s: summarize(*e) for s, e in errors.items()}}
 
     results = {method: {post: metrics_of(pos) for post, pos in posts.items()} for method, posts in tracks.items()}
     coverage = {"samples": len(batch), "with_ground_truth": int(valid.sum()),
@@ -139,23 +139,6 @@ def run(shards_dir: Path, models_dir: Path, out_dir: Path, params: ScoreParams, 
         errors = {k: np.linalg.norm(v - truth[idx], axis=1) for k, v in shown.items()}
         plots.errors_over_time(t_s, valid[idx], errors, f"{name}: error over time", plot_dir / f"{name}-error.png")
     return summary
-
-
-def _pooled(batch: SampleBatch, pos: np.ndarray, truth: np.ndarray, valid: np.ndarray,
-            sequences: dict[str, np.ndarray]) -> dict[str, float]:
-    """Metrics pooled over all sequences (velocities never across sequence boundaries)."""
-    sq_pos, sq_vel = [], []
-    for idx in sequences.values():
-        ok = valid[idx] & np.isfinite(pos[idx]).all(1)
-        sq_pos.append(((pos[idx][ok] - truth[idx][ok]) ** 2).sum(1))
-        m = trajectory_metrics(batch.stamp_ns[idx], pos[idx], batch.gt_stamp_ns[idx], truth[idx], ok)
-        if np.isfinite(m["velocity_rmse_mps"]):
-            sq_vel.append((m["velocity_rmse_mps"] ** 2, m["samples"]))
-    p = np.concatenate(sq_pos) if sq_pos else np.zeros(0)
-    v = sum(a * n for a, n in sq_vel) / max(sum(n for _, n in sq_vel), 1)
-    return {"position_rmse_m": round(float(np.sqrt(p.mean())), 4) if len(p) else float("nan"),
-            "velocity_rmse_mps": round(float(np.sqrt(v)), 4) if sq_vel else float("nan"),
-            "pose_mse_m2": round(float(p.mean()), 4) if len(p) else float("nan")}
 
 
 def _write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, dict[str, np.ndarray]]) -> None:

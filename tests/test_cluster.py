@@ -127,6 +127,17 @@ def test_shards_round_trip_to_tensors_exactly(small_shards, small_extracted):
                                               for a in "xyz"], 1), dtype=torch.float32))
 
 
+def test_shard_dataset_batches_through_a_dataloader(small_shards):
+    from pipeline.dataset import ShardDataset
+
+    batch = load_split(small_shards, "train")
+    loader = torch.utils.data.DataLoader(ShardDataset(batch), batch_size=32, shuffle=False)
+    first = next(iter(loader))
+    assert first["lidar"].shape == (32, *batch.lidar.shape[1:]) and first["lidar_mask"].dtype == torch.bool
+    assert torch.equal(first["lidar"], batch.lidar[:32]) and torch.equal(first["target"], batch.target[:32])
+    assert sum(len(b["target"]) for b in loader) == len(batch)
+
+
 def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shards, tmp_path):
     again = tmp_path / "again"
     cluster.run(small_extracted, again, cluster.ClusterParams(workers=2, filter=cluster.FilterParams(epochs=20)),

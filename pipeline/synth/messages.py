@@ -47,7 +47,7 @@ def serialize_frame(frame: Frame, msgtype: str, serialization: Serialization) ->
     if msgtype == POINTCLOUD2:
         rows = len(frame.xyz)
         line = (np.arange(rows) % 4).astype(np.uint8)
-        tag = np.where(frame.xyz.any(axis=1), 0, 0).astype(np.uint8)
+        tag = np.zeros(rows, np.uint8)
         offset_ns = np.arange(rows, dtype=np.float64) * (1e8 / max(rows, 1))
         data = livox2_pointcloud2_data(frame.xyz, frame.intensity, tag, line, frame.stamp_ns + offset_ns)
         fields = [types["sensor_msgs/msg/PointField"](name=name, offset=offset,
