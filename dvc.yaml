@@ -3,12 +3,20 @@ stages:
   synth:
     cmd: mmaud-pipe synth data/raw/demo --quiet
     deps:
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/records.py
+      - pipeline/schema.py
+      - pipeline/typed.py
       - pipeline/synth
       - pipeline/codec.py
       - pipeline/rosmsg.py
+      - stages/cli.py
+      - stages/params.py
+      - stages/progress.py
+      - stages/formats/atomic.py
       - stages/synth.py
-      - stages/io/bagwrite.py
-      - stages/io/atomic.py
+      - stages/formats/bags.py
     params:
       - synth
     outs:
@@ -18,15 +26,26 @@ stages:
     cmd: mmaud-pipe extract data/raw/demo data/extracted --quiet
     deps:
       - data/raw/demo
-      - pipeline/codec.py
-      - pipeline/align.py
-      - pipeline/topics.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/records.py
       - pipeline/schema.py
+      - pipeline/typed.py
+      - pipeline/align.py
+      - pipeline/codec.py
       - pipeline/rosmsg.py
+      - pipeline/topics.py
+      - stages/cli.py
+      - stages/params.py
+      - stages/progress.py
+      - stages/formats/atomic.py
       - stages/extract.py
-      - stages/io/bagread.py
-      - stages/io/challenge.py
-      - stages/io/atomic.py
+      - stages/discover.py
+      - stages/decode.py
+      - stages/formats/bags.py
+      - stages/formats/challenge.py
+      - stages/formats/decoded.py
+      - stages/formats/extracted.py
     params:
       - extract.topics
       - extract.required
@@ -42,11 +61,27 @@ stages:
     cmd: mmaud-pipe cluster data/extracted data/shards --metrics metrics/cluster.json --quiet
     deps:
       - data/extracted
-      - pipeline/cluster
-      - pipeline/padding.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/records.py
       - pipeline/schema.py
+      - pipeline/typed.py
+      - pipeline/cluster
+      - pipeline/dataset.py
+      - pipeline/padding.py
+      - pipeline/align.py
+      - pipeline/codec.py
+      - pipeline/rosmsg.py
+      - stages/cli.py
+      - stages/params.py
+      - stages/progress.py
+      - stages/formats/atomic.py
       - stages/cluster.py
-      - stages/io/tables.py
+      - stages/formats/decoded.py
+      - stages/formats/extracted.py
+      - stages/formats/filter.py
+      - stages/formats/foreground.py
+      - stages/formats/shards.py
     params:
       - cluster.lidar_pad
       - cluster.radar_pad
@@ -68,11 +103,23 @@ stages:
       cmd: mmaud-pipe train data/shards data/models/${key} --variant ${key} --quiet
       deps:
         - data/shards
+        - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/records.py
+        - pipeline/schema.py
+        - pipeline/typed.py
+        - pipeline/dataset.py
+        - pipeline/padding.py
         - pipeline/model.py
         - pipeline/train.py
-        - pipeline/dataset.py
+        - stages/cli.py
+        - stages/params.py
+        - stages/progress.py
+        - stages/formats/atomic.py
         - stages/train.py
-        - stages/io/shards.py
+        - stages/plots.py
+        - stages/formats/models.py
+        - stages/formats/shards.py
       params:
         - train.epochs
         - train.batch_size
@@ -96,10 +143,27 @@ stages:
       - data/models/fusion_rmse
       - data/models/lidar_only
       - data/models/radar_only
-      - pipeline/tracking.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/records.py
+      - pipeline/schema.py
+      - pipeline/typed.py
+      - pipeline/dataset.py
+      - pipeline/padding.py
+      - pipeline/model.py
+      - pipeline/train.py
+      - pipeline/evaluate.py
       - pipeline/metrics.py
+      - pipeline/tracking.py
+      - stages/cli.py
+      - stages/params.py
+      - stages/formats/atomic.py
       - stages/score.py
+      - stages/report.py
       - stages/plots.py
+      - stages/formats/models.py
+      - stages/formats/predictions.py
+      - stages/formats/shards.py
     params:
       - score
     outs:

@@ -17,13 +17,13 @@ import numpy as np
 import torch
 
 from benchmarks.common import OUT, report
-from pipeline.cluster.background import BackgroundParams, foreground_mask, static_voxels
-from pipeline.cluster.clusters import HdbscanParams, cluster_frame
+from pipeline.cluster.background import foreground_mask, static_voxels
+from pipeline.cluster.clusters import cluster_frame
+from pipeline.config import BackgroundParams, FusionConfig, HdbscanParams, Preset, TrainParams
 from pipeline.dataset import batch_from_table
-from pipeline.model import FusionConfig
-from pipeline.synth.config import Preset, preset_config
+from pipeline.synth.config import preset_config
 from pipeline.synth.world import FlightSim, Source
-from pipeline.train import TrainParams, train, trainable
+from pipeline.train import train, trainable
 
 
 def frames_full_density(n: int) -> tuple[list[np.ndarray], list[np.ndarray]]:

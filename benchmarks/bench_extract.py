@@ -22,6 +22,7 @@ from pathlib import Path
 from rosbags.rosbag1 import Reader
 
 from benchmarks.common import OUT, best_of, child_peak_rss_mb, full_density_bag, report, sensor_bag
+from pipeline.config import ExtractParams
 from stages import extract
 
 PEER = textwrap.dedent("""
@@ -45,7 +46,7 @@ def run_extract(bag_dir: Path, workers: int) -> float:
     out = Path(tempfile.mkdtemp(prefix="bench-extract-", dir=OUT))
     try:
         start = time.perf_counter()
-        extract.run([bag_dir], out, extract.ExtractParams(workers=workers), quiet=True, force=True)
+        extract.run(ExtractParams(workers=workers), [bag_dir], out, quiet=True, force=True)
         return time.perf_counter() - start
     finally:
         shutil.rmtree(out)
@@ -90,7 +91,7 @@ def main() -> None:
     # (d) memory: 4x longer bag, same code, fresh processes
     short, long = full_density_bag(s / 2, "none"), full_density_bag(2 * s, "none")
     code = ("from pathlib import Path; import tempfile; from stages import extract; "
-            "extract.run([Path({!r})], Path(tempfile.mkdtemp(dir={!r})), extract.ExtractParams(workers=1), quiet=True)")
+            "extract.run(ExtractParams(workers=1), [Path({!r})], Path(tempfile.mkdtemp(dir={!r})), quiet=True)")
     rss_short = child_peak_rss_mb(code.format(str(short), str(OUT)))
     rss_long = child_peak_rss_mb(code.format(str(long), str(OUT)))
     results["d_peak_rss"] = {"short_s": s / 2, "long_s": 2 * s, "short_mb": round(rss_short, 1),

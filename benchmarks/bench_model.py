@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from benchmarks.common import OUT, report
-from pipeline.model import FusionConfig, FusionNet
+from pipeline.config import FusionConfig
+from pipeline.model import FusionNet
 from pipeline.train import trim
 
 

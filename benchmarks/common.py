@@ -9,9 +9,8 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.synth.config import Preset
+from pipeline.config import BagFormat, Compression, Preset, SynthParams
 from stages import synth
-from stages.io.bagwrite import BagFormat, Compression
 
 OUT = Path(__file__).resolve().parent / "out"
 
@@ -20,7 +19,7 @@ def full_density_bag(duration_s: float, compression: str, fmt: str = "ros1") -> 
     """One full-density flight (mavic3) of `duration_s`; cached under benchmarks/out/."""
     directory = OUT / f"full-{fmt}-{compression}-{duration_s:g}s"
     if not (directory / "manifest.json").exists():
-        world = synth.world_from_params(Preset.full, 0, duration_s, None)
+        world = synth.world_from_params(SynthParams(preset=Preset.full, duration_s=duration_s))
         synth.run_world(world, directory, fmt=BagFormat(fmt), compression=Compression(compression), workers=1,
                         flights=["mavic3"], quiet=True)
     return directory

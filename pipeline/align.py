@@ -1,10 +1,14 @@
-"""Stream clean-up and nearest-timestamp association (int64 nanoseconds throughout)."""
+"""Stream clean-up and nearest-timestamp association, and the alignment policy of a
+sequence (int64 nanoseconds throughout)."""
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.records import AlignmentStats, StreamStats
 
 
 class StreamOrder(NamedTuple):
@@ -55,3 +59,55 @@ def offset_percentiles_ms(offset_ns: np.ndarray, valid: np.ndarray) -> dict[str,
     if len(values) == 0:
         return {}
     return {f"p{q}": round(float(np.percentile(values, q)), 3) for q in (50, 90, 99, 100)}
+
+
+class StreamMatch(NamedTuple):
+    rows: np.ndarray  # (R,) int64 row of the stream (arrival order) per reference frame, -1 unmatched
+    offset_ns: np.ndarray  # (R,) int64 matched stamp - reference stamp, 0 where unmatched
+
+
+class SequenceAlignment(NamedTuple):
+    reference_ns: np.ndarray  # (R,) int64 stamps of the reference frames, ascending, unique
+    matches: dict[str, StreamMatch]  # every modality, the reference included
+    streams: dict[str, StreamStats]  # modalities that had frames
+
+
+def align_sequence(stamps_ns: dict[str, np.ndarray], tolerance_ms: dict[str, float], where: str,
+                   reference: str = "mid360", default_tolerance_ms: float = 50.0) -> SequenceAlignment:
+    """The whole alignment policy of a sequence.
+
+    Each stream (stamps in arrival order) is sorted by header stamp with repeated stamps
+    dropped (both counted); every reference frame is one row; every other modality gives it
+    its nearest frame within `tolerance_ms[modality]`, or none.
+    """
+    order = {m: order_stream(s) for m, s in stamps_ns.items() if len(s)}
+    if reference not in order:
+        raise InputError(f"{where}: no {reference} frames decoded; the reference modality is required")
+    stats = {m: StreamStats(frames=len(stamps_ns[m]), out_of_order=o.out_of_order, duplicate_stamps=o.duplicates)
+             for m, o in order.items()}
+    ref_rows = order[reference].keep
+    ref_ns = np.asarray(stamps_ns[reference], np.int64)[ref_rows]
+    matches = {reference: StreamMatch(ref_rows, np.zeros(len(ref_rows), np.int64))}
+    for modality in stamps_ns:
+        if modality == reference:
+            continue
+        if modality not in order:
+            matches[modality] = StreamMatch(np.full(len(ref_ns), -1, np.int64), np.zeros(len(ref_ns), np.int64))
+            continue
+        keep = order[modality].keep
+        tol_ns = int(tolerance_ms.get(modality, default_tolerance_ms) * 1e6)
+        match = nearest(ref_ns, np.asarray(stamps_ns[modality], np.int64)[keep], tol_ns)
+        rows = np.where(match.index >= 0, keep[np.maximum(match.index, 0)], -1)
+        matches[modality] = StreamMatch(rows, match.offset_ns)
+    return SequenceAlignment(ref_ns, matches, stats)
+
+
+def alignment_stats(alignment: SequenceAlignment, reference: str = "mid360") -> AlignmentStats:
+    """Matched / unmatched rows and |offset| percentiles per modality, for the summaries."""
+    valid = {m: match.rows >= 0 for m, match in alignment.matches.items()}
+    return AlignmentStats(
+        rows=len(alignment.reference_ns), streams=dict(alignment.streams),
+        matched_rows={m: int(v.sum()) for m, v in valid.items()},
+        unmatched_rows={m: int((~v).sum()) for m, v in valid.items()},
+        offset_abs_ms={m: offset_percentiles_ms(alignment.matches[m].offset_ns, valid[m])
+                       for m in alignment.matches if m != reference})

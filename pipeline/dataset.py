@@ -1,4 +1,5 @@
-"""Shards -> writable torch tensors with padding masks (used by train and score)."""
+"""The samples of the shards: padded numpy inputs (what cluster writes) and writable torch
+tensors with padding masks (what train and score read)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,20 @@ import torch
 
 from pipeline.padding import mask
 from pipeline.schema import MAX_CLUSTERS
+
+
+@dataclass(frozen=True)
+class ModelInputs:
+    """Zero-padded per-frame inputs of one sequence (N frames)."""
+
+    lidar_points: np.ndarray  # (N, lidar_pad, 3) float32: Avia points first, then kept Mid-360 points
+    lidar_count: np.ndarray  # (N,) int16
+    lidar_avia_count: np.ndarray  # (N,) int16
+    radar_points: np.ndarray  # (N, radar_pad, 3) float32
+    radar_doppler: np.ndarray  # (N, radar_pad) float32
+    radar_count: np.ndarray  # (N,) int16
+    clusters: np.ndarray  # (N, MAX_CLUSTERS, 4) kept centroids + drone probability, most drone-like first
+    cluster_count: np.ndarray  # (N,) int8
 
 
 @dataclass

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.records import TrajectoryMetrics
+
 
 def velocities(stamps_ns: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Finite-difference velocities between consecutive rows, and each pair's dt (s)."""
@@ -25,18 +27,18 @@ def trajectory_errors(stamps_ns: np.ndarray, predicted: np.ndarray, truth_stamps
     return err, np.linalg.norm(v_pred[pair] - v_true[pair], axis=1)
 
 
-def summarize(position_err: np.ndarray, velocity_err: np.ndarray) -> dict[str, float]:
+def summarize(position_err: np.ndarray, velocity_err: np.ndarray) -> TrajectoryMetrics:
     """RMSEs and pose MSE from error arrays (pool several sequences by concatenating them)."""
     nan = float("nan")
-    return {
-        "position_rmse_m": round(float(np.sqrt(np.mean(position_err**2))), 4) if len(position_err) else nan,
-        "velocity_rmse_mps": round(float(np.sqrt(np.mean(velocity_err**2))), 4) if len(velocity_err) else nan,
-        "pose_mse_m2": round(float(np.mean(position_err**2)), 4) if len(position_err) else nan,
-        "samples": len(position_err),
-    }
+    return TrajectoryMetrics(
+        position_rmse_m=round(float(np.sqrt(np.mean(position_err**2))), 4) if len(position_err) else nan,
+        velocity_rmse_mps=round(float(np.sqrt(np.mean(velocity_err**2))), 4) if len(velocity_err) else nan,
+        pose_mse_m2=round(float(np.mean(position_err**2)), 4) if len(position_err) else nan,
+        samples=len(position_err),
+    )
 
 
 def trajectory_metrics(stamps_ns: np.ndarray, predicted: np.ndarray, truth_stamps_ns: np.ndarray,
-                       truth: np.ndarray, valid: np.ndarray, max_dt_s: float = 0.25) -> dict[str, float]:
+                       truth: np.ndarray, valid: np.ndarray, max_dt_s: float = 0.25) -> TrajectoryMetrics:
     """`summarize` of `trajectory_errors` for one sequence."""
     return summarize(*trajectory_errors(stamps_ns, predicted, truth_stamps_ns, truth, valid, max_dt_s))

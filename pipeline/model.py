@@ -20,32 +20,12 @@ same to the network.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-
-@dataclass(frozen=True)
-class FusionConfig:
-    attention: str = "paper"  # "paper" | "token"
-    modalities: str = "fusion"  # "fusion" | "lidar" | "radar"
-    width: int = 256
-    head_hidden: int = 128
-    reduction: int = 4  # channel-attention squeeze factor
-    dropout: float = 0.1
-    scale_m: float = 5.0
-    reference_scale_m: float = 20.0
-
-    def __post_init__(self) -> None:
-        if self.attention not in ("paper", "token"):
-            raise ValueError(f"attention must be 'paper' or 'token', not {self.attention!r}")
-        if self.modalities not in ("fusion", "lidar", "radar"):
-            raise ValueError(f"modalities must be fusion, lidar or radar, not {self.modalities!r}")
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
+from pipeline.config import Attention, FusionConfig, Modalities
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -106,9 +86,9 @@ class FusionNet(nn.Module):
         super().__init__()
         self.config = config
         w = config.width
-        self.lidar = PointEncoder(w, config.reduction) if config.modalities != "radar" else None
-        self.radar = PointEncoder(w, config.reduction) if config.modalities != "lidar" else None
-        if config.modalities == "fusion":
+        self.lidar = PointEncoder(w, config.reduction) if config.modalities != Modalities.radar else None
+        self.radar = PointEncoder(w, config.reduction) if config.modalities != Modalities.lidar else None
+        if config.modalities == Modalities.fusion:
             self.lidar_to_radar = CrossAttention(w)
             self.radar_to_lidar = CrossAttention(w)
         self.reference_embedding = nn.Linear(3, w)
@@ -135,8 +115,8 @@ class FusionNet(nn.Module):
         if self.radar is not None:
             f_r, tok_r = self.radar((radar - ref.unsqueeze(1)) / s * radar_mask.unsqueeze(-1), radar_mask)
             parts.append(f_r)
-        if self.config.modalities == "fusion":
-            if self.config.attention == "paper":
+        if self.config.modalities == Modalities.fusion:
+            if self.config.attention == Attention.paper:
                 one = torch.ones(len(f_l), 1, dtype=torch.bool, device=f_l.device)
                 a_lr = self.lidar_to_radar(f_l, f_r.unsqueeze(1), one)
                 a_rl = self.radar_to_lidar(f_r, f_l.unsqueeze(1), one)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.errors import InputError
+
 
 def reduce_points(points: np.ndarray, limit: int) -> np.ndarray:
     """At most `limit` points, deterministically: those nearest the set's median (stable order).
@@ -21,7 +23,7 @@ def pad(points: np.ndarray, limit: int) -> tuple[np.ndarray, int, bool]:
     """(limit, D) float32 zero-padded copy, the real count, and whether points were dropped."""
     points = np.asarray(points, np.float32)
     if points.ndim != 2:
-        raise ValueError(f"pad expects (N, D) points, got shape {points.shape}")
+        raise InputError(f"pad expects (N, D) points, got shape {points.shape}")
     overflow = len(points) > limit
     kept = reduce_points(points, limit)
     out = np.zeros((limit, points.shape[1]), np.float32)

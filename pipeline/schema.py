@@ -6,6 +6,13 @@ import pyarrow as pa
 
 from pipeline.errors import FormatError
 
+MODALITIES = ("mid360", "avia", "radar", "gt")  # column families of the extracted format
+CLOUD_MODALITIES = ("mid360", "avia", "radar")
+
+# --- synth: the recordings it writes ------------------------------------------------------
+SYNTH_MANIFEST = "manifest.json"
+GT_BAG_SUFFIX = "_gt"  # each flight's ground truth is a separate bag, as in MMAUD
+
 # --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
 EXTRACT_FORMAT = "mmaud-pipe/extracted"
 EXTRACT_VERSION = 1
@@ -51,6 +58,8 @@ EXTRACT_SCHEMA = pa.schema(
 )
 
 # Spill files: decoded streams before alignment (Arrow IPC, memory-mapped when read back).
+SPILL_DIR_PREFIX = ".spill-"
+SPILL_FILE = "{part}.{modality}.arrow"
 SPILL_CLOUD_SCHEMA = pa.schema(
     [
         pa.field("stamp_ns", pa.int64()),
@@ -90,6 +99,23 @@ SHARD_MANIFEST = "manifest.json"
 SHARD_MAX_ROWS = 4096
 SHARD_ROW_GROUP_ROWS = 64
 MAX_CLUSTERS = 8  # kept Mid-360 clusters stored per frame (x, y, z, drone probability)
+FILTER_DIR = "filter"
+FILTER_WEIGHTS = "lstm_filter.safetensors"
+FILTER_CONFIG = "lstm_filter.json"
+CLUSTER_SPILL_FILE = "{sequence}.arrow"  # phase 1 -> phase 2 of cluster, inside a temporary directory
+
+# --- models: data/models/<variant>/ -------------------------------------------------------
+MODEL_WEIGHTS = "weights.safetensors"
+MODEL_CONFIG = "config.json"
+MODEL_CURVE = "curve.json"
+MODEL_CURVE_PLOT = "curve.png"
+
+# --- score ----------------------------------------------------------------------------------
+PREDICTIONS_FILE = "predictions.parquet"
+SUBMISSION_FILE = "mmaud_results.csv"  # the UG2+ challenge's name
+PLOTS_DIR = "plots"
+TRAJECTORY_PLOT = "{sequence}-trajectory.png"
+ERROR_PLOT = "{sequence}-error.png"
 
 
 def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:

@@ -6,9 +6,7 @@ from collections.abc import Mapping
 
 from pipeline.errors import TopicError
 from pipeline.rosmsg import GROUND_TRUTH_TYPES, LIVOX_CUSTOM_TYPES, POINTCLOUD, POINTCLOUD2
-
-MODALITIES = ("mid360", "avia", "radar", "gt")
-CLOUD_MODALITIES = ("mid360", "avia", "radar")
+from pipeline.schema import MODALITIES
 
 ACCEPTED_TYPES: dict[str, tuple[str, ...]] = {
     "mid360": (POINTCLOUD2, *LIVOX_CUSTOM_TYPES),

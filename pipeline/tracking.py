@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from pipeline.config import KalmanParams
 
 
 def fill_gaps(stamps_ns: np.ndarray, positions: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -43,15 +43,6 @@ def moving_average(positions: np.ndarray, window: int) -> np.ndarray:
     half = np.minimum(np.minimum(idx, n - 1 - idx), window // 2)
     lo, hi = idx - half, idx + half + 1
     return (csum[hi] - csum[lo]) / (hi - lo)[:, None]
-
-
-@dataclass(frozen=True)
-class KalmanParams:
-    accel_noise_mps2: float = 2.0  # white-acceleration process noise
-    measurement_noise_m: float = 0.3
-    gate_chi2: float = 11.34  # Mahalanobis gate on the innovation (chi-square, 3 dof, 99 %)
-    max_coast_s: float = 2.0  # without an update for this long the track restarts on the best candidate
-    init_velocity_std_mps: float = 3.0
 
 
 def kalman_track(stamps_ns: np.ndarray, candidates: list[np.ndarray], params: KalmanParams

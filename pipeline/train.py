@@ -3,30 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
+from pipeline.config import FusionConfig, Loss, TrainParams
 from pipeline.dataset import SampleBatch
-from pipeline.model import FusionConfig, FusionNet
-
-
-@dataclass(frozen=True)
-class TrainParams:
-    loss: str = "smooth_l1"  # or "rmse"
-    smooth_l1_beta: float = 1.0
-    learning_rate: float = 1e-3
-    batch_size: int = 32
-    epochs: int = 50
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 2  # fixed, so results do not depend on the machine's core count
-    validation_fraction: float = 0.1
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
+from pipeline.errors import InputError
+from pipeline.model import FusionNet
+from pipeline.records import EpochRecord
 
 
 def trainable(batch: SampleBatch) -> np.ndarray:
@@ -43,11 +29,9 @@ def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, rad
 
 
 def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> torch.Tensor:
-    if params.loss == "smooth_l1":
+    if params.loss == Loss.smooth_l1:
         return F.smooth_l1_loss(pred, target, beta=params.smooth_l1_beta)
-    if params.loss == "rmse":
-        return torch.sqrt(F.mse_loss(pred, target) + 1e-12)
-    raise ValueError(f"loss must be smooth_l1 or rmse, not {params.loss!r}")
+    return torch.sqrt(F.mse_loss(pred, target) + 1e-12)  # Loss.rmse, the paper's ablation
 
 
 @torch.no_grad()
@@ -64,7 +48,7 @@ def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.n
 
 
 def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
-          on_epoch: Callable[[int, float, float], None] | None = None) -> tuple[FusionNet, list[dict[str, float]]]:
+          on_epoch: Callable[[int, float, float], None] | None = None) -> tuple[FusionNet, list[EpochRecord]]:
     """Adam on the trainable samples; a seeded hold-out reports validation RMSE per epoch."""
     torch.manual_seed(params.seed)
     torch.set_num_threads(params.threads)
@@ -75,7 +59,8 @@ def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
     n_val = int(len(index) * params.validation_fraction)
     val_idx, train_idx = index[:n_val], index[n_val:]
     if len(train_idx) == 0:
-        raise ValueError("no trainable samples (ground truth and points) in the training split")
+        raise InputError("no trainable samples (ground truth and points) in the training split; check params "
+                         "cluster.splits and that the training sequences have ground truth")
     model = FusionNet(config).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
     generator = torch.Generator().manual_seed(params.seed)
@@ -99,7 +84,7 @@ def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
         if n_val:
             pred = predict(model, batch.select(val_idx))
             val_rmse = float(np.sqrt(((pred - batch.target[val_idx].numpy()) ** 2).sum(1).mean()))
-        curve.append({"epoch": epoch + 1, "train_loss": round(total / count, 6), "val_rmse_m": round(val_rmse, 6)})
+        curve.append(EpochRecord(epoch=epoch + 1, train_loss=round(total / count, 6), val_rmse_m=round(val_rmse, 6)))
         if on_epoch:
             on_epoch(epoch + 1, total / count, val_rmse)
     model.eval()

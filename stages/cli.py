@@ -1,19 +1,25 @@
-"""The `mmaud-pipe` command line: a thin typer layer over `stages`."""
+"""The `mmaud-pipe` command line: a thin typer layer over `stages`.
+
+Every command does the same four things: load its params section (command-line options
+override keys before the type checks), run the stage, print its summary, and turn the
+project's own errors into one line on stderr and the error class's exit code.
+"""
 
 from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Protocol, TypeVar
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.errors import PipelineError
-from pipeline.synth.config import Preset
-from stages.io.bagwrite import BagFormat, Compression
+from pipeline import typed
+from pipeline.config import BagFormat, Compression, Preset
+from pipeline.errors import FormatError, PipelineError
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
@@ -28,44 +34,53 @@ ParamsOption = Annotated[Path | None, typer.Option("--params", exists=True, dir_
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 
 
+class Summary(Protocol):
+    def lines(self) -> list[str]: ...
+
+
+S = TypeVar("S")
+
+
 def _fail(err: PipelineError) -> None:
     one_line = " ".join(str(err).split())  # library messages sometimes span lines
     ERR.print(f"[red]error:[/red] {one_line}", markup=True, highlight=False, soft_wrap=True)
     raise typer.Exit(err.exit_code)
 
 
+def _run(call: Callable[[], S]) -> S:
+    """The stage's result, or its PipelineError as one line and an exit code."""
+    try:
+        return call()
+    except PipelineError as err:
+        _fail(err)
+        raise  # unreachable: _fail exits
+
+
+def _print(summary: Summary) -> None:
+    for line in summary.lines():
+        OUT.print(line, highlight=False, soft_wrap=True)
+
+
 @app.command()
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Directory for the bags and manifest.json.")],
-    preset: Annotated[Preset | None, typer.Option(help="demo: 4 short flights; full: real density and length.")] = None,
+    preset: Annotated[Preset | None, typer.Option(help="demo: short flights; full: real density and length.")] = None,
     seed: Annotated[int | None, typer.Option(help="Same seed and options give byte-identical files.")] = None,
     fmt: Annotated[BagFormat | None, typer.Option("--format", help="Bag format.")] = None,
     compression: Annotated[Compression | None, typer.Option(help="ROS1 chunk compression (MMAUD: bz2).")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Flights written in parallel.")] = 2,
+    workers: Annotated[int | None, typer.Option(min=1, help="Flights written in parallel.")] = None,
     duration_s: Annotated[float | None, typer.Option(help="Override every flight's length (s).")] = None,
     flight: Annotated[list[str] | None, typer.Option(help="Only these drones / flight names (repeatable).")] = None,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
-    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag.
-
-    Values come from params.yaml's `synth:` section; options given here override them."""
+    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag."""
     from stages import synth as stage
-    from stages.params import load_params
+    from stages.params import load_section
 
-    try:
-        values = dict(load_params(params).get("synth", {}))
-        chosen = {"preset": preset, "seed": seed, "format": fmt, "compression": compression, "duration_s": duration_s}
-        values.update({k: v for k, v in chosen.items() if v is not None})
-        overrides = {k: values[k] for k in ("topics", "types", "class_ids") if k in values}
-        summary = stage.run(out_dir, preset=Preset(values.get("preset", "demo")), seed=int(values.get("seed", 0)),
-                            fmt=BagFormat(values.get("format", "ros1")),
-                            compression=Compression(values.get("compression", "bz2")), workers=workers,
-                            duration_s=values.get("duration_s"), flights=flight, overrides=overrides, quiet=quiet)
-    except (PipelineError, ValueError) as err:
-        _fail(err if isinstance(err, PipelineError) else PipelineError(f"params synth: {err}"))
-    for f in summary.flights:
-        OUT.print(f"{f['name']}: {f['drone']} (class {f['class_id']}, {f['split']}), {len(f['files'])} files")
+    _print(_run(lambda: stage.run(load_section(params, "synth", preset=preset, seed=seed, format=fmt,
+                                               compression=compression, workers=workers, duration_s=duration_s),
+                                  out_dir, flights=flight, quiet=quiet)))
 
 
 @app.command()
@@ -78,19 +93,16 @@ def info(
     from stages import info as stage
     from stages.params import parse_topic_overrides
 
-    try:
-        reports = stage.run(bags, parse_topic_overrides(topic or []))
-    except PipelineError as err:
-        _fail(err)
+    reports = _run(lambda: stage.run(bags, dict(parse_topic_overrides(topic or []))))
     if as_json:
-        sys.stdout.write(json.dumps(reports, indent=2) + "\n")
+        sys.stdout.write(json.dumps([typed.plain(r) for r in reports], indent=2) + "\n")
         return
     for r in reports:
-        OUT.print(f"[bold]{r['path']}[/bold]  {r['format']}, compression {r['compression']}, "
-                  f"{r['duration_s']:.1f} s, {r['messages']} messages")
+        OUT.print(f"[bold]{r.path}[/bold]  {r.format}, compression {r.compression}, "
+                  f"{r.duration_s:.1f} s, {r.messages} messages")
         table = Table("topic", "type", "count", "rate Hz", "modality")
-        for t in r["topics"]:
-            table.add_row(t["topic"], t["type"], str(t["count"]), f"{t['rate_hz']:.2f}", t["modality"])
+        for t in r.topics:
+            table.add_row(t.topic, t.type, str(t.count), f"{t.rate_hz:.2f}", t.modality)
         OUT.print(table)
 
 
@@ -105,26 +117,25 @@ def extract(
     quiet: QuietOption = False,
 ) -> None:
     """Decode and align recordings into OUT_DIR/<sequence>.parquet (one row per Mid-360 frame)."""
+    from pipeline import config
+    from pipeline.records import ExtractSummary
     from stages import extract as stage
-    from stages.params import load_params, parse_topic_overrides
+    from stages.params import parse_topic_overrides, section_values
 
     if len(inputs) < 2:
         ERR.print("error: give at least one input and the output directory: extract INPUT... OUT_DIR")
         raise typer.Exit(2)
     *sources, out_dir = inputs
-    try:
-        values = dict(load_params(params).get("extract", {}))
-        values["topics"] = {**(values.get("topics") or {}), **parse_topic_overrides(topic or [])}
-        if workers is not None:
-            values["workers"] = workers
-        summary = stage.run(sources, out_dir, stage.ExtractParams.from_dict(values), quiet=quiet, force=force)
-    except PipelineError as err:
-        _fail(err)
-    for name in summary["sequences"]:
-        s = summary["per_sequence"][name]
-        note = " (already done)" if name in summary["skipped_already_done"] else ""
-        OUT.print(f"{name}: {s['rows']} rows, matched {s['matched_rows']}{note}")
 
+    def call() -> ExtractSummary:
+        values = section_values(params, "extract")
+        if named := parse_topic_overrides(topic or []):
+            in_params = values.get("topics") or {}
+            values = {**values, "topics": {**in_params, **named} if isinstance(in_params, dict) else in_params}
+        return stage.run(config.section("extract", values, workers=workers), sources, out_dir, quiet=quiet,
+                         force=force)
+
+    _print(_run(call))
 
 
 @app.command()
@@ -138,32 +149,23 @@ def cluster(
 ) -> None:
     """Background removal, HDBSCAN, the LSTM cluster filter, zero-padded Parquet shards."""
     from stages import cluster as stage
-    from stages.params import load_params
+    from stages.params import load_section
 
-    try:
-        values = dict(load_params(params).get("cluster", {}))
-        if workers is not None:
-            values["workers"] = workers
-        summary = stage.run(extracted_dir, shards_dir, stage.ClusterParams.from_dict(values),
-                            metrics_path=metrics, quiet=quiet)
-    except PipelineError as err:
-        _fail(err)
-    test = summary["filter"].get("test", {})
-    OUT.print(f"{summary['samples']} samples in {summary['shards']} shards; filter on test: "
-              f"precision {test.get('precision')}, recall {test.get('recall')}, F1 {test.get('f1')}; "
-              f"overflow {summary['overflow']}")
+    _print(_run(lambda: stage.run(load_section(params, "cluster", workers=workers), extracted_dir, shards_dir,
+                                  metrics_path=metrics, quiet=quiet)))
 
 
 @app.command()
 def verify(shards_dir: Annotated[Path, typer.Argument(help="A shards directory with manifest.json.")]) -> None:
     """Check every shard against the manifest (sha256, rows, format version, schema)."""
-    from stages.io.shards import verify as check
+    from stages.formats.shards import verify as check
 
     problems = check(shards_dir)
     for line in problems:
         ERR.print(f"[red]mismatch:[/red] {line}", highlight=False, soft_wrap=True)
     if problems:
-        raise typer.Exit(5)
+        _fail(FormatError(f"{shards_dir}: {len(problems)} shard(s) differ from the manifest (listed above); "
+                          "rebuild them with `mmaud-pipe cluster` or pull them again with `dvc pull`"))
     OUT.print(f"{shards_dir}: all shards match the manifest")
 
 
@@ -178,19 +180,17 @@ def train(
     quiet: QuietOption = False,
 ) -> None:
     """Train one fusion-model variant on the training split of the shards."""
+    from pipeline.config import train_variant
+    from pipeline.records import TrainSummary
     from stages import train as stage
-    from stages.params import load_params
+    from stages.params import section_values
 
-    try:
-        values = dict(load_params(params).get("train", {}))
-        if epochs is not None:
-            values["epochs"] = epochs
-        if device is not None:
-            values["device"] = device
-        summary = stage.run(shards_dir, model_dir, stage.variant_from_params(values, variant), quiet=quiet)
-    except PipelineError as err:
-        _fail(err)
-    OUT.print(f"{summary['variant']}: {summary['samples']} training samples, final {summary['final']}")
+    def call() -> TrainSummary:
+        overrides = {k: v for k, v in (("epochs", epochs), ("device", device)) if v is not None}
+        chosen = train_variant({**section_values(params, "train"), **overrides}, variant)
+        return stage.run(chosen, shards_dir, model_dir, quiet=quiet)
+
+    _print(_run(call))
 
 
 @app.command()
@@ -205,11 +205,9 @@ def score(
 ) -> None:
     """Score every variant and the Kalman baseline on the test split; tables, plots, CSV."""
     from stages import score as stage
-    from stages.params import load_params
+    from stages.params import load_section
+    from stages.report import render_report
 
-    try:
-        summary = stage.run(shards_dir, models_dir, out_dir, stage.ScoreParams.from_dict(
-            load_params(params).get("score", {})), metrics_path=metrics, report_path=report, plots_dir=plots_dir)
-    except PipelineError as err:
-        _fail(err)
-    OUT.print(stage.render_report(summary))
+    summary = _run(lambda: stage.run(load_section(params, "score"), shards_dir, models_dir, out_dir,
+                                     metrics_path=metrics, report_path=report, plots_dir=plots_dir))
+    OUT.print(render_report(summary))

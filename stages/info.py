@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from pipeline.errors import TopicError
+from pipeline.records import BagReport, TopicReport
 from pipeline.topics import resolve_topics
-from stages.io.bagread import open_bag
+from stages.formats.bags import open_bag
 
 
-def run(paths: list[Path], named_topics: dict[str, str | None]) -> list[dict[str, Any]]:
+def run(paths: list[Path], named_topics: dict[str, str | None]) -> list[BagReport]:
     reports = []
     for path in paths:
         with open_bag(path) as source:
@@ -21,12 +21,11 @@ def run(paths: list[Path], named_topics: dict[str, str | None]) -> list[dict[str
                 mapping = {}
             modality_of = {t: m for m, t in mapping.items()}
             duration = source.duration_s
-            reports.append({
-                "path": str(path), "format": source.kind, "compression": source.compression,
-                "start_ns": source.start_ns, "end_ns": source.end_ns, "duration_s": round(duration, 3),
-                "messages": sum(i.count for i in source.topics.values()),
-                "topics": [{"topic": t, "type": i.msgtype, "count": i.count,
-                            "rate_hz": round(i.count / duration, 2) if duration > 0 else 0.0,
-                            "modality": modality_of.get(t, "-")} for t, i in sorted(source.topics.items())],
-            })
+            reports.append(BagReport(
+                path=str(path), format=source.kind, compression=source.compression, start_ns=source.start_ns,
+                end_ns=source.end_ns, duration_s=round(duration, 3),
+                messages=sum(i.count for i in source.topics.values()),
+                topics=[TopicReport(topic=t, type=i.msgtype, count=i.count,
+                                    rate_hz=round(i.count / duration, 2) if duration > 0 else 0.0,
+                                    modality=modality_of.get(t, "-")) for t, i in sorted(source.topics.items())]))
     return reports

@@ -1,4 +1,4 @@
-"""params.yaml -> typed stage params; command-line overrides applied on top."""
+"""params.yaml -> the mapping of stage sections (`pipeline.config` turns a section into its dataclass)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,13 @@ from typing import Any
 
 import yaml
 
+from pipeline import config
 from pipeline.errors import ConfigError
 
 DEFAULT_PARAMS = Path("params.yaml")
 
 
-def load_params(path: Path | None) -> dict[str, Any]:
+def read_params(path: Path | None) -> dict[str, Any]:
     """The whole params file as a dict; a missing default file means all defaults."""
     if path is None:
         if not DEFAULT_PARAMS.exists():
@@ -21,10 +22,25 @@ def load_params(path: Path | None) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"{path}: cannot read params ({err})") from err
+        raise ConfigError(f"{path}: cannot read params ({' '.join(str(err).split())})") from err
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: params must be a mapping of stage -> values")
     return data
+
+
+def section_values(path: Path | None, name: str) -> dict[str, Any]:
+    """Section `name` of the params file as a plain mapping (empty when absent)."""
+    values = read_params(path).get(name)
+    if values is None:
+        return {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"params {name}: expected a mapping, got {values!r}")
+    return values
+
+
+def load_section(path: Path | None, name: str, **overrides: Any) -> Any:
+    """Section `name` of the params file as its dataclass, command-line overrides applied first."""
+    return config.section(name, section_values(path, name), **overrides)
 
 
 def parse_topic_overrides(items: list[str]) -> dict[str, str]:

@@ -1,41 +1,43 @@
-"""PNG plots of results (matplotlib, no display)."""
+"""PNG plots of results (matplotlib, no display); each function returns the PNG bytes."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import io
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
-from stages.io.atomic import atomic_path
+from pipeline.records import EpochRecord
 
 
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, metadata={"Software": None})  # no version/time in the file
+def _png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})  # no version/time in the file
     plt.close(fig)
+    return buf.getvalue()
 
 
-def training_curve(curve: list[dict[str, float]], title: str, path: Path) -> None:
+def training_curve(curve: list[EpochRecord], title: str) -> bytes:
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    epochs = [c["epoch"] for c in curve]
-    ax.plot(epochs, [c["train_loss"] for c in curve], label="train loss")
+    epochs = [c.epoch for c in curve]
+    ax.plot(epochs, [c.train_loss for c in curve], label="train loss")
     ax2 = ax.twinx()
-    ax2.plot(epochs, [c["val_rmse_m"] for c in curve], color="tab:orange", label="validation RMSE (m)")
+    ax2.plot(epochs, [c.val_rmse_m for c in curve], color="tab:orange", label="validation RMSE (m)")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss")
     ax2.set_ylabel("RMSE (m)")
     ax.set_title(title)
     fig.legend(loc="upper right")
     fig.tight_layout()
-    _save(fig, path)
+    return _png(fig)
 
 
 def trajectories(t_s: np.ndarray, truth: np.ndarray, valid: np.ndarray, tracks: dict[str, np.ndarray],
-                 title: str, path: Path) -> None:
+                 title: str) -> bytes:
     """Top view (x-y) and height over time: ground truth vs each method."""
     fig, (top, height) = plt.subplots(1, 2, figsize=(12, 4.5))
     top.plot(truth[valid, 0], truth[valid, 1], "k.", ms=3, label="ground truth")
@@ -52,11 +54,10 @@ def trajectories(t_s: np.ndarray, truth: np.ndarray, valid: np.ndarray, tracks: 
     height.set_title("height over time")
     top.legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    return _png(fig)
 
 
-def errors_over_time(t_s: np.ndarray, valid: np.ndarray, errors: dict[str, np.ndarray], title: str,
-                     path: Path) -> None:
+def errors_over_time(t_s: np.ndarray, valid: np.ndarray, errors: dict[str, np.ndarray], title: str) -> bytes:
     fig, ax = plt.subplots(figsize=(10, 3.5))
     for name, err in errors.items():
         ax.plot(t_s[valid], err[valid], lw=1, label=name)
@@ -65,4 +66,4 @@ def errors_over_time(t_s: np.ndarray, valid: np.ndarray, errors: dict[str, np.nd
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    return _png(fig)

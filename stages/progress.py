@@ -6,7 +6,8 @@ import multiprocessing as mp
 import queue
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 from rich.console import Console
 from rich.progress import (
@@ -20,7 +21,17 @@ from rich.progress import (
 )
 
 T = TypeVar("T")
+J = TypeVar("J")
 STDERR = Console(stderr=True)
+
+
+@dataclass(frozen=True)
+class Task(Generic[J]):
+    """One unit of parallel work: a typed job, its name for errors, its size for progress."""
+
+    key: str
+    units: int  # how many progress units (messages, frames) the job will tick
+    job: J
 
 
 class RateColumn(TextColumn):
@@ -70,13 +81,13 @@ def _set_channel(channel: Any) -> None:
     _CHANNEL = channel
 
 
-def _call(fn: Callable[..., T], key: str, args: tuple[Any, ...]) -> T:
-    return fn(*args, Ticker(_CHANNEL, key))
+def _call(fn: Callable[[J, Ticker], T], key: str, job: J) -> T:
+    return fn(job, Ticker(_CHANNEL, key))
 
 
-def run_tasks(fn: Callable[..., T], jobs: Sequence[tuple[str, int, tuple[Any, ...]]], *, workers: int,
-              description: str, unit: str, quiet: bool = False, start_method: str = "spawn") -> list[T]:
-    """Run `fn(*args, ticker)` for each `(key, total_units, args)`; results in job order.
+def run_tasks(fn: Callable[[J, Ticker], T], tasks: Sequence[Task[J]], *, workers: int, description: str,
+              unit: str, quiet: bool = False, start_method: str = "spawn") -> list[T]:
+    """Run `fn(task.job, ticker)` for every task; results in task order.
 
     With workers > 1 the jobs run in separate processes (`start_method`: "fork" starts in
     milliseconds and suits numpy/pyarrow work; "spawn" is safe after torch has started its
@@ -84,14 +95,14 @@ def run_tasks(fn: Callable[..., T], jobs: Sequence[tuple[str, int, tuple[Any, ..
     job's exception is re-raised after the others are cancelled.
     """
     with make_progress(disable=quiet) as progress:
-        overall = progress.add_task(description, total=sum(j[1] for j in jobs), unit=unit)
-        if workers <= 1 or len(jobs) <= 1:
-            return [fn(*args, _LocalTicker(progress, overall, key)) for key, _total, args in jobs]
+        overall = progress.add_task(description, total=sum(t.units for t in tasks), unit=unit)
+        if workers <= 1 or len(tasks) <= 1:
+            return [fn(t.job, _LocalTicker(progress, overall, t.key)) for t in tasks]
         ctx = mp.get_context(start_method)
         channel = ctx.Queue()
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_set_channel,
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_set_channel,
                                  initargs=(channel,)) as pool:
-            futures = {pool.submit(_call, fn, key, args): i for i, (key, _t, args) in enumerate(jobs)}
+            futures = {pool.submit(_call, fn, t.key, t.job): i for i, t in enumerate(tasks)}
             pending = set(futures)
             results_by_index: dict[int, T] = {}
             try:
@@ -108,7 +119,7 @@ def run_tasks(fn: Callable[..., T], jobs: Sequence[tuple[str, int, tuple[Any, ..
                     other.cancel()
             _drain(channel, progress, overall)
         channel.close()
-        return [results_by_index[i] for i in range(len(jobs))]
+        return [results_by_index[i] for i in range(len(tasks))]
 
 
 class _LocalTicker(Ticker):

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import BagFormat, Compression
 from pipeline.rosmsg import typestore
-from stages.io.bagwrite import BagFormat, Compression, write_bag
+from stages.formats.bags import write_bag
 
 ROS1 = typestore("ros1")
 

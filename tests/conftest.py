@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.synth.config import Preset, preset_config
+from pipeline.config import BagFormat, ClusterParams, Compression, ExtractParams, FilterParams, Preset
+from pipeline.synth.config import preset_config
 
 SYSTEM_PYTHON = "/usr/bin/python3"
 
@@ -44,7 +45,7 @@ def tiny_bags(tmp_path_factory) -> dict[str, Path]:
     for key, fmt, comp in (("ros1-none", "ros1", "none"), ("ros1-lz4", "ros1", "lz4"), ("ros1-bz2", "ros1", "bz2"),
                            ("rosbag2-mcap", "rosbag2-mcap", "none"), ("rosbag2-sqlite3", "rosbag2-sqlite3", "none")):
         out[key] = root / key
-        synth.run_world(tiny_world(), out[key], fmt=synth.BagFormat(fmt), compression=synth.Compression(comp),
+        synth.run_world(tiny_world(), out[key], fmt=BagFormat(fmt), compression=Compression(comp),
                         workers=1, flights=["mavic3"], quiet=True)
     return out
 
@@ -70,9 +71,9 @@ def small_extracted(tmp_path_factory) -> Path:
     from stages import extract, synth
 
     root = tmp_path_factory.mktemp("small")
-    synth.run_world(small_world(), root / "bags", fmt=synth.BagFormat.ros1, compression=synth.Compression.none,
+    synth.run_world(small_world(), root / "bags", fmt=BagFormat.ros1, compression=Compression.none,
                     workers=2, quiet=True)
-    extract.run([root / "bags"], root / "extracted", extract.ExtractParams(workers=1), quiet=True)
+    extract.run(ExtractParams(workers=1), [root / "bags"], root / "extracted", quiet=True)
     return root / "extracted"
 
 
@@ -81,6 +82,6 @@ def small_shards(small_extracted, tmp_path_factory) -> Path:
     from stages import cluster
 
     out = tmp_path_factory.mktemp("shards") / "shards"
-    cluster.run(small_extracted, out, cluster.ClusterParams(workers=1, filter=cluster.FilterParams(epochs=20)),
+    cluster.run(ClusterParams(workers=1, filter=FilterParams(epochs=20)), small_extracted, out,
                 quiet=True)
     return out

@@ -40,6 +40,7 @@ def build_inputs(root: Path) -> dict[str, Path]:
     """Small valid inputs of every form; key -> directory holding one sequence."""
     from rosbags.rosbag1 import Reader
 
+    from pipeline.config import BagFormat, Compression
     from stages import synth
     from tests.bagtools import ros1_to_mcap
     from tests.conftest import tiny_world
@@ -49,7 +50,7 @@ def build_inputs(root: Path) -> dict[str, Path]:
     for key in FORMS[:5]:
         fmt, comp = ("ros1", key.split("-")[1]) if key.startswith("ros1") else (key, "none")
         out[key] = root / key
-        synth.run_world(world, out[key], fmt=synth.BagFormat(fmt), compression=synth.Compression(comp), workers=1,
+        synth.run_world(world, out[key], fmt=BagFormat(fmt), compression=Compression(comp), workers=1,
                         flights=["mavic3"], quiet=True)
         (out[key] / "manifest.json").unlink()
     out["mcap-ros1"] = root / "mcap-ros1"
@@ -159,7 +160,7 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int) -> dict:
     from typer.testing import CliRunner
 
     from stages.cli import app
-    from stages.io.tables import read_extracted
+    from stages.formats.extracted import read_extracted
 
     rng = random.Random(seed * 1_000_003 + case)
     form = FORMS[case % len(FORMS)]

@@ -12,17 +12,18 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from pipeline.cluster.background import BackgroundParams, foreground_mask, static_voxels
-from pipeline.cluster.clusters import HdbscanParams, cluster_features, cluster_frame
-from pipeline.cluster.lstm_filter import FilterParams, drone_probability, train_filter
-from pipeline.cluster.tracks import TrackParams, build_tracks, track_features
+from pipeline.cluster.background import foreground_mask, static_voxels
+from pipeline.cluster.clusters import cluster_features, cluster_frame
+from pipeline.cluster.lstm_filter import drone_probability, train_filter
+from pipeline.cluster.tracks import build_tracks, track_features
+from pipeline.config import BackgroundParams, ClusterParams, FilterParams, HdbscanParams, Preset, TrackParams
 from pipeline.errors import FormatError
 from pipeline.padding import pad, reduce_points
-from pipeline.synth.config import Preset, preset_config
+from pipeline.synth.config import preset_config
 from pipeline.synth.world import FlightSim, Source
 from stages import cluster
 from stages.cli import app
-from stages.io.shards import load_split, read_manifest, verify
+from stages.formats.shards import load_split, read_manifest, verify
 
 
 def test_features_are_mean_std_and_extent():
@@ -109,10 +110,10 @@ def test_padding_is_zero_and_reduction_is_deterministic():
 def test_shards_round_trip_to_tensors_exactly(small_shards, small_extracted):
     manifest = read_manifest(small_shards)
     batch = load_split(small_shards, "test")
-    assert batch.lidar.shape[1:] == (manifest["lidar_pad"], 3)
+    assert batch.lidar.shape[1:] == (manifest.lidar_pad, 3)
     assert (batch.lidar[~batch.lidar_mask] == 0).all() and (batch.radar[~batch.radar_mask] == 0).all()
     batch.lidar[0, 0, 0] = 1.0  # writable (copied out of Arrow's read-only buffers)
-    path = small_shards / next(e["path"] for e in manifest["shards"] if e["split"] == "test")
+    path = small_shards / next(e.path for e in manifest.shards if e.split == "test")
     table = pq.read_table(path)
     extracted = pq.read_table(small_extracted / f"{table['sequence'][0].as_py()}.parquet")
     row = 3
@@ -140,7 +141,7 @@ def test_shard_dataset_batches_through_a_dataloader(small_shards):
 
 def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shards, tmp_path):
     again = tmp_path / "again"
-    cluster.run(small_extracted, again, cluster.ClusterParams(workers=2, filter=cluster.FilterParams(epochs=20)),
+    cluster.run(ClusterParams(workers=2, filter=FilterParams(epochs=20)), small_extracted, again,
                 quiet=True)
     a = {p.relative_to(small_shards): p.read_bytes() for p in sorted(small_shards.rglob("*")) if p.is_file()}
     b = {p.relative_to(again): p.read_bytes() for p in sorted(again.rglob("*")) if p.is_file()}

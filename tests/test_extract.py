@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipeline.align import nearest, order_stream
+from pipeline.config import ExtractParams
 from pipeline.synth.world import FlightSim
 from stages import extract
 from stages.cli import app
@@ -20,7 +22,7 @@ from tests.bagtools import point_stamped, pointcloud2, ros1_to_mcap, write_ros1,
 from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
 
 SEQ = "2023-08-24-11-31-05_mavic3"
-PARAMS = extract.ExtractParams(topics={"mid360": "/livox/lidar", "avia": "/livox/avia",
+PARAMS = ExtractParams(topics={"mid360": "/livox/lidar", "avia": "/livox/avia",
                                        "radar": "/radar_enhanced_pcl", "gt": "/leica/point/relative"})
 
 
@@ -34,8 +36,8 @@ def _expected(sim: FlightSim, modality: str) -> dict[int, object]:
 
 @pytest.mark.parametrize("key", ["ros1-none", "ros1-lz4", "ros1-bz2", "rosbag2-mcap", "rosbag2-sqlite3"])
 def test_synth_bags_extract_to_exactly_what_was_written(tiny_bags, tmp_path, key):
-    summary = extract.run([tiny_bags[key]], tmp_path, PARAMS, quiet=True)
-    assert summary["sequences"] == [SEQ]
+    summary = extract.run(PARAMS, [tiny_bags[key]], tmp_path, quiet=True)
+    assert summary.run.sequences == [SEQ]
     table = pq.read_table(tmp_path / f"{SEQ}.parquet")
     assert table.schema.metadata[b"format"] == b"mmaud-pipe/extracted"
     rows = table.to_pylist()
@@ -65,18 +67,17 @@ def test_synth_bags_extract_to_exactly_what_was_written(tiny_bags, tmp_path, key
 
 
 def test_parallel_workers_give_identical_bytes(tiny_bags, tmp_path):
-    extract.run([tiny_bags["ros1-bz2"]], tmp_path / "w1", PARAMS, quiet=True)
-    extract.run([tiny_bags["ros1-bz2"]], tmp_path / "w2",
-                extract.ExtractParams(**{**PARAMS.__dict__, "workers": 2}), quiet=True)
+    extract.run(PARAMS, [tiny_bags["ros1-bz2"]], tmp_path / "w1", quiet=True)
+    extract.run(replace(PARAMS, workers=2), [tiny_bags["ros1-bz2"]], tmp_path / "w2", quiet=True)
     for name in (f"{SEQ}.parquet", f"{SEQ}.summary.json"):
         assert (tmp_path / "w1" / name).read_bytes() == (tmp_path / "w2" / name).read_bytes()
 
 
 def test_rerun_skips_finished_sequences(tiny_bags, tmp_path):
-    first = extract.run([tiny_bags["ros1-none"]], tmp_path, PARAMS, quiet=True)
+    first = extract.run(PARAMS, [tiny_bags["ros1-none"]], tmp_path, quiet=True)
     before = (tmp_path / f"{SEQ}.parquet").stat().st_mtime_ns
-    second = extract.run([tiny_bags["ros1-none"]], tmp_path, PARAMS, quiet=True)
-    assert first["skipped_already_done"] == [] and second["skipped_already_done"] == [SEQ]
+    second = extract.run(PARAMS, [tiny_bags["ros1-none"]], tmp_path, quiet=True)
+    assert first.skipped_already_done == [] and second.skipped_already_done == [SEQ]
     assert (tmp_path / f"{SEQ}.parquet").stat().st_mtime_ns == before
 
 
@@ -87,8 +88,8 @@ def test_ros1_profile_mcap_matches_the_ros1_bag(tiny_bags, tmp_path):
     mcap_dir.mkdir()
     for bag in sorted(src.glob("*.bag")):
         ros1_to_mcap(bag, mcap_dir / f"{bag.stem}.mcap")
-    extract.run([src], tmp_path / "a", PARAMS, quiet=True)
-    extract.run([mcap_dir], tmp_path / "b", PARAMS, quiet=True)
+    extract.run(PARAMS, [src], tmp_path / "a", quiet=True)
+    extract.run(PARAMS, [mcap_dir], tmp_path / "b", quiet=True)
     a = pq.read_table(tmp_path / "a" / f"{SEQ}.parquet")
     b = pq.read_table(tmp_path / "b" / f"{SEQ}.parquet")
     assert a.replace_schema_metadata(None).equals(b.replace_schema_metadata(None))
@@ -129,12 +130,12 @@ def test_odd_pointcloud2_layouts_round_trip(tmp_path, layout, height):
                                     row_pad=4)))
         expected[stamp] = xyz[[0, *range(3, 8)]]
     write_ros1(tmp_path / "odd.bag", records)
-    summary = extract.run([tmp_path / "odd.bag"], tmp_path / "out", extract.ExtractParams(), quiet=True)
+    summary = extract.run(ExtractParams(), [tmp_path / "odd.bag"], tmp_path / "out", quiet=True)
     stats = json.loads((tmp_path / "out" / "odd.summary.json").read_text())
     assert stats["dropped_zero_rows"] == {"mid360": 3} and stats["dropped_nonfinite_rows"] == {"mid360": 3}
     for row in pq.read_table(tmp_path / "out" / "odd.parquet").to_pylist():
         np.testing.assert_array_equal(_points(row, "mid360"), expected[row["stamp_ns"]])
-    assert summary["rows"] == 3
+    assert summary.run.rows == 3
 
 
 @needs_rosbag
@@ -166,7 +167,7 @@ def test_bags_written_by_genuine_rosbag_extract_exactly(tmp_path, compression):
     """)
     bag = tmp_path / "genuine.bag"
     subprocess.run([SYSTEM_PYTHON, "-c", script, str(bag), compression], check=True)
-    extract.run([bag], tmp_path / "out", extract.ExtractParams(), quiet=True)
+    extract.run(ExtractParams(), [bag], tmp_path / "out", quiet=True)
     rows = pq.read_table(tmp_path / "out" / "genuine.parquet").to_pylist()
     assert [r["stamp_ns"] for r in rows] == [1_700_000_000_000_001_234 + k * 100_000_000 for k in range(5)]
     for k, row in enumerate(rows):
@@ -201,8 +202,8 @@ def _write_challenge(root: Path) -> None:
 
 def test_challenge_folders_extract_with_empty_radar_and_no_val_ground_truth(tmp_path):
     _write_challenge(tmp_path / "challenge")
-    summary = extract.run([tmp_path / "challenge"], tmp_path / "out", extract.ExtractParams(), quiet=True)
-    assert summary["sequences"] == ["train-seq0001", "val-seq0001"]
+    summary = extract.run(ExtractParams(), [tmp_path / "challenge"], tmp_path / "out", quiet=True)
+    assert summary.run.sequences == ["train-seq0001", "val-seq0001"]
     train = pq.read_table(tmp_path / "out" / "train-seq0001.parquet").to_pylist()
     val = pq.read_table(tmp_path / "out" / "val-seq0001.parquet").to_pylist()
     files = sorted((tmp_path / "challenge/train/seq0001/lidar_360").glob("*.npy"))
@@ -241,7 +242,7 @@ def test_bag_with_duplicate_and_out_of_order_stamps_is_cleaned_and_counted(tmp_p
                 xyz_cloud(t0 + s * 1_000_000, np.full((2, 3), i + 1.0))) for i, s in enumerate(stamps)]
     records += [("/gt", "geometry_msgs/msg/PointStamped", t0 + 10**9, point_stamped(t0 + 195_000_000, (1, 2, 3)))]
     write_ros1(tmp_path / "dup.bag", records)
-    extract.run([tmp_path / "dup.bag"], tmp_path / "out", extract.ExtractParams(), quiet=True)
+    extract.run(ExtractParams(), [tmp_path / "dup.bag"], tmp_path / "out", quiet=True)
     summary = json.loads((tmp_path / "out" / "dup.summary.json").read_text())
     assert summary["streams"]["mid360"] == {"frames": 6, "out_of_order": 1, "duplicate_stamps": 1}
     rows = pq.read_table(tmp_path / "out" / "dup.parquet").to_pylist()
@@ -260,7 +261,7 @@ def _cli(args: list[str]):
 @pytest.fixture
 def good_output(tiny_bags, tmp_path) -> Path:
     out = tmp_path / "out"
-    extract.run([tiny_bags["ros1-none"]], out, PARAMS, quiet=True)
+    extract.run(PARAMS, [tiny_bags["ros1-none"]], out, quiet=True)
     return out
 
 
@@ -342,14 +343,14 @@ def test_skip_mode_counts_bad_messages_instead(tmp_path):
     broken = xyz_cloud(t0 + 5 * 10**8, np.ones((2, 3)))
     broken.row_step = 99
     write_ros1(tmp_path / "mixed.bag", [*good, ("/livox/lidar", "sensor_msgs/msg/PointCloud2", t0 + 5 * 10**8, broken)])
-    extract.run([tmp_path / "mixed.bag"], tmp_path / "out", extract.ExtractParams(on_bad_message="skip"), quiet=True)
+    extract.run(ExtractParams(on_bad_message="skip"), [tmp_path / "mixed.bag"], tmp_path / "out", quiet=True)
     summary = json.loads((tmp_path / "out" / "mixed.summary.json").read_text())
     assert summary["bad_messages_skipped"] == {"mid360": 1} and summary["rows"] == 3
 
 
 def test_sequence_names_from_files_stay_inside_the_output(tmp_path):
     from pipeline.errors import InputError
-    from stages.extract import _safe_name
+    from stages.discover import safe_name as _safe_name
 
     for hostile in ("../../etc/passwd", "/abs/path", "a/b\\c", "seq 1;rm", ".hidden"):
         name = _safe_name(hostile)
@@ -393,6 +394,6 @@ def test_pose_and_odometry_ground_truth(tmp_path, msgtype):
     cloud = xyz_cloud(t0, np.ones((2, 3)))
     write_ros1(tmp_path / "pose.bag", [("/livox/lidar", "sensor_msgs/msg/PointCloud2", t0, cloud),
                                        ("/gt", msgtype, t0 + 20_000_000, gt)])
-    extract.run([tmp_path / "pose.bag"], tmp_path / "out", extract.ExtractParams(), quiet=True)
+    extract.run(ExtractParams(), [tmp_path / "pose.bag"], tmp_path / "out", quiet=True)
     row = pq.read_table(tmp_path / "out" / "pose.parquet").to_pylist()[0]
     assert (row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]) == (1.5, -2.0, 7.25) and row["gt_offset_ns"] == 10_000_000

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.config import FusionConfig, KalmanParams, ScoreParams, TrainParams, train_variant
 from pipeline.metrics import trajectory_metrics
-from pipeline.model import CrossAttention, FusionConfig, FusionNet, masked_max
-from pipeline.tracking import KalmanParams, fill_gaps, fix_outliers, kalman_track, moving_average
-from pipeline.train import TrainParams, predict, train, trainable
+from pipeline.model import CrossAttention, FusionNet, masked_max
+from pipeline.tracking import fill_gaps, fix_outliers, kalman_track, moving_average
+from pipeline.train import predict, train, trainable
 from stages import score
 from stages import train as train_stage
-from stages.io.shards import load_split
+from stages.formats.shards import load_split
 
 
 def _inputs(b=4, nl=16, nr=8, seed=0):
@@ -67,7 +68,7 @@ def test_tiny_model_overfits_a_tiny_shard_set(small_shards):
     model, curve = train(tiny, config, TrainParams(epochs=200, learning_rate=3e-3, batch_size=16,
                                                    validation_fraction=0.0))
     err = np.linalg.norm(predict(model, tiny) - tiny.target.numpy(), axis=1)
-    assert curve[-1]["train_loss"] < 0.25 * curve[0]["train_loss"]
+    assert curve[-1].train_loss < 0.25 * curve[0].train_loss
     assert np.median(err) < 0.6
 
 
@@ -117,7 +118,7 @@ def test_metrics_on_a_known_offset():
     stamps = (np.arange(10) * 1e8).astype(np.int64)
     truth = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], 1)
     m = trajectory_metrics(stamps, truth + [0, 1, 0], stamps, truth, np.ones(10, bool))
-    assert m["position_rmse_m"] == 1.0 and m["velocity_rmse_mps"] == 0.0 and m["pose_mse_m2"] == 1.0
+    assert m.position_rmse_m == 1.0 and m.velocity_rmse_mps == 0.0 and m.pose_mse_m2 == 1.0
 
 
 def test_score_stage_writes_tables_plots_and_submission(small_shards, tmp_path):
@@ -125,20 +126,19 @@ def test_score_stage_writes_tables_plots_and_submission(small_shards, tmp_path):
     base = {"epochs": 2, "width": 32, "head_hidden": 16, "variants": {
         "fusion_paper": {"attention": "paper"}, "fusion_rmse": {"loss": "rmse"}, "lidar_only": {"modalities": "lidar"}}}
     for name in base["variants"]:
-        train_stage.run(small_shards, models / name, train_stage.variant_from_params(base, name), quiet=True)
+        train_stage.run(train_variant(base, name), small_shards, models / name, quiet=True)
     assert (models / "fusion_paper" / "curve.png").read_bytes()[:4] == b"\x89PNG"
-    summary = score.run(small_shards, models, tmp_path / "out", score.ScoreParams(),
+    summary = score.run(ScoreParams(), small_shards, models, tmp_path / "out",
                         metrics_path=tmp_path / "score.json", report_path=tmp_path / "score.md")
-    assert set(summary["results"]) == {"fusion_paper", "fusion_rmse", "lidar_only", "kalman_baseline"}
+    assert set(summary.results) == {"fusion_paper", "fusion_rmse", "lidar_only", "kalman_baseline"}
     for post in ("none", "smoothing", "outlier_fix", "both"):
-        assert np.isfinite(summary["results"]["fusion_paper"][post]["position_rmse_m"])
-    assert summary["coverage"]["samples"] == summary["coverage"]["with_points"] + \
-        summary["coverage"]["positions_from_track_fill"]
+        assert np.isfinite(summary.results["fusion_paper"][post].position_rmse_m)
+    assert summary.coverage.samples == summary.coverage.with_points + summary.coverage.positions_from_track_fill
     report = (tmp_path / "score.md").read_text()
     assert "Table 2" in report and "RMSE loss" in report and "lidar_only" in report
     assert json.loads((tmp_path / "score.json").read_text())["main"] == "fusion_paper"
     rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert rows[0] == ["Sequence", "Timestamp", "Position", "Classification"]
-    assert len(rows) - 1 == summary["coverage"]["samples"]
+    assert len(rows) - 1 == summary.coverage.samples
     assert rows[1][2].startswith("(") and rows[1][2].count(",") == 2 and len(rows[1][1].split(".")[1]) == 6
     assert sorted(p.name for p in (tmp_path / "out" / "plots").iterdir())[0].endswith(".png")

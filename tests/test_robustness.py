@@ -18,10 +18,12 @@ from hypothesis import strategies as st
 
 from pipeline.align import nearest, order_stream
 from pipeline.codec import POINTFIELD_CODES, decode_pointcloud2
+from pipeline.config import BagFormat, ClusterParams, Compression, ExtractParams, FilterParams
 from pipeline.errors import InputError
 from pipeline.rosmsg import typestore
 from stages import cluster, extract
-from stages.io.shards import verify
+from stages.formats.extracted import finished_extraction
+from stages.formats.shards import verify
 from tests.bagtools import pointcloud2
 from tests.conftest import small_world
 
@@ -65,14 +67,14 @@ def kill_bags(tmp_path_factory) -> Path:
     from stages import synth
 
     root = tmp_path_factory.mktemp("kill")
-    synth.run_world(small_world(duration_s=6.0), root / "bags", fmt=synth.BagFormat.ros1,
-                    compression=synth.Compression.bz2, workers=2, quiet=True)
+    synth.run_world(small_world(duration_s=6.0), root / "bags", fmt=BagFormat.ros1,
+                    compression=Compression.bz2, workers=2, quiet=True)
     return root / "bags"
 
 
 def test_extract_killed_at_random_points_recovers_identically(kill_bags, tmp_path):
     reference = tmp_path / "reference"
-    extract.run([kill_bags], reference, extract.ExtractParams(workers=2), quiet=True)
+    extract.run(ExtractParams(workers=2), [kill_bags], reference, quiet=True)
     rng = random.Random(3)
     for attempt in range(3):
         out = tmp_path / f"killed{attempt}"
@@ -81,28 +83,28 @@ def test_extract_killed_at_random_points_recovers_identically(kill_bags, tmp_pat
             assert _files(out) == _files(reference)
         elif out.exists():  # whatever it left, the next stage refuses it
             with pytest.raises(InputError, match="extract did not finish"):
-                cluster.finished_extraction(out)
-        extract.run([kill_bags], out, extract.ExtractParams(workers=2), quiet=True)
+                finished_extraction(out)
+        extract.run(ExtractParams(workers=2), [kill_bags], out, quiet=True)
         assert _files(out) == _files(reference)
 
 
 def test_cluster_killed_at_random_points_recovers_identically(kill_bags, tmp_path):
     extracted = tmp_path / "extracted"
-    extract.run([kill_bags], extracted, extract.ExtractParams(workers=1), quiet=True)
-    params = cluster.ClusterParams(workers=2, filter=cluster.FilterParams(epochs=5))
+    extract.run(ExtractParams(workers=1), [kill_bags], extracted, quiet=True)
+    params = ClusterParams(workers=2, filter=FilterParams(epochs=5))
     reference = tmp_path / "reference"
-    cluster.run(extracted, reference, params, quiet=True)
+    cluster.run(params, extracted, reference, quiet=True)
     (tmp_path / "params.yaml").write_text("cluster:\n  workers: 2\n  filter: {epochs: 5}\n")
     rng = random.Random(5)
     for attempt in range(3):
         out = tmp_path / f"killed{attempt}"
         if attempt == 2:  # a finished earlier run in place: a killed rerun must not leave it looking valid
-            cluster.run(extracted, out, params, quiet=True)
+            cluster.run(params, extracted, out, quiet=True)
         _kill_after(_cli("cluster", str(extracted), str(out), "-q", "--params", str(tmp_path / "params.yaml")),
                     rng.uniform(1.0, 4.0), tmp_path)
         if out.exists() and (out / "manifest.json").exists():
             assert verify(out) == [] and _files(out) == _files(reference)
-        cluster.run(extracted, out, params, quiet=True)
+        cluster.run(params, extracted, out, quiet=True)
         assert _files(out) == _files(reference)
 
 

@@ -10,7 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.synth.config import DRONE_TYPES, Preset, preset_config
+from pipeline.config import BagFormat, Compression, Preset, SynthParams
+from pipeline.synth.config import DRONE_TYPES, preset_config
 from pipeline.synth.world import NS, FlightSim, Source
 from stages import synth
 from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
@@ -19,8 +20,8 @@ from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
 def test_same_seed_gives_identical_files_and_manifest(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        synth.run_world(tiny_world(duration_s=3.0), out, fmt=synth.BagFormat.ros1,
-                        compression=synth.Compression.bz2, workers=1, quiet=True)
+        synth.run_world(tiny_world(duration_s=3.0), out, fmt=BagFormat.ros1,
+                        compression=Compression.bz2, workers=1, quiet=True)
     manifest_a = json.loads((a / "manifest.json").read_text())
     assert (a / "manifest.json").read_bytes() == (b / "manifest.json").read_bytes()
     assert [f["drone"] for f in manifest_a["flights"]] == ["mavic2", "mavic3", "phantom4", "m300"]
@@ -28,15 +29,15 @@ def test_same_seed_gives_identical_files_and_manifest(tmp_path):
     for flight in manifest_a["flights"]:
         assert set(flight["files"]) == {f"{flight['name']}.bag", f"{flight['name']}_gt.bag"}
         for name, digest in flight["files"].items():
-            from stages.io.atomic import sha256_file
+            from stages.formats.atomic import sha256_file
 
             assert sha256_file(a / name) == digest == sha256_file(b / name)
 
 
 def test_other_seed_changes_the_bags(tmp_path):
     for seed in (0, 1):
-        synth.run_world(tiny_world(seed=seed, duration_s=2.0), tmp_path / str(seed), fmt=synth.BagFormat.ros1,
-                        compression=synth.Compression.none, workers=1, flights=["m300"], quiet=True)
+        synth.run_world(tiny_world(seed=seed, duration_s=2.0), tmp_path / str(seed), fmt=BagFormat.ros1,
+                        compression=Compression.none, workers=1, flights=["m300"], quiet=True)
     name = "2023-08-24-12-20-44_m300.bag"
     assert (tmp_path / "0" / name).read_bytes() != (tmp_path / "1" / name).read_bytes()
 
@@ -45,23 +46,24 @@ def test_other_seed_changes_the_bags(tmp_path):
 def test_rosbag2_output_is_deterministic(tmp_path, fmt):
     digests = []
     for out in (tmp_path / "a", tmp_path / "b"):
-        s = synth.run_world(tiny_world(duration_s=2.0), out, fmt=synth.BagFormat(fmt),
-                            compression=synth.Compression.none, workers=1, flights=["mavic2"], quiet=True)
+        s = synth.run_world(tiny_world(duration_s=2.0), out, fmt=BagFormat(fmt),
+                            compression=Compression.none, workers=1, flights=["mavic2"], quiet=True)
         digests.append(s.files)
     assert digests[0] == digests[1] and len(digests[0]) >= 4
 
 
 def test_parallel_workers_write_the_same_bytes(tmp_path):
-    one = synth.run_world(tiny_world(duration_s=2.0), tmp_path / "w1", fmt=synth.BagFormat.ros1,
-                          compression=synth.Compression.lz4, workers=1, quiet=True)
-    two = synth.run_world(tiny_world(duration_s=2.0), tmp_path / "w2", fmt=synth.BagFormat.ros1,
-                          compression=synth.Compression.lz4, workers=2, quiet=True)
+    one = synth.run_world(tiny_world(duration_s=2.0), tmp_path / "w1", fmt=BagFormat.ros1,
+                          compression=Compression.lz4, workers=1, quiet=True)
+    two = synth.run_world(tiny_world(duration_s=2.0), tmp_path / "w2", fmt=BagFormat.ros1,
+                          compression=Compression.lz4, workers=2, quiet=True)
     assert one.files == two.files
 
 
 def test_class_map_and_topics_are_settings(tmp_path):
-    world = synth.world_from_params(Preset.demo, 0, 2.0, {"class_ids": {"m300": 2, "phantom4": 3},
-                                                          "topics": {"mid360": "/mid360/points"}})
+    params = SynthParams(preset=Preset.demo, duration_s=2.0, class_ids={"m300": 2, "phantom4": 3},
+                         topics={"mid360": "/mid360/points"})
+    world = synth.world_from_params(params)
     assert world.class_ids["m300"] == 2 and world.topics.mid360 == "/mid360/points"
     assert DRONE_TYPES["m300"].cross_section_m2 > 3 * DRONE_TYPES["mavic3"].cross_section_m2
     assert DRONE_TYPES["m300"].max_speed_mps < DRONE_TYPES["mavic3"].max_speed_mps

@@ -10,24 +10,12 @@ removed. A height crop drops the ground and a range crop drops far sky noise.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from pipeline.config import BackgroundParams
 
 _OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], np.int64)
 _BIAS = 1 << 20  # voxel indices shifted positive before packing into one int64 key
-
-
-@dataclass(frozen=True)
-class BackgroundParams:
-    voxel_m: float = 0.5
-    window_frames: int = 20
-    static_min_fraction: float = 0.5
-    static_min_windows: int = 3
-    ground_z_m: float = -1.5
-    ground_margin_m: float = 0.3
-    max_range_m: float = 90.0
-    enabled: bool = True
 
 
 def voxel_keys(xyz: np.ndarray, voxel_m: float) -> np.ndarray:

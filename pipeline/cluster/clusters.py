@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.config import HdbscanParams
+
 FEATURE_DIM = 9
-
-
-@dataclass(frozen=True)
-class HdbscanParams:
-    min_cluster_size: int = 3
-    min_samples: int = 2  # hdbscan-package convention (sklearn's k = this + 1)
-    cluster_selection_epsilon_m: float = 0.5
-    allow_single_cluster: bool = True
 
 
 class FrameClusters(NamedTuple):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -10,17 +10,8 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
 from pipeline.cluster.clusters import FEATURE_DIM
-
-
-@dataclass(frozen=True)
-class FilterParams:
-    hidden_size: int = 32
-    num_layers: int = 1
-    epochs: int = 40
-    batch_size: int = 64
-    learning_rate: float = 3e-3
-    keep_threshold: float = 0.5
-    seed: int = 0
+from pipeline.config import FilterParams
+from pipeline.records import FilterMetrics
 
 
 class ClusterLSTM(nn.Module):
@@ -86,7 +77,7 @@ def drone_probability(model: ClusterLSTM, sequences: list[np.ndarray], batch: in
     return np.concatenate(out).astype(np.float32)
 
 
-def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> dict[str, float | int]:
+def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> FilterMetrics:
     labels, predicted = np.asarray(labels, bool), np.asarray(predicted, bool)
     tp = int((labels & predicted).sum())
     fp = int((~labels & predicted).sum())
@@ -94,8 +85,8 @@ def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> dict[st
     precision = tp / (tp + fp) if tp + fp else 0.0
     recall = tp / (tp + fn) if tp + fn else 0.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return {"tracks": len(labels), "positives": int(labels.sum()), "tp": tp, "fp": fp, "fn": fn,
-            "precision": round(precision, 4), "recall": round(recall, 4), "f1": round(f1, 4)}
+    return FilterMetrics(tracks=len(labels), positives=int(labels.sum()), tp=tp, fp=fp, fn=fn,
+                         precision=round(precision, 4), recall=round(recall, 4), f1=round(f1, 4))
 
 
 def config_dict(params: FilterParams) -> dict[str, object]:

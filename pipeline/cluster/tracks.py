@@ -12,14 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class TrackParams:
-    block_frames: int = 20  # K of the paper
-    gate_m: float = 1.0
-    max_speed_mps: float = 12.0
-    max_gap_frames: int = 2
-    label_distance_m: float = 1.5  # a track is "drone" when its median distance to GT is below this
+from pipeline.config import TrackParams
 
 
 @dataclass

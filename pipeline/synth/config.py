@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from enum import StrEnum
 
-
-class Preset(StrEnum):
-    demo = "demo"
-    full = "full"
+from pipeline.config import DEFAULT_CLASS_IDS, DEFAULT_TOPICS, Preset
 
 
 @dataclass(frozen=True)
@@ -28,16 +24,12 @@ DRONE_TYPES: dict[str, DroneType] = {
     "m300": DroneType("m300", 0.45, (0.81, 0.67, 0.43), 2.5, 5.0),
 }
 
-# MMAUD V1 drone types; the challenge uses its own map (0 Mavic 3, 1 M30, 2 M300, 3 Phantom 4).
-DEFAULT_CLASS_IDS: dict[str, int] = {"mavic2": 0, "mavic3": 1, "phantom4": 2, "avata": 3, "m300": 4}
-
-
 @dataclass(frozen=True)
 class Topics:
-    mid360: str = "/livox/lidar"
-    avia: str = "/livox/avia"
-    radar: str = "/radar_enhanced_pcl"
-    gt: str = "/leica/point/relative"
+    mid360: str = DEFAULT_TOPICS["mid360"]
+    avia: str = DEFAULT_TOPICS["avia"]
+    radar: str = DEFAULT_TOPICS["radar"]
+    gt: str = DEFAULT_TOPICS["gt"]
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from pipeline.codec import (
@@ -11,6 +13,7 @@ from pipeline.codec import (
     encode_livox_custom,
     livox2_pointcloud2_data,
 )
+from pipeline.errors import ConfigError
 from pipeline.rosmsg import (
     LIVOX_CUSTOM_TYPES,
     POINT_STAMPED,
@@ -24,7 +27,7 @@ from pipeline.synth.world import Frame
 FRAME_IDS = {"mid360": "livox_frame", "avia": "livox_avia", "radar": "radar", "gt": "world"}
 
 
-def _header(serialization: Serialization, stamp_ns: int, frame_id: str, seq: int) -> object:
+def _header(serialization: Serialization, stamp_ns: int, frame_id: str, seq: int) -> Any:
     store = typestore(serialization)
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     stamp = store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
@@ -71,7 +74,8 @@ def serialize_frame(frame: Frame, msgtype: str, serialization: Serialization) ->
         x, y, z = (float(v) for v in frame.xyz[0])
         msg = types[POINT_STAMPED](header=header, point=types["geometry_msgs/msg/Point"](x=x, y=y, z=z))
     else:
-        raise ValueError(f"synth cannot write {frame.modality} as {msgtype}")
+        raise ConfigError(f"params synth.types.{frame.modality}: synth cannot write {msgtype}; use one of the "
+                      "default types")
     if serialization == "ros1":
         return bytes(store.serialize_ros1(msg, msgtype))
     return bytes(store.serialize_cdr(msg, msgtype))

@@ -1,5 +1,6 @@
-"""Bag readers behind one interface: ROS1 .bag (none/lz4/bz2), rosbag2 (directory, bare
-.db3 / .mcap) through rosbags, and ROS1-profile MCAP (which rosbags refuses) through `mcap`.
+"""Bags in and out. Readers behind one interface: ROS1 .bag (none/lz4/bz2), rosbag2
+(directory, bare .db3 / .mcap) through rosbags, and ROS1-profile MCAP (which rosbags
+refuses) through `mcap`; writers through rosbags.
 
 A `BagSource` lists topics and yields `(topic, bag_time_ns, raw_bytes)`; decoding is
 `pipeline.codec`'s job. ROS1 bags can also be read in time slices aligned to chunk starts, so
@@ -9,7 +10,7 @@ several processes decompress disjoint chunks in parallel.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,10 +18,14 @@ from typing import NamedTuple
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag1.reader import Header, ReaderError, RecordType
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2Writer
 
-from pipeline.errors import InputError
-from pipeline.rosmsg import Serialization, normalize_msgtype
+from pipeline.config import BagFormat, Compression
+from pipeline.errors import ConfigError, InputError
+from pipeline.rosmsg import Serialization, normalize_msgtype, typestore
 
 
 class TopicInfo(NamedTuple):
@@ -181,3 +186,39 @@ def time_slices(source: BagSource, parts: int) -> list[tuple[int | None, int | N
     cuts = [starts[len(starts) * i // parts] for i in range(1, parts)]
     bounds = [None, *cuts, None]
     return [(bounds[i], bounds[i + 1]) for i in range(parts)]
+
+
+# --- writing ------------------------------------------------------------------------------
+
+
+def bag_path(directory: Path, stem: str, fmt: BagFormat) -> Path:
+    """ROS1 bags are files `<stem>.bag`; rosbag2 bags are directories `<stem>/`."""
+    return directory / (f"{stem}.bag" if fmt == BagFormat.ros1 else stem)
+
+
+def write_bag(path: Path, fmt: BagFormat, compression: Compression,
+              topics: dict[str, str], messages: Iterable[tuple[str, int, bytes]]) -> int:
+    """Write `(topic, bag_time_ns, raw_bytes)` records; `topics` maps topic -> msgtype.
+
+    Raw bytes must be ROS1-serialized for `ros1` and CDR for rosbag2. Returns the count.
+    """
+    if fmt == BagFormat.ros1:
+        store = typestore("ros1")
+        ros1 = Ros1Writer(path)
+        if compression != Compression.none:
+            ros1.set_compression(Ros1Writer.CompressionFormat[compression.name.upper()])
+        writer: Ros1Writer | Ros2Writer = ros1
+    else:
+        if compression != Compression.none:
+            raise ConfigError("rosbag2 output is written uncompressed (mcap chunks are zstd/lz4 in the "
+                              "ROS 2 tool chain); use --compression none")
+        store = typestore("cdr")
+        plugin = StoragePlugin.MCAP if fmt == BagFormat.rosbag2_mcap else StoragePlugin.SQLITE3
+        writer = Ros2Writer(path, version=9, storage_plugin=plugin)
+    count = 0
+    with writer:
+        conns = {t: writer.add_connection(t, mt, typestore=store) for t, mt in topics.items()}
+        for topic, time_ns, raw in messages:
+            writer.write(conns[topic], time_ns, raw)
+            count += 1
+    return count

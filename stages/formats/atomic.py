@@ -9,6 +9,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from pipeline.records import Record
+
 TMP_PREFIX = ".tmp-"
 
 
@@ -39,6 +41,11 @@ def atomic_path(path: Path) -> Iterator[Path]:
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def write_json(path: Path, record: Record) -> None:
+    """A record's JSON text (sorted keys: the same content gives the same bytes), atomically."""
+    write_bytes_atomic(path, record.to_json().encode())
 
 
 def remove(path: Path) -> None:

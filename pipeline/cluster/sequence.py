@@ -1,0 +1,163 @@
+"""The paper's LiDAR-360 pre-processing over whole sequences, and the model inputs it feeds.
+
+Phase 1, per sequence: static-background removal, HDBSCAN per Mid-360 frame, tracks through
+K-frame blocks, ground-truth labels (`cluster_sequence`). Between the phases only the
+tracks' 9-D feature sequences are needed (`SequenceTracks`). The LSTM filter is trained on
+the training split's labelled tracks and scored on every split
+(`train_and_score_filter`). Phase 2, per frame: the LiDAR input is the Avia points plus the
+Mid-360 points of the kept clusters, and everything is zero-padded (`model_inputs`).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.cluster.background import foreground_mask, static_voxels
+from pipeline.cluster.clusters import FrameClusters, cluster_frame
+from pipeline.cluster.lstm_filter import ClusterLSTM, classification_metrics, drone_probability, train_filter
+from pipeline.cluster.tracks import Track, build_tracks, track_features, track_label
+from pipeline.config import ClusterParams
+from pipeline.dataset import ModelInputs
+from pipeline.errors import InputError
+from pipeline.padding import pad
+from pipeline.records import FilterMetrics, Overflow, SequenceClusterStats
+from pipeline.schema import MAX_CLUSTERS
+
+
+def split_of(sequence: str, drone: str | None, splits: dict[str, list[str]]) -> str:
+    """The first split whose patterns name the drone type or glob-match the sequence name."""
+    for split, patterns in splits.items():
+        for pattern in patterns:
+            if drone == pattern or fnmatch.fnmatch(sequence, pattern):
+                return split
+    return "other"
+
+
+def static_background(frames: list[np.ndarray], params: ClusterParams) -> np.ndarray:
+    """Sorted keys of the sequence's static voxels (none when background removal is off)."""
+    return static_voxels(frames, params.background) if params.background.enabled else np.empty(0, np.int64)
+
+
+def foreground_clusters(frames: list[np.ndarray], static: np.ndarray, params: ClusterParams
+                        ) -> Iterator[tuple[np.ndarray, FrameClusters]]:
+    """Per Mid-360 frame: its foreground points and their HDBSCAN clusters."""
+    for frame in frames:
+        fg = frame[foreground_mask(frame, static, params.background)]
+        yield fg, cluster_frame(fg, params.hdbscan)
+
+
+@dataclass(frozen=True)
+class SequenceTracks:
+    """What phase 2 needs of a sequence's clustering: small, whatever the point counts."""
+
+    name: str
+    drone: str | None
+    features: list[np.ndarray]  # per frame (C, 9)
+    centroids: list[np.ndarray]  # per frame (C, 3)
+    tracks: list[Track]
+    track_labels: np.ndarray  # 1 drone, 0 not, -1 no ground truth
+    stats: SequenceClusterStats
+
+    def track_features(self) -> list[np.ndarray]:
+        return [track_features(t, self.features) for t in self.tracks]
+
+
+def label_tracks(name: str, drone: str | None, stamps_ns: np.ndarray, clusters: list[FrameClusters],
+                 gt_xyz: np.ndarray, gt_valid: np.ndarray, points_raw: int, points_foreground: int,
+                 static_voxel_count: int, params: ClusterParams) -> SequenceTracks:
+    """Tracks through the blocks, their ground-truth labels and the sequence's statistics."""
+    centroids = [c.centroids for c in clusters]
+    features = [c.features for c in clusters]
+    recovered = 0
+    for f, cents in enumerate(centroids):
+        if gt_valid[f] and len(cents) and np.linalg.norm(cents - gt_xyz[f], axis=1).min() <= \
+                params.tracks.label_distance_m:
+            recovered += 1
+    tracks = build_tracks(centroids, stamps_ns, params.tracks)
+    labels = np.array([track_label(t, centroids, gt_xyz, gt_valid, params.tracks) for t in tracks], np.int64)
+    n_clusters = sum(len(c) for c in centroids)
+    stats = SequenceClusterStats(
+        frames=len(clusters), points_raw=int(points_raw), points_foreground=int(points_foreground),
+        static_voxels=int(static_voxel_count), clusters=int(n_clusters),
+        clusters_per_frame=round(n_clusters / max(len(clusters), 1), 3), frames_with_gt=int(np.sum(gt_valid)),
+        frames_drone_cluster_found=recovered, tracks=len(tracks), tracks_drone=int((labels == 1).sum()),
+        tracks_unlabelled=int((labels == -1).sum()))
+    return SequenceTracks(name, drone, features, centroids, tracks, labels, stats)
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    model: ClusterLSTM
+    keep_probability: dict[str, list[np.ndarray]]  # sequence -> per frame, per cluster
+    metrics: dict[str, FilterMetrics]  # per split, on the labelled tracks
+
+
+def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
+                           ) -> FilterResult:
+    """The LSTM trained on the training split's labelled tracks only, then applied everywhere."""
+    features = {s.name: s.track_features() for s in sequences}
+    train_x, train_y = [], []
+    for s in sequences:
+        if splits[s.name] == "train":
+            for feats, label in zip(features[s.name], s.track_labels, strict=True):
+                if label >= 0:
+                    train_x.append(feats)
+                    train_y.append(label)
+    if not train_x or len(set(train_y)) < 2:
+        raise InputError("the training split has no labelled drone and non-drone tracks; check the split "
+                         f"params ({params.splits}) and that the training sequences have ground truth")
+    model = train_filter(train_x, np.array(train_y), params.filter)
+    keep: dict[str, list[np.ndarray]] = {}
+    buckets: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    for s in sequences:
+        prob = drone_probability(model, features[s.name])
+        per_frame = [np.zeros(len(c), np.float32) for c in s.centroids]
+        for t, p in zip(s.tracks, prob, strict=True):
+            for f, c in zip(t.frames, t.clusters, strict=True):
+                per_frame[f][c] = p
+        keep[s.name] = per_frame
+        labelled = s.track_labels >= 0
+        labels, predicted = buckets.setdefault(splits[s.name], ([], []))
+        labels.append(s.track_labels[labelled])
+        predicted.append(prob[labelled] >= params.filter.keep_threshold)
+    metrics = {split: classification_metrics(np.concatenate(labels), np.concatenate(predicted))
+               for split, (labels, predicted) in sorted(buckets.items())}
+    return FilterResult(model, keep, metrics)
+
+
+def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],
+                 centroids: list[np.ndarray], keep_probability: list[np.ndarray], radar: list[np.ndarray],
+                 doppler: list[np.ndarray], params: ClusterParams, overflow: Overflow) -> ModelInputs:
+    """Avia + kept Mid-360 cluster points, range-gated radar, kept centroids; counts overflow."""
+    n = len(avia)
+    out = ModelInputs(
+        lidar_points=np.zeros((n, params.lidar_pad, 3), np.float32), lidar_count=np.zeros(n, np.int16),
+        lidar_avia_count=np.zeros(n, np.int16), radar_points=np.zeros((n, params.radar_pad, 3), np.float32),
+        radar_doppler=np.zeros((n, params.radar_pad), np.float32), radar_count=np.zeros(n, np.int16),
+        clusters=np.zeros((n, MAX_CLUSTERS, 4), np.float32), cluster_count=np.zeros(n, np.int8))
+    threshold = params.filter.keep_threshold
+    for f in range(n):
+        prob = keep_probability[f]
+        kept = np.flatnonzero(prob >= threshold)
+        kept = kept[np.argsort(-prob[kept], kind="stable")]
+        mid = foreground[f][np.isin(labels[f], kept)]
+        merged = np.concatenate([avia[f], mid])
+        out.lidar_points[f], out.lidar_count[f], over = pad(merged, params.lidar_pad)
+        out.lidar_avia_count[f] = min(len(avia[f]), out.lidar_count[f])
+        overflow.lidar += int(over)
+        in_range = (radar[f] ** 2).sum(axis=1) <= params.radar_max_range_m**2
+        overflow.radar_range_gated += int((~in_range).sum())
+        radar_in = np.concatenate([radar[f], doppler[f]], axis=1)[in_range]
+        padded, out.radar_count[f], over = pad(radar_in, params.radar_pad)
+        out.radar_points[f], out.radar_doppler[f] = padded[:, :3], padded[:, 3]
+        overflow.radar += int(over)
+        top = kept[:MAX_CLUSTERS]
+        out.cluster_count[f] = len(top)
+        out.clusters[f, : len(top), :3] = centroids[f][top]
+        out.clusters[f, : len(top), 3] = prob[top]
+        overflow.clusters += int(len(kept) > MAX_CLUSTERS)
+    return out

@@ -1,0 +1,286 @@
+"""Every stage's params as frozen dataclasses, with their defaults, declared once.
+
+`section(name, mapping)` turns a `params.yaml` section into its dataclass: unknown keys at
+any depth and wrong types are one-line `ConfigError`s naming `params <section>.<key>`.
+Closed choices are str enums. Reading the YAML file is the CLI's job (`stages/cli.py`);
+nothing here touches the file system.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from pipeline import typed
+from pipeline.errors import ConfigError
+from pipeline.schema import MODALITIES
+
+# --- closed choices -------------------------------------------------------------------------
+
+
+class Preset(StrEnum):
+    demo = "demo"
+    full = "full"
+
+
+class BagFormat(StrEnum):
+    ros1 = "ros1"
+    rosbag2_mcap = "rosbag2-mcap"
+    rosbag2_sqlite3 = "rosbag2-sqlite3"
+
+
+class Compression(StrEnum):
+    bz2 = "bz2"
+    lz4 = "lz4"
+    none = "none"
+
+
+class OnBadMessage(StrEnum):
+    error = "error"  # stop with a one-line error naming the message
+    skip = "skip"  # count and leave out undecodable messages
+
+
+class Loss(StrEnum):
+    smooth_l1 = "smooth_l1"
+    rmse = "rmse"
+
+
+class Attention(StrEnum):
+    paper = "paper"  # pooled query, one pooled key: softmax is always 1
+    token = "token"  # pooled query over the other modality's per-point tokens
+
+
+class Modalities(StrEnum):
+    fusion = "fusion"
+    lidar = "lidar"
+    radar = "radar"
+
+
+# --- shared defaults (synth writes them, extract expects them) --------------------------------
+
+# MMAUD V1 drone types; the challenge uses its own map (0 Mavic 3, 1 M30, 2 M300, 3 Phantom 4).
+DEFAULT_CLASS_IDS: dict[str, int] = {"mavic2": 0, "mavic3": 1, "phantom4": 2, "avata": 3, "m300": 4}
+# The likely MMAUD topics; the Livox names of the release are not published (MMAUD.md).
+DEFAULT_TOPICS: dict[str, str] = {"mid360": "/livox/lidar", "avia": "/livox/avia",
+                                  "radar": "/radar_enhanced_pcl", "gt": "/leica/point/relative"}
+
+
+# --- synth ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SynthParams:
+    preset: Preset = Preset.demo
+    seed: int = 0
+    format: BagFormat = BagFormat.ros1
+    compression: Compression = Compression.bz2
+    duration_s: float | None = None  # None: the preset's flight length
+    topics: dict[str, str] = field(default_factory=dict)  # overrides of DEFAULT_TOPICS
+    types: dict[str, str] = field(default_factory=dict)  # overrides of the message types
+    class_ids: dict[str, int] = field(default_factory=dict)  # overrides of DEFAULT_CLASS_IDS
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        for name, mapping in (("topics", self.topics), ("types", self.types)):
+            if bad := sorted(set(mapping) - set(MODALITIES)):
+                raise ConfigError(f"{name}: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
+        if self.format != BagFormat.ros1 and self.compression != Compression.none:
+            raise ConfigError(f"compression {self.compression} applies to ROS1 bags only; use compression none "
+                             f"with format {self.format}")
+
+
+# --- extract ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExtractParams:
+    topics: dict[str, str | None] = field(default_factory=dict)  # modality -> topic; absent: detect by type
+    required: tuple[str, ...] = ("mid360",)
+    tolerance_ms: dict[str, float] = field(default_factory=lambda: {"avia": 50.0, "radar": 70.0, "gt": 100.0})
+    # Bags whose stem matches with the same `sequence` group belong to one sequence.
+    group_pattern: str = r"^(?P<sequence>.+?)(?:_gt|_groundtruth|_leica|_sensors)?$"
+    drone_pattern: str = r"(?i)(mavic2|mavic3|phantom4|avata|m300|m30)"
+    class_ids: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_CLASS_IDS))
+    on_bad_message: OnBadMessage = OnBadMessage.error
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if bad := sorted(set(self.topics) - set(MODALITIES)):
+            raise ConfigError(f"topics: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
+        if bad := sorted(set(self.required) - set(MODALITIES)):
+            raise ConfigError(f"required: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
+        if self.workers < 1:
+            raise ConfigError("workers must be at least 1")
+
+
+# --- cluster ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BackgroundParams:
+    voxel_m: float = 0.5
+    window_frames: int = 20
+    static_min_fraction: float = 0.5
+    static_min_windows: int = 3
+    ground_z_m: float = -1.5
+    ground_margin_m: float = 0.3
+    max_range_m: float = 90.0
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class HdbscanParams:
+    min_cluster_size: int = 3
+    min_samples: int = 2  # hdbscan-package convention (sklearn's k = this + 1)
+    cluster_selection_epsilon_m: float = 0.5
+    allow_single_cluster: bool = True
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    block_frames: int = 20  # K of the paper
+    gate_m: float = 1.0
+    max_speed_mps: float = 12.0
+    max_gap_frames: int = 2
+    label_distance_m: float = 1.5  # a track is "drone" when its median distance to GT is below this
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    hidden_size: int = 32
+    num_layers: int = 1
+    epochs: int = 40
+    batch_size: int = 64
+    learning_rate: float = 3e-3
+    keep_threshold: float = 0.5
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    background: BackgroundParams = field(default_factory=BackgroundParams)
+    hdbscan: HdbscanParams = field(default_factory=HdbscanParams)
+    tracks: TrackParams = field(default_factory=TrackParams)
+    filter: FilterParams = field(default_factory=FilterParams)
+    lidar_pad: int = 64
+    radar_pad: int = 32
+    radar_max_range_m: float = 80.0  # range gate: the radar's far ghosts (100-400 m) never reach a shard
+    # split -> drone names or sequence-name globs; unmatched sequences go to "other"
+    splits: dict[str, list[str]] = field(default_factory=lambda: {
+        "train": ["mavic2", "mavic3", "phantom4"], "test": ["m300"]})
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if "train" not in self.splits:
+            raise ConfigError("splits needs a 'train' split for the LSTM filter")
+        if self.lidar_pad < 1 or self.radar_pad < 1:
+            raise ConfigError("lidar_pad and radar_pad must be at least 1")
+
+
+# --- train ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """The network's shape (stored beside its weights, nanoGPT-style)."""
+
+    attention: Attention = Attention.paper
+    modalities: Modalities = Modalities.fusion
+    width: int = 256
+    head_hidden: int = 128
+    reduction: int = 4  # channel-attention squeeze factor
+    dropout: float = 0.1
+    scale_m: float = 5.0
+    reference_scale_m: float = 20.0
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    loss: Loss = Loss.smooth_l1
+    smooth_l1_beta: float = 1.0
+    learning_rate: float = 1e-3
+    batch_size: int = 32
+    epochs: int = 50  # Table 1 of the paper
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 2  # fixed, so results do not depend on the machine's core count
+    validation_fraction: float = 0.1
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One trained model: its name (a key of `train.variants`), shape and training values."""
+
+    name: str
+    model: FusionConfig = field(default_factory=FusionConfig)
+    train: TrainParams = field(default_factory=TrainParams)
+
+
+def train_variant(section_values: dict[str, Any], name: str) -> Variant:
+    """`train:` of params.yaml: shared values, with `variants.<name>` overriding them. Every
+    key is a field of FusionConfig or TrainParams."""
+    values = dict(section_values or {})
+    variants = values.pop("variants", None) or {}
+    if not isinstance(variants, dict):
+        raise ConfigError(f"params train.variants: expected a mapping, got {variants!r}")
+    if name not in variants:
+        raise ConfigError(f"params train.variants: no variant {name!r} (variants: {', '.join(sorted(variants))})")
+    model_keys, train_keys = typed.field_names(FusionConfig), typed.field_names(TrainParams)
+    merged: dict[str, tuple[Any, str]] = {}
+    for where, mapping in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
+        if not isinstance(mapping, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {mapping!r}")
+        for key, value in mapping.items():
+            if key not in model_keys and key not in train_keys:
+                raise ConfigError(f"{where}.{key}: unknown key; known keys: {', '.join(model_keys + train_keys)}")
+            merged[key] = (value, f"{where}.{key}")
+    model = typed.with_changes(FusionConfig(), "params train", ConfigError,
+                               **{k: v for k, (v, _) in merged.items() if k in model_keys})
+    train = typed.with_changes(TrainParams(), "params train", ConfigError,
+                               **{k: v for k, (v, _) in merged.items() if k in train_keys})
+    return Variant(name, model, train)
+
+
+# --- score ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KalmanParams:
+    accel_noise_mps2: float = 2.0  # white-acceleration process noise
+    measurement_noise_m: float = 0.3
+    gate_chi2: float = 11.34  # Mahalanobis gate on the innovation (chi-square, 3 dof, 99 %)
+    max_coast_s: float = 2.0  # without an update for this long the track restarts on the best candidate
+    init_velocity_std_mps: float = 3.0
+
+
+@dataclass(frozen=True)
+class ScoreParams:
+    main: str = "fusion_paper"
+    split: str = "test"
+    outlier_jump_m: float = 2.0
+    smoothing_window: int = 5
+    kalman: KalmanParams = field(default_factory=KalmanParams)
+
+
+# --- loading ----------------------------------------------------------------------------------
+
+SECTIONS: dict[str, type] = {"synth": SynthParams, "extract": ExtractParams, "cluster": ClusterParams,
+                             "score": ScoreParams}
+
+
+def section(name: str, values: Any, **overrides: Any) -> Any:
+    """The dataclass of params section `name`; `overrides` (command-line options) replace
+    keys of the mapping before the checks, so they are checked the same way."""
+    if values is not None and not isinstance(values, dict):
+        raise ConfigError(f"params {name}: expected a mapping, got {values!r}")
+    merged = {**(values or {}), **{k: v for k, v in overrides.items() if v is not None}}
+    return typed.build(SECTIONS[name], merged, f"params {name}", ConfigError)
+
+
+def fingerprint(params: Any, ignore: tuple[str, ...] = ("workers",)) -> str:
+    """16 hex digits over every value that can change an output (`workers` never does)."""
+    content = {k: v for k, v in typed.plain(params).items() if k not in ignore}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]

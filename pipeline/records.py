@@ -1,0 +1,368 @@
+"""Typed records: what each stage reports, and the JSON artefacts it writes.
+
+A record is a frozen dataclass; `to_json` gives the file's exact text (sorted keys, so the
+same content gives the same bytes) and `from_json` reads it back with the same checks as
+params (an unexpected key or a wrong type is a `FormatError` naming the file and key).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from pipeline import typed
+from pipeline.errors import FormatError
+
+R = TypeVar("R", bound="Record")
+
+
+class Record:
+    def to_json(self) -> str:
+        return json.dumps(typed.plain(self), indent=2, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json(cls: type[R], text: str, where: str) -> R:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise FormatError(f"{where}: not valid JSON ({err})") from err
+        return typed.build(cls, data, where, FormatError)
+
+
+# --- synth ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FlightRecord(Record):
+    name: str
+    drone: str
+    class_id: int
+    split: str
+    duration_s: float
+    seed: int
+    flight_index: int
+    files: dict[str, str]  # relative path -> sha256
+
+
+@dataclass(frozen=True)
+class SynthManifest(Record):
+    generator: str
+    preset: str
+    seed: int
+    format: str
+    compression: str
+    topics: dict[str, str]
+    types: dict[str, str]
+    class_ids: dict[str, int]
+    flights: list[FlightRecord]
+
+    @property
+    def files(self) -> dict[str, str]:
+        return {name: digest for f in self.flights for name, digest in f.files.items()}
+
+    def lines(self) -> list[str]:
+        return [f"{f.name}: {f.drone} (class {f.class_id}, {f.split}), {len(f.files)} files" for f in self.flights]
+
+
+# --- extract ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StreamStats(Record):
+    frames: int
+    out_of_order: int  # messages whose stamp is earlier than the one before them
+    duplicate_stamps: int  # repeats of an earlier stamp (the first is kept)
+
+
+@dataclass
+class DecodeCounts(Record):
+    """What one decode job saw, per modality (summed over the jobs of a sequence)."""
+
+    messages: dict[str, int] = field(default_factory=dict)
+    rows_total: dict[str, int] = field(default_factory=dict)
+    rows_zero: dict[str, int] = field(default_factory=dict)  # Livox's (0, 0, 0) "no return" rows
+    rows_nonfinite: dict[str, int] = field(default_factory=dict)
+    bad_messages: dict[str, int] = field(default_factory=dict)  # skipped (on_bad_message: skip)
+    stamp_from_bag_time: dict[str, int] = field(default_factory=dict)  # header.stamp was unset
+
+    def add(self, name: str, modality: str, n: int = 1) -> None:
+        counter: dict[str, int] = getattr(self, name)
+        counter[modality] = counter.get(modality, 0) + n
+
+    def merge(self, other: DecodeCounts) -> None:
+        for name in typed.field_names(DecodeCounts):
+            for modality, n in getattr(other, name).items():
+                self.add(name, modality, n)
+
+
+@dataclass(frozen=True)
+class InputFile(Record):
+    name: str
+    size_bytes: int
+
+
+@dataclass(frozen=True)
+class AlignmentStats(Record):
+    """How the other modalities matched the reference frames of one sequence."""
+
+    rows: int
+    streams: dict[str, StreamStats]
+    matched_rows: dict[str, int]
+    unmatched_rows: dict[str, int]
+    offset_abs_ms: dict[str, dict[str, float]]  # modality -> p50 / p90 / p99 / p100
+
+
+@dataclass(frozen=True)
+class SequenceSummary(Record):
+    """`<sequence>.summary.json`, beside the extracted file."""
+
+    sequence: str
+    drone: str | None
+    class_id: int
+    sources: list[str]
+    rows: int
+    streams: dict[str, StreamStats]
+    matched_rows: dict[str, int]
+    unmatched_rows: dict[str, int]
+    offset_abs_ms: dict[str, dict[str, float]]
+    messages: dict[str, int]
+    rows_total: dict[str, int]
+    dropped_zero_rows: dict[str, int]
+    dropped_nonfinite_rows: dict[str, int]
+    bad_messages_skipped: dict[str, int]
+    stamp_from_bag_time: dict[str, int]
+    inputs: list[InputFile]  # names and sizes: a rerun skips the sequence when they are unchanged
+    params: str  # fingerprint of the extract params
+
+
+@dataclass(frozen=True)
+class SequenceBrief(Record):
+    rows: int
+    matched_rows: dict[str, int]
+    offset_abs_ms: dict[str, dict[str, float]]
+    streams: dict[str, StreamStats]
+    bad_messages_skipped: dict[str, int]
+
+
+@dataclass(frozen=True)
+class ExtractRunSummary(Record):
+    """`extract_summary.json`, written last: `cluster` reads only the sequences it lists."""
+
+    sequences: list[str]
+    rows: int
+    per_sequence: dict[str, SequenceBrief]
+
+
+@dataclass(frozen=True)
+class ExtractSummary:
+    run: ExtractRunSummary
+    skipped_already_done: list[str]
+
+    def lines(self) -> list[str]:
+        out = []
+        for name in self.run.sequences:
+            s = self.run.per_sequence[name]
+            note = " (already done)" if name in self.skipped_already_done else ""
+            out.append(f"{name}: {s.rows} rows, matched {s.matched_rows}{note}")
+        return out
+
+
+# --- cluster ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FilterMetrics(Record):
+    tracks: int
+    positives: int
+    tp: int
+    fp: int
+    fn: int
+    precision: float
+    recall: float
+    f1: float
+
+
+@dataclass
+class Overflow(Record):
+    lidar: int = 0  # frames whose LiDAR cloud exceeded lidar_pad
+    radar: int = 0
+    clusters: int = 0  # frames with more kept clusters than MAX_CLUSTERS
+    radar_range_gated: int = 0  # radar points beyond radar_max_range_m
+
+
+@dataclass(frozen=True)
+class SequenceClusterStats(Record):
+    frames: int
+    points_raw: int
+    points_foreground: int
+    static_voxels: int
+    clusters: int
+    clusters_per_frame: float
+    frames_with_gt: int
+    frames_drone_cluster_found: int
+    tracks: int
+    tracks_drone: int
+    tracks_unlabelled: int
+
+
+@dataclass(frozen=True)
+class SplitSequenceStats(SequenceClusterStats):
+    split: str = ""
+
+
+@dataclass(frozen=True)
+class ShardEntry(Record):
+    path: str
+    rows: int
+    sha256: str
+    sequence: str
+    split: str
+
+
+@dataclass(frozen=True)
+class SchemaField(Record):
+    name: str
+    type: str
+
+
+@dataclass(frozen=True)
+class FilterRecord(Record):
+    files: dict[str, str]
+    metrics: dict[str, FilterMetrics]
+
+
+@dataclass(frozen=True)
+class ShardManifest(Record):
+    """`data/shards/manifest.json`: written last, so its presence means the shards are whole."""
+
+    format: str
+    format_version: int
+    schema: list[SchemaField]
+    lidar_pad: int
+    radar_pad: int
+    max_clusters: int
+    params: dict[str, Any]  # the cluster params (workers: null, it never changes an output)
+    params_hash: str
+    inputs: dict[str, str]  # extracted file name -> sha256
+    splits: dict[str, str]  # sequence -> split
+    shards: list[ShardEntry]
+    overflow: Overflow
+    filter: FilterRecord
+
+
+@dataclass(frozen=True)
+class ClusterSummary(Record):
+    """`metrics/cluster.json`."""
+
+    filter: dict[str, FilterMetrics]
+    overflow: Overflow
+    sequences: dict[str, SplitSequenceStats]
+    shards: int
+    samples: int
+
+    def lines(self) -> list[str]:
+        test = self.filter.get("test")
+        quality = (f"precision {test.precision}, recall {test.recall}, F1 {test.f1}" if test else "no test tracks")
+        return [f"{self.samples} samples in {self.shards} shards; filter on test: {quality}; "
+                f"overflow {typed.plain(self.overflow)}"]
+
+
+# --- train ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpochRecord(Record):
+    epoch: int
+    train_loss: float
+    val_rmse_m: float
+
+
+@dataclass(frozen=True)
+class ModelRecord(Record):
+    """`data/models/<variant>/config.json`: what built the weights beside it."""
+
+    variant: str
+    model: dict[str, Any]
+    train: dict[str, Any]
+    shard_manifest_sha256: str
+
+
+@dataclass(frozen=True)
+class TrainSummary(Record):
+    variant: str
+    samples: int
+    final: EpochRecord | None
+    files: dict[str, str]
+
+    def lines(self) -> list[str]:
+        final = typed.plain(self.final) if self.final else {}
+        return [f"{self.variant}: {self.samples} training samples, final {final}"]
+
+
+# --- score ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrajectoryMetrics(Record):
+    position_rmse_m: float
+    velocity_rmse_mps: float
+    pose_mse_m2: float
+    samples: int
+
+
+@dataclass(frozen=True)
+class MethodMetrics(Record):
+    overall: TrajectoryMetrics
+    per_sequence: dict[str, TrajectoryMetrics]
+
+
+@dataclass(frozen=True)
+class Coverage(Record):
+    samples: int
+    with_ground_truth: int
+    with_points: int
+    positions_from_track_fill: int  # frames with no points, positioned by interpolating the track
+    baseline_initialised: int
+
+
+@dataclass(frozen=True)
+class VariantInfo(Record):
+    model: dict[str, Any]
+    loss: str
+
+
+@dataclass(frozen=True)
+class ScoreSummary(Record):
+    """`metrics/score.json`."""
+
+    split: str
+    main: str
+    coverage: Coverage
+    results: dict[str, dict[str, TrajectoryMetrics]]  # method -> post-processing -> pooled
+    per_sequence: dict[str, dict[str, dict[str, TrajectoryMetrics]]]
+    variants: dict[str, VariantInfo]
+
+
+# --- info -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TopicReport(Record):
+    topic: str
+    type: str
+    count: int
+    rate_hz: float
+    modality: str  # what extract would map it to, "-" for none
+
+
+@dataclass(frozen=True)
+class BagReport(Record):
+    path: str
+    format: str
+    compression: str
+    start_ns: int
+    end_ns: int
+    duration_s: float
+    messages: int
+    topics: list[TopicReport]

@@ -1,0 +1,33 @@
+"""The LSTM cluster filter on disk: `data/shards/filter/` (weights + config + test metrics).
+
+Written by `cluster` beside the shards it filtered; safetensors, config in the metadata too.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline import typed
+from pipeline.cluster.lstm_filter import ClusterLSTM, config_dict
+from pipeline.config import FilterParams
+from pipeline.records import FilterMetrics
+from pipeline.schema import FILTER_CONFIG, FILTER_WEIGHTS
+from stages.formats.atomic import atomic_path, sha256_file, write_bytes_atomic
+
+
+def save_filter(model: ClusterLSTM, directory: Path, params: FilterParams, test_metrics: FilterMetrics | None
+                ) -> dict[str, str]:
+    """The LSTM filter's weights and config (+ its test metrics); returns their sha256."""
+    from safetensors.torch import save_file
+
+    directory.mkdir(parents=True, exist_ok=True)
+    weights = directory / FILTER_WEIGHTS
+    with atomic_path(weights) as tmp:
+        tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
+        save_file(tensors, str(tmp), metadata={"config": json.dumps(config_dict(params), sort_keys=True)})
+    config = directory / FILTER_CONFIG
+    metrics = typed.plain(test_metrics) if test_metrics else {}
+    write_bytes_atomic(config, (json.dumps({"config": config_dict(params), "test_metrics": metrics},
+                                           indent=2, sort_keys=True) + "\n").encode())
+    return {p.name: sha256_file(p) for p in (weights, config)}

@@ -1,0 +1,71 @@
+"""A trained fusion-network variant on disk: `data/models/<variant>/`.
+
+Weights are safetensors (no pickle from data) with their config in the metadata as well as
+beside them in JSON, so a directory is never a set of weights without the shape that built
+them. The directory is written whole (temporary directory, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from pipeline import typed
+from pipeline.config import Variant
+from pipeline.errors import FormatError
+from pipeline.model import FusionNet
+from pipeline.records import EpochRecord, ModelRecord
+from pipeline.schema import MODEL_CONFIG, MODEL_CURVE, MODEL_CURVE_PLOT, MODEL_WEIGHTS
+from stages.formats.atomic import atomic_path, sha256_file
+
+RETRAIN = "retrain it with `mmaud-pipe train`"
+
+
+def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Contiguous tensors, as safetensors wants them."""
+    return {k: v.contiguous() for k, v in model.state_dict().items()}
+
+
+def save_model(model: FusionNet, variant: Variant, manifest_sha256: str, curve: list[EpochRecord],
+               curve_png: bytes, model_dir: Path) -> dict[str, str]:
+    """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
+    pairs new weights with an old config. Returns the sha256 of weights and config."""
+    from safetensors.torch import save_file
+
+    record = ModelRecord(variant=variant.name, model=typed.plain(variant.model), train=typed.plain(variant.train),
+                         shard_manifest_sha256=manifest_sha256)
+    text = record.to_json()
+    with atomic_path(model_dir) as tmp:
+        tmp.mkdir()
+        save_file(state(model), str(tmp / MODEL_WEIGHTS),
+                  metadata={"config": json.dumps(typed.plain(record), sort_keys=True)})
+        (tmp / MODEL_CONFIG).write_text(text)
+        (tmp / MODEL_CURVE).write_text(json.dumps([typed.plain(c) for c in curve], indent=1) + "\n")
+        (tmp / MODEL_CURVE_PLOT).write_bytes(curve_png)
+    return {n: sha256_file(model_dir / n) for n in (MODEL_WEIGHTS, MODEL_CONFIG)}
+
+
+def is_model_dir(path: Path) -> bool:
+    return (path / MODEL_CONFIG).exists()
+
+
+def load_model(model_dir: Path) -> tuple[FusionNet, ModelRecord]:
+    """Weights + the config that built them, in eval mode."""
+    from safetensors.torch import load_file
+
+    from pipeline.config import FusionConfig
+
+    where = str(model_dir / MODEL_CONFIG)
+    try:
+        record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
+        config = typed.build(FusionConfig, record.model, f"{where}: model", FormatError)
+        model = FusionNet(config)
+        model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
+    except FormatError as err:
+        raise FormatError(f"{err}; {RETRAIN}") from err
+    except (OSError, RuntimeError, ValueError) as err:
+        raise FormatError(f"{model_dir}: cannot load the model ({type(err).__name__}: {err}); {RETRAIN}") from err
+    model.eval()
+    return model, record

@@ -1,1 +1,0 @@
-"""File formats at the boundary: bags in and out, atomic writes, Parquet."""
