@@ -3,6 +3,7 @@ sequence (int64 nanoseconds throughout)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -29,7 +30,8 @@ def order_stream(stamps_ns: np.ndarray) -> StreamOrder:
     return StreamOrder(order[first], out_of_order, int((~first).sum()))
 
 
-class Match(NamedTuple):
+@dataclass(frozen=True)
+class Match:
     index: np.ndarray  # (R,) int64 index into the candidate stamps, -1 where none is within tolerance
     offset_ns: np.ndarray  # (R,) int64 candidate - reference, 0 where unmatched
 

@@ -33,16 +33,14 @@ INTENSITY_FIELDS = ("intensity", "reflectivity", "i")
 DOPPLER_CHANNELS = ("doppler", "velocity", "radial_velocity")
 
 # Livox CustomPoint: offset_time u32, x y z f32, reflectivity u8, tag u8, line u8.
-LIVOX_POINT_ROS1 = np.dtype(
-    {"names": ["offset_time", "x", "y", "z", "reflectivity", "tag", "line"],
-     "formats": ["<u4", "<f4", "<f4", "<f4", "u1", "u1", "u1"],
-     "offsets": [0, 4, 8, 12, 16, 17, 18], "itemsize": 19}
-)
+_LIVOX_NAMES = ["offset_time", "x", "y", "z", "reflectivity", "tag", "line"]
+_LIVOX_FORMATS = ["<u4", "<f4", "<f4", "<f4", "u1", "u1", "u1"]
+_LIVOX_OFFSETS = [0, 4, 8, 12, 16, 17, 18]
+LIVOX_POINT_ROS1 = np.dtype({"names": _LIVOX_NAMES, "formats": _LIVOX_FORMATS, "offsets": _LIVOX_OFFSETS,
+                             "itemsize": 19})
 # CDR aligns each element's leading u32 to 4 bytes: a 20-byte stride.
-LIVOX_POINT_CDR = np.dtype(
-    {"names": LIVOX_POINT_ROS1.names, "formats": [LIVOX_POINT_ROS1.fields[n][0] for n in LIVOX_POINT_ROS1.names],
-     "offsets": [LIVOX_POINT_ROS1.fields[n][1] for n in LIVOX_POINT_ROS1.names], "itemsize": 20}
-)
+LIVOX_POINT_CDR = np.dtype({"names": _LIVOX_NAMES, "formats": _LIVOX_FORMATS, "offsets": _LIVOX_OFFSETS,
+                            "itemsize": 20})
 
 # livox_ros_driver2's PointCloud2 layout (point_step 26, unaligned).
 LIVOX2_POINTCLOUD2_FIELDS: tuple[tuple[str, int, str], ...] = (
@@ -154,8 +152,10 @@ def decode_pointcloud2(msg: Any) -> Cloud:
     intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
     doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
     doppler = points[doppler_name] if doppler_name else np.zeros(0, np.float32)
-    x_off = dtype.fields["x"][1]
-    if all(dtype.fields[a][0] == np.dtype("<f4") and dtype.fields[a][1] == x_off + 4 * i
+    layout = dtype.fields
+    assert layout is not None  # a structured dtype from `fields`
+    x_off = layout["x"][1]
+    if all(layout[a][0] == np.dtype("<f4") and layout[a][1] == x_off + 4 * i
            for i, a in enumerate("xyz")):
         xyz = _xyz_block(packed.reshape(height * width, point_step), x_off)  # the common layout
     else:

@@ -3,12 +3,15 @@ tensors with padding masks (what train and score read)."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import torch
 
+from pipeline import typed
 from pipeline.padding import mask
 from pipeline.schema import MAX_CLUSTERS
 
@@ -48,13 +51,16 @@ class SampleBatch:
     def __len__(self) -> int:
         return len(self.stamp_ns)
 
+
     def select(self, index: np.ndarray | torch.Tensor) -> SampleBatch:
         idx = torch.as_tensor(index)
         np_idx = idx.numpy()
-        return SampleBatch(
-            *(getattr(self, f)[idx] for f in ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler",
-                                               "target", "gt_valid", "clusters", "cluster_count")),
-            self.stamp_ns[np_idx], self.gt_stamp_ns[np_idx], self.sequence[np_idx], self.class_id[np_idx])
+        picked: dict[str, Any] = {f.name: getattr(self, f.name)[idx if f.name in TENSOR_FIELDS else np_idx]
+                                  for f in dataclasses.fields(self)}
+        return SampleBatch(**picked)
+
+
+TENSOR_FIELDS = frozenset(name for name, hint in typed.hints(SampleBatch).items() if hint is torch.Tensor)
 
 
 def _fixed_binary(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
@@ -87,12 +93,10 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
 
 
 def concat(batches: list[SampleBatch]) -> SampleBatch:
-    fields = ("lidar", "lidar_mask", "radar", "radar_mask", "radar_doppler", "target", "gt_valid", "clusters",
-              "cluster_count")
-    tensors = [torch.cat([getattr(b, f) for b in batches]) for f in fields]
-    names = ("stamp_ns", "gt_stamp_ns", "sequence", "class_id")
-    arrays = [np.concatenate([getattr(b, f) for b in batches]) for f in names]
-    return SampleBatch(*tensors, *arrays)
+    joined: dict[str, Any] = {
+        f.name: (torch.cat if f.name in TENSOR_FIELDS else np.concatenate)([getattr(b, f.name) for b in batches])
+        for f in dataclasses.fields(SampleBatch)}
+    return SampleBatch(**joined)
 
 
 class ShardDataset(torch.utils.data.Dataset):

@@ -13,7 +13,6 @@ import types
 import typing
 from collections.abc import Mapping
 from enum import Enum
-from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar, Union
 
@@ -23,13 +22,17 @@ T = TypeVar("T")
 ErrorType = type[PipelineError]
 
 
-@cache
-def hints(cls: type) -> dict[str, Any]:
-    """Resolved type hints of a dataclass (postponed annotations included)."""
-    return typing.get_type_hints(cls)
+_HINTS: dict[Any, dict[str, Any]] = {}
 
 
-def field_names(cls: type) -> tuple[str, ...]:
+def hints(cls: Any) -> dict[str, Any]:
+    """Resolved type hints of a dataclass (postponed annotations included), cached."""
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def field_names(cls: Any) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
 
 
@@ -120,7 +123,7 @@ def build(cls: type[T], data: Any, where: str, error: ErrorType) -> T:
         raise error(f"{where}.{unknown[0]}: unknown key; known keys: {', '.join(known)}")
     field_hints = hints(cls)
     values = {key: convert(value, field_hints[key], f"{where}.{key}", error) for key, value in data.items()}
-    missing = [f.name for f in dataclasses.fields(cls) if f.name not in values
+    missing = [f.name for f in dataclasses.fields(cls) if f.name not in values  # type: ignore[arg-type]
                and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
     if missing:
         raise error(f"{where}.{missing[0]}: required key is missing")

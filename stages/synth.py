@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline.config import BagFormat, Compression, SynthParams
 from pipeline.errors import ConfigError
 from pipeline.records import FlightRecord, SynthManifest
-from pipeline.rosmsg import normalize_msgtype
+from pipeline.rosmsg import Serialization, normalize_msgtype
 from pipeline.schema import CLOUD_MODALITIES, GT_BAG_SUFFIX, SYNTH_MANIFEST
 from pipeline.synth.config import MessageTypes, Topics, WorldConfig, preset_config
 from pipeline.synth.messages import serialize_frame
@@ -55,7 +55,7 @@ def write_flight(job: FlightJob, ticker: Ticker) -> FlightRecord:
     world = job.world
     sim = FlightSim(world, job.index)
     flight = sim.flight
-    serialization = "ros1" if job.fmt == BagFormat.ros1 else "cdr"
+    serialization: Serialization = "ros1" if job.fmt == BagFormat.ros1 else "cdr"
     files: dict[str, str] = {}
     for stem, modalities in ((flight.name, CLOUD_MODALITIES), (flight.name + GT_BAG_SUFFIX, ("gt",))):
         topics = {getattr(world.topics, m): getattr(world.types, m) for m in modalities}

@@ -166,7 +166,7 @@ def test_verify_passes_and_names_each_difference(small_shards, tmp_path):
     data[len(data) // 2] ^= 0xFF
     shard.write_bytes(bytes(data))
     result = runner.invoke(app, ["verify", str(flipped)])
-    assert result.exit_code != 0 and shard.name in result.stderr and "sha256" in result.stderr
+    assert result.exit_code == FormatError.exit_code and shard.name in result.stderr and "sha256" in result.stderr
     missing = _copy(small_shards, tmp_path / "missing")
     gone = sorted(missing.rglob("*.parquet"))[0]
     gone.unlink()

@@ -17,6 +17,9 @@ from pipeline.records import FilterMetrics
 class ClusterLSTM(nn.Module):
     """LSTM(9 -> hidden, layers) over a track, last hidden state -> 2 logits."""
 
+    feature_mean: torch.Tensor  # (9,) buffers: the training tracks' feature statistics
+    feature_std: torch.Tensor
+
     def __init__(self, hidden_size: int, num_layers: int) -> None:
         super().__init__()
         self.lstm = nn.LSTM(FEATURE_DIM, hidden_size, num_layers=num_layers, batch_first=True)

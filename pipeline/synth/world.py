@@ -12,7 +12,6 @@ import heapq
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import NamedTuple
 
 import numpy as np
 
@@ -41,7 +40,8 @@ class Source(IntEnum):
     multipath = 11
 
 
-class Frame(NamedTuple):
+@dataclass(frozen=True)
+class Frame:
     modality: str
     index: int
     stamp_ns: int  # header.stamp, the sensor's own clock

@@ -14,7 +14,6 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Reader as Ros1Reader
@@ -28,7 +27,8 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.rosmsg import Serialization, normalize_msgtype, typestore
 
 
-class TopicInfo(NamedTuple):
+@dataclass(frozen=True)
+class TopicInfo:
     topic: str
     msgtype: str
     count: int
@@ -165,16 +165,16 @@ def _iter_messages(source: BagSource, topics: list[str], start_ns: int | None, s
         from mcap.reader import make_reader
 
         with source.path.open("rb") as fh:
-            reader = make_reader(fh)
-            for _schema, channel, message in reader.iter_messages(topics=sorted(wanted), start_time=start_ns,
+            mcap_reader = make_reader(fh)
+            for _schema, channel, message in mcap_reader.iter_messages(topics=sorted(wanted), start_time=start_ns,
                                                                   end_time=stop_ns):
                 yield channel.topic, message.log_time, bytes(message.data)
         return
-    with AnyReader([source.path]) as reader:
-        conns = [c for c in reader.connections if c.topic in wanted]
+    with AnyReader([source.path]) as any_reader:
+        conns = [c for c in any_reader.connections if c.topic in wanted]
         if not conns:
             return
-        for conn, time_ns, raw in reader.messages(conns, start=start_ns, stop=stop_ns):
+        for conn, time_ns, raw in any_reader.messages(conns, start=start_ns, stop=stop_ns):
             yield conn.topic, time_ns, raw
 
 
