@@ -27,7 +27,8 @@ cluster:
   lidar_pad: 64
   radar_pad: 32
   radar_max_range_m: 80.0
-  splits: {train: [mavic2, mavic3, phantom4], test: [m300]}
+  # split -> drone types or sequence-name globs, first match wins; val = held-out training flight(s)
+  splits: {val: [2023-08-24-13-26-37_mavic3], train: [mavic2, mavic3, phantom4], test: [m300]}
   workers: 2
   background: {voxel_m: 0.5, window_frames: 20, static_min_fraction: 0.5, static_min_windows: 3,
                ground_z_m: -1.5, ground_margin_m: 0.3, max_range_m: 90.0, enabled: true}

@@ -27,9 +27,14 @@ needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),
                                   reason="Debian python3-rosbag not installed (scripts/setup.sh installs it)")
 
 
+def _one_flight_per_type(world):
+    """The demo's first four flights: mavic2 (far), mavic3 and phantom4 (near), m300 (mid)."""
+    return replace(world, flights=world.flights[:4])
+
+
 def tiny_world(seed: int = 0, duration_s: float = 6.0):
     """The demo world, shorter and sparser, for fast tests (2 s GT gap kept)."""
-    world = preset_config(Preset.demo, seed=seed, duration_s=duration_s)
+    world = _one_flight_per_type(preset_config(Preset.demo, seed=seed, duration_s=duration_s))
     lidar = replace(world.lidar, mid360_rows=96 * 20, avia_rows=1200)
     gt = replace(world.gt, start_delay_s=0.8, end_early_s=0.6, gap_s=1.0)
     return replace(world, lidar=lidar, gt=gt)
@@ -60,7 +65,7 @@ def clean_dir(tmp_path) -> Path:
 
 def small_world(seed: int = 0, duration_s: float = 8.0):
     """Demo density and distances (the drone forms Mid-360 clusters), short flights."""
-    world = preset_config(Preset.demo, seed=seed, duration_s=duration_s)
+    world = _one_flight_per_type(preset_config(Preset.demo, seed=seed, duration_s=duration_s))
     gt = replace(world.gt, start_delay_s=0.8, end_early_s=0.6, gap_s=1.0)
     return replace(world, lidar=replace(world.lidar, avia_rows=1200), gt=gt)
 

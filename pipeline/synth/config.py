@@ -140,6 +140,7 @@ _DAY0_NS = 1_692_846_880 * 1_000_000_000  # 2023-08-24, the MMAUD V1 recording d
 
 def _flights(duration_s: float, distance_m: tuple[float, float], height_m: tuple[float, float]
              ) -> tuple[FlightConfig, ...]:
+    """One flight per drone type, all in the same range band (the `full` benchmark preset)."""
     plan = [("11-14-40", "mavic2", "train"), ("11-31-05", "mavic3", "train"),
             ("11-52-17", "phantom4", "train"), ("12-20-44", "m300", "test")]
     return tuple(
@@ -150,15 +151,43 @@ def _flights(duration_s: float, distance_m: tuple[float, float], height_m: tuple
     )
 
 
-def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
-    """`demo`: four 60 s flights at half Mid-360 / quarter Avia row density (fast to write).
-    `full`: real density (19,968 / 24,000 rows) and 180 s flights, for benchmarks.
+# Range bands (horizontal distance of the flight centre, height above the sensor), after
+# MMAUD.md: drones 2 m to ~100 m away, V1 flights mostly below 30 m, challenge labels 5-19 m
+# out and 8-16 m up. The near band puts the drone above the Mid-360's 52 deg ceiling at
+# times (only the upward-looking Avia and radar see it there).
+NEAR = ((3.0, 8.0), (2.0, 8.0))
+MID = ((8.0, 20.0), (4.0, 12.0))
+FAR = ((14.0, 30.0), (6.0, 16.0))
 
-    Demo flights swing between ~5 and ~30 m: at half density the Mid-360 forms a drone
-    cluster only in the near part (hits ~ density x area / range^2) and mostly misses it
-    farther out, as in MMAUD, so the radar has to carry the far part.
+# The demo: every training type flown near and far, one held-out validation flight, and
+# three held-out M300 test flights (near, mid, far). The first four keep their names.
+DEMO_PLAN = (
+    ("11-14-40", "mavic2", "train", FAR), ("11-31-05", "mavic3", "train", NEAR),
+    ("11-52-17", "phantom4", "train", NEAR), ("12-20-44", "m300", "test", MID),
+    ("13-05-12", "mavic2", "train", NEAR), ("13-26-37", "mavic3", "val", MID),
+    ("13-48-03", "phantom4", "train", FAR), ("14-10-55", "m300", "test", NEAR),
+    ("14-33-21", "m300", "test", FAR),
+)
+
+
+def demo_flights(duration_s: float) -> tuple[FlightConfig, ...]:
+    return tuple(
+        FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split, duration_s=duration_s,
+                     start_ns=_DAY0_NS + i * 3_600_000_000_000, distance_m=distance, height_m=height)
+        for i, (clock, drone, split, (distance, height)) in enumerate(DEMO_PLAN)
+    )
+
+
+def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
+    """`demo`: nine 40 s flights (`DEMO_PLAN`) at half Mid-360 / quarter Avia row density, so
+    the whole demo pipeline runs in minutes. `full`: real density (19,968 / 24,000 rows), four
+    180 s flights, for benchmarks.
+
+    At half density the Mid-360 forms a drone cluster only in the near part (hits ~ density x
+    area / range^2) and mostly misses it farther out, as in MMAUD, so the radar has to carry
+    the far part.
     """
     if preset == Preset.demo:
         lidar = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
-        return WorldConfig(flights=_flights(duration_s or 60.0, (8.0, 20.0), (4.0, 12.0)), seed=seed, lidar=lidar)
+        return WorldConfig(flights=demo_flights(duration_s or 40.0), seed=seed, lidar=lidar)
     return WorldConfig(flights=_flights(duration_s or 180.0, (4.0, 24.0), (3.0, 14.0)), seed=seed)
