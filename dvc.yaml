@@ -54,6 +54,8 @@ stages:
       - extract.drone_pattern
       - extract.class_ids
       - extract.on_bad_message
+      - extract.gt_mode
+      - extract.gt_max_gap_ms
     outs:
       - data/extracted
 
@@ -128,6 +130,7 @@ stages:
         - train.seed
         - train.device
         - train.threads
+        - train.validation_split
         - train.scale_m
         - train.dropout
         - train.variants.${key}
@@ -154,7 +157,9 @@ stages:
       - pipeline/train.py
       - pipeline/evaluate.py
       - pipeline/metrics.py
-      - pipeline/tracking.py
+      - pipeline/postprocess.py
+      - pipeline/baseline.py
+      - pipeline/kalman.py
       - stages/cli.py
       - stages/params.py
       - stages/formats/atomic.py

@@ -21,6 +21,8 @@ extract:
   drone_pattern: '(?i)(mavic2|mavic3|phantom4|avata|m300|m30)'
   class_ids: {mavic2: 0, mavic3: 1, phantom4: 2, avata: 3, m300: 4}
   on_bad_message: error
+  gt_mode: interpolate  # or nearest (within tolerance_ms.gt)
+  gt_max_gap_ms: 250.0
   workers: 2
 
 cluster:
@@ -45,6 +47,7 @@ train:
   seed: 0
   device: cpu
   threads: 2
+  validation_split: val  # held-out flights; the epoch with the lowest RMSE on them is kept
   scale_m: 5.0
   dropout: 0.1
   variants:
@@ -57,7 +60,11 @@ train:
 score:
   main: fusion_paper
   split: test
+  prior_split: train
   outlier_jump_m: 2.0
   smoothing_window: 5
-  kalman: {accel_noise_mps2: 2.0, measurement_noise_m: 0.3, gate_chi2: 11.34, max_coast_s: 2.0,
-           init_velocity_std_mps: 3.0}
+  track_loss_m: 2.0
+  kalman: {accel_noise_mps2: 2.0, cluster_noise_m: 0.3, avia_noise_m: 0.5, gate_chi2: 11.34,
+           init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
+           nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
+  bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}

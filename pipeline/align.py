@@ -8,6 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pipeline.config import GtMode
 from pipeline.errors import InputError
 from pipeline.records import AlignmentStats, StreamStats
 
@@ -113,3 +114,75 @@ def alignment_stats(alignment: SequenceAlignment, reference: str = "mid360") -> 
         unmatched_rows={m: int((~v).sum()) for m, v in valid.items()},
         offset_abs_ms={m: offset_percentiles_ms(alignment.matches[m].offset_ns, valid[m])
                        for m in alignment.matches if m != reference})
+
+
+# --- ground truth at the reference stamps --------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TruthAtStamps:
+    xyz_m: np.ndarray  # (R, 3) float64, NaN where invalid
+    velocity_mps: np.ndarray  # (R, 3) float64, NaN where unknown
+    valid: np.ndarray  # (R,) bool: a position is known at the stamp
+    interpolated_rows: int  # rows whose truth lies strictly between two samples
+
+
+def sample_velocities(stamps_ns: np.ndarray, xyz_m: np.ndarray, max_gap_ns: int) -> np.ndarray:
+    """(S, 3) velocity at each ground-truth sample: central difference over its neighbours,
+    one-sided where only one neighbour lies within `max_gap_ns`, NaN for an isolated sample."""
+    t = np.asarray(stamps_ns, np.int64)
+    out = np.full((len(t), 3), np.nan)
+    if len(t) < 2:
+        return out
+    dt = np.diff(t)
+    ok = dt <= max_gap_ns  # segment i joins samples i and i+1
+    slope = np.diff(xyz_m, axis=0) / (dt / 1e9)[:, None]
+    has_prev = np.concatenate([[False], ok])
+    has_next = np.concatenate([ok, [False]])
+    both = has_prev & has_next
+    idx = np.flatnonzero(both)
+    out[idx] = (xyz_m[idx + 1] - xyz_m[idx - 1]) / ((t[idx + 1] - t[idx - 1]) / 1e9)[:, None]
+    only_next = np.flatnonzero(has_next & ~has_prev)
+    out[only_next] = slope[only_next]
+    only_prev = np.flatnonzero(has_prev & ~has_next)
+    out[only_prev] = slope[only_prev - 1]
+    return out
+
+
+def truth_at_stamps(reference_ns: np.ndarray, gt_ns: np.ndarray, gt_xyz_m: np.ndarray, mode: GtMode,
+                    max_gap_ns: int, tolerance_ns: int) -> TruthAtStamps:
+    """Ground truth (sorted unique stamps) at each reference stamp, with its velocity.
+
+    interpolate: linear between the samples around the stamp when they are at most
+    `max_gap_ns` apart (a stamp exactly on a sample takes it); nothing beyond the ends or
+    across a longer gap. nearest: the nearest sample within `tolerance_ns`. Velocities
+    come from the samples (`sample_velocities`), interpolated the same way.
+    """
+    ref = np.asarray(reference_ns, np.int64)
+    gt_ns = np.asarray(gt_ns, np.int64)
+    n = len(ref)
+    xyz, vel, valid = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.zeros(n, bool)
+    if len(gt_ns) == 0:
+        return TruthAtStamps(xyz, vel, valid, 0)
+    sample_vel = sample_velocities(gt_ns, gt_xyz_m, max_gap_ns)
+    if mode == GtMode.nearest:
+        match = nearest(ref, gt_ns, tolerance_ns)
+        valid = match.index >= 0
+        xyz[valid], vel[valid] = gt_xyz_m[match.index[valid]], sample_vel[match.index[valid]]
+        return TruthAtStamps(xyz, vel, valid, 0)
+    left = np.searchsorted(gt_ns, ref, side="right") - 1
+    on_sample = (left >= 0) & (gt_ns[np.maximum(left, 0)] == ref)
+    right = np.minimum(left + 1, len(gt_ns) - 1)
+    inside = (left >= 0) & (left + 1 < len(gt_ns)) & ~on_sample
+    inside &= (gt_ns[right] - gt_ns[np.maximum(left, 0)]) <= max_gap_ns
+    i = np.flatnonzero(on_sample)
+    xyz[i], vel[i] = gt_xyz_m[left[i]], sample_vel[left[i]]
+    j = np.flatnonzero(inside)
+    a, b = left[j], right[j]
+    w = ((ref[j] - gt_ns[a]) / (gt_ns[b] - gt_ns[a]))[:, None]
+    xyz[j] = (1 - w) * gt_xyz_m[a] + w * gt_xyz_m[b]
+    segment = (gt_xyz_m[b] - gt_xyz_m[a]) / ((gt_ns[b] - gt_ns[a]) / 1e9)[:, None]
+    blended = (1 - w) * sample_vel[a] + w * sample_vel[b]
+    vel[j] = np.where(np.isfinite(blended), blended, segment)
+    valid = on_sample | inside
+    return TruthAtStamps(xyz, vel, valid, int(inside.sum()))

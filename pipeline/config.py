@@ -43,6 +43,11 @@ class OnBadMessage(StrEnum):
     skip = "skip"  # count and leave out undecodable messages
 
 
+class GtMode(StrEnum):
+    interpolate = "interpolate"  # linear between the samples around the stamp (the MMAUD maintainers' advice)
+    nearest = "nearest"  # the nearest sample within tolerance_ms.gt
+
+
 class Loss(StrEnum):
     smooth_l1 = "smooth_l1"
     rmse = "rmse"
@@ -105,6 +110,10 @@ class ExtractParams:
     drone_pattern: str = r"(?i)(mavic2|mavic3|phantom4|avata|m300|m30)"
     class_ids: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_CLASS_IDS))
     on_bad_message: OnBadMessage = OnBadMessage.error
+    # Ground truth at each reference stamp: interpolated between samples at most gt_max_gap_ms
+    # apart (250 ms: the ~5 Hz Leica track of the V1 bags, with jitter), or the nearest sample.
+    gt_mode: GtMode = GtMode.interpolate
+    gt_max_gap_ms: float = 250.0
     workers: int = 1
 
     def __post_init__(self) -> None:
@@ -207,7 +216,7 @@ class TrainParams:
     seed: int = 0
     device: str = "cpu"
     threads: int = 2  # fixed, so results do not depend on the machine's core count
-    validation_fraction: float = 0.1
+    validation_split: str = "val"  # held-out flights (cluster.splits); the best epoch on them is kept
 
 
 @dataclass(frozen=True)
@@ -249,20 +258,40 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
 
 @dataclass(frozen=True)
 class KalmanParams:
+    """The LiDAR-only baseline tracker (`pipeline.baseline`)."""
+
     accel_noise_mps2: float = 2.0  # white-acceleration process noise
-    measurement_noise_m: float = 0.3
+    cluster_noise_m: float = 0.3  # std of a kept Mid-360 cluster centroid
+    avia_noise_m: float = 0.5  # std of the Avia points' median (the fallback)
     gate_chi2: float = 11.34  # Mahalanobis gate on the innovation (chi-square, 3 dof, 99 %)
-    max_coast_s: float = 2.0  # without an update for this long the track restarts on the best candidate
     init_velocity_std_mps: float = 3.0
+    confirm_hits: int = 3  # M of the last N frames associated confirms a track
+    confirm_frames: int = 5
+    max_coast_s: float = 2.0  # no update for this long: drop and re-seed
+    nis_window: int = 10  # mean normalised innovation over the last updates ...
+    nis_max: float = 3.0  # ... above this (1 is nominal): drop and re-seed
+    avia_only_max_s: float = 1.0  # fed only by Avia points this long while a kept cluster is outside the gate
+
+
+@dataclass(frozen=True)
+class BootstrapParams:
+    """Moving-block bootstrap of every RMSE (blocks resampled within flights)."""
+
+    block_s: float = 2.0
+    replicates: int = 1000
+    seed: int = 0
 
 
 @dataclass(frozen=True)
 class ScoreParams:
-    main: str = "fusion_paper"
+    main: str = "fusion_paper"  # the variant of the paper's Table 2
     split: str = "test"
+    prior_split: str = "train"  # the constant predictor is this split's mean ground-truth position
     outlier_jump_m: float = 2.0
     smoothing_window: int = 5
+    track_loss_m: float = 2.0  # a frame with a larger error counts as track loss
     kalman: KalmanParams = field(default_factory=KalmanParams)
+    bootstrap: BootstrapParams = field(default_factory=BootstrapParams)
 
 
 # --- loading ----------------------------------------------------------------------------------

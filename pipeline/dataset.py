@@ -34,17 +34,19 @@ class ModelInputs:
 class SampleBatch:
     """Tensors of N samples. Points are (N, pad, 3); masks True for real points."""
 
-    lidar: torch.Tensor
+    lidar: torch.Tensor  # Avia points first, then the kept Mid-360 cluster points
     lidar_mask: torch.Tensor
+    lidar_avia_count: torch.Tensor  # (N,) how many of the real LiDAR points are Avia points
     radar: torch.Tensor
     radar_mask: torch.Tensor
     radar_doppler: torch.Tensor
-    target: torch.Tensor  # (N, 3) ground-truth xyz, zeros where gt_valid is False
+    target: torch.Tensor  # (N, 3) ground-truth xyz at the frame stamp, zeros where gt_valid is False
     gt_valid: torch.Tensor  # (N,) bool
+    target_velocity: torch.Tensor  # (N, 3) ground-truth velocity (m/s), NaN where unknown
     clusters: torch.Tensor  # (N, MAX_CLUSTERS, 4) kept Mid-360 cluster centroid + probability
     cluster_count: torch.Tensor  # (N,)
     stamp_ns: np.ndarray  # (N,) int64
-    gt_stamp_ns: np.ndarray  # (N,) int64, the ground truth's own stamp
+    gt_stamp_ns: np.ndarray  # (N,) int64, the nearest ground-truth sample's own stamp (0: none)
     sequence: np.ndarray  # (N,) str
     class_id: np.ndarray  # (N,) int16
 
@@ -78,11 +80,14 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
     return SampleBatch(
         lidar=torch.from_numpy(_fixed_binary(table.column("lidar_points"), (lidar_pad, 3))),
         lidar_mask=torch.from_numpy(mask(lidar_count, lidar_pad)),
+        lidar_avia_count=torch.from_numpy(table.column("lidar_avia_count").to_numpy().astype(np.int64)),
         radar=torch.from_numpy(_fixed_binary(table.column("radar_points"), (radar_pad, 3))),
         radar_mask=torch.from_numpy(mask(radar_count, radar_pad)),
         radar_doppler=torch.from_numpy(_fixed_binary(table.column("radar_doppler"), (radar_pad,))),
         target=torch.from_numpy(gt),
         gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
+        target_velocity=torch.from_numpy(np.stack([table.column(f"gt_v{a}_mps").to_numpy() for a in "xyz"], axis=1)
+                                         .astype(np.float32)),
         clusters=torch.from_numpy(_fixed_binary(table.column("clusters"), (MAX_CLUSTERS, 4))),
         cluster_count=torch.from_numpy(table.column("cluster_count").to_numpy().astype(np.int64)),
         stamp_ns=table.column("stamp_ns").to_numpy().copy(),

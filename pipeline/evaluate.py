@@ -1,36 +1,80 @@
-"""Evaluation of trajectories on a split: every variant's per-frame predictions, their
-post-processed forms, the Kalman baseline, and the metrics per sequence and pooled."""
+"""Evaluation of trajectories on the test flights, by the rules of docs/EVALUATION.md.
+
+Every estimator becomes one or more methods, each a whole track (a position and a velocity
+for every frame) labelled with its kind (sanity, baseline, learned) and whether it is causal:
+- per-frame estimators (a network, its anchor without the network) in a causal form (frames
+  without evidence hold the last estimate) and offline forms (gaps interpolated, then the
+  paper's post-processing: none, smoothing, outlier fix, both);
+- the sanity predictors: the training flights' mean position (velocity 0), hold-last of the
+  nearest kept cluster, hold-last of the radar median, and the network's anchor alone;
+- the LiDAR-only Kalman baseline, causal (filter) and offline (RTS, and the paper's
+  post-processing on the filter's track).
+Then the same metric code scores them all, per flight and pooled, with intervals.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
-from pipeline.config import ScoreParams
+from pipeline import typed
+from pipeline.baseline import FrameCandidates, track
+from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
-from pipeline.metrics import summarize, trajectory_errors
-from pipeline.records import Coverage, MethodMetrics
-from pipeline.tracking import fill_gaps, fix_outliers, kalman_track, moving_average
+from pipeline.metrics import Resampler, errors, figures, track_velocity
+from pipeline.model import has_evidence, masked_median, reference_point
+from pipeline.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average
+from pipeline.records import Coverage, Figures, MethodResult, Verdict
+
+
+class Kind(StrEnum):
+    sanity = "sanity"
+    baseline = "baseline"
+    learned = "learned"
+
+
+class VelocitySource(StrEnum):
+    state = "state"  # the estimator's own velocity (filter / smoother state, temporal model)
+    central_difference = "central_difference"  # of the track: offline methods
+    backward_difference = "backward_difference"  # of the track: causal methods
+    zero = "zero"
 
 
 class Post(StrEnum):
-    """The paper's post-processing options (section 2.3)."""
+    """The paper's post-processing options (section 2.3), all offline."""
 
-    none = "none"
+    none = "none"  # gaps interpolated, nothing else
     smoothing = "smoothing"
     outlier_fix = "outlier_fix"
     both = "both"
 
 
-BASELINE = "kalman_baseline"
+CAUSAL = "causal"  # the name suffix of a per-frame estimator's causal form
 
 
-def post_process(positions: np.ndarray, params: ScoreParams) -> dict[Post, np.ndarray]:
-    fixed, _ = fix_outliers(positions, params.outlier_jump_m)
-    return {Post.none: positions, Post.smoothing: moving_average(positions, params.smoothing_window),
-            Post.outlier_fix: fixed, Post.both: moving_average(fixed, params.smoothing_window)}
+@dataclass(frozen=True)
+class Method:
+    name: str
+    kind: Kind
+    causal: bool
+    velocity_source: VelocitySource
+    description: str
+    position_m: np.ndarray  # (N, 3) in batch order
+    velocity_mps: np.ndarray  # (N, 3)
+
+
+@dataclass(frozen=True)
+class PerFrame:
+    """Per-frame estimates of one estimator; frames where `known` is False have no evidence."""
+
+    name: str
+    kind: Kind
+    description: str
+    position_m: np.ndarray  # (N, 3)
+    known: np.ndarray  # (N,) bool
 
 
 def sequences_of(batch: SampleBatch) -> dict[str, np.ndarray]:
@@ -42,58 +86,224 @@ def sequences_of(batch: SampleBatch) -> dict[str, np.ndarray]:
     return out
 
 
-def baseline_candidates(batch: SampleBatch, idx: np.ndarray) -> list[np.ndarray]:
-    """LiDAR only: kept Mid-360 cluster centroids (most drone-like first), else the Avia points' mean."""
-    out = []
-    for i in idx:
-        n = int(batch.cluster_count[i])
-        candidates = batch.clusters[i, :n, :3].numpy().astype(np.float64)
-        if n == 0 and bool(batch.lidar_mask[i].any()):
-            candidates = batch.lidar[i][batch.lidar_mask[i]].numpy().mean(axis=0, keepdims=True).astype(np.float64)
-        out.append(candidates)
+def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
+    if post in (Post.outlier_fix, Post.both):
+        positions, _ = fix_outliers(positions, params.outlier_jump_m)
+    if post in (Post.smoothing, Post.both):
+        positions = moving_average(positions, params.smoothing_window)
+    return positions
+
+
+def _per_sequence(batch: SampleBatch, sequences: dict[str, np.ndarray],
+                  fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Apply `fn(idx) -> (positions, velocities)` to each sequence; assemble in batch order."""
+    pos, vel = np.zeros((len(batch), 3)), np.zeros((len(batch), 3))
+    for idx in sequences.values():
+        pos[idx], vel[idx] = fn(idx)
+    return pos, vel
+
+
+def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                    params: ScoreParams) -> list[Method]:
+    """The causal form and the four offline forms of a per-frame estimator."""
+    stamps = batch.stamp_ns
+
+    def causal(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = hold_gaps(est.position_m[idx], est.known[idx], prior_m)
+        return pos, track_velocity(stamps[idx], pos, causal=True)
+
+    pos, vel = _per_sequence(batch, sequences, causal)
+    methods = [Method(f"{est.name}:{CAUSAL}", est.kind, True, VelocitySource.backward_difference,
+                      f"{est.description}; frames without evidence hold the last estimate", pos, vel)]
+    for post in Post:
+        def offline(idx: np.ndarray, post: Post = post) -> tuple[np.ndarray, np.ndarray]:
+            filled = fill_gaps(stamps[idx], est.position_m[idx], est.known[idx])
+            filled = np.where(np.isfinite(filled), filled, prior_m)  # no evidence in the whole flight
+            out = post_process(filled, post, params)
+            return out, track_velocity(stamps[idx], out, causal=False)
+
+        pos, vel = _per_sequence(batch, sequences, offline)
+        methods.append(Method(f"{est.name}:{post.value}", est.kind, False, VelocitySource.central_difference,
+                              f"{est.description}; gaps interpolated, post-processing: {post.value}", pos, vel))
+    return methods
+
+
+# --- sanity predictors ----------------------------------------------------------------------
+
+
+def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
+    """The network's anchor with no network: what it would predict with a zero offset."""
+    anchor = reference_point(batch.lidar, batch.lidar_mask, batch.radar, batch.radar_mask, modalities)
+    known = has_evidence(batch.lidar_mask, batch.radar_mask, modalities)
+    return PerFrame("reference_only", Kind.sanity, f"the {modalities.value} network's anchor (median of its points), "
+                    "no network", anchor.numpy().astype(np.float64), known.numpy())
+
+
+def radar_median(batch: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) median of each frame's (range-gated) radar points, and whether it had any."""
+    med = masked_median(batch.radar, batch.radar_mask)
+    return med.numpy().astype(np.float64), batch.radar_mask.any(1).numpy()
+
+
+def _kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
+    """(C, 3) kept Mid-360 cluster centroids of frame i, most drone-like first."""
+    return batch.clusters[i, : int(batch.cluster_count[i]), :3].numpy().astype(np.float64)
+
+
+def hold_last_cluster(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray) -> np.ndarray:
+    """The kept cluster nearest the previous estimate (first: the most drone-like); the last
+    estimate is held through frames without one; the prior before the first."""
+    out = np.zeros((len(idx), 3))
+    last: np.ndarray | None = None
+    for k, i in enumerate(idx):
+        cands = _kept_clusters(batch, int(i))
+        if len(cands):
+            last = cands[0] if last is None else cands[np.argmin(np.linalg.norm(cands - last, axis=1))]
+        out[k] = prior_m if last is None else last
     return out
 
 
-@dataclass(frozen=True)
-class Evaluation:
-    tracks: dict[str, dict[Post, np.ndarray]]  # method -> post-processing -> (N, 3) in batch order
-    metrics: dict[str, dict[Post, MethodMetrics]]
-    coverage: Coverage
-    sequences: dict[str, np.ndarray]
+def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                   main_modalities: Modalities, params: ScoreParams) -> list[Method]:
+    n = len(batch)
+    stamps = batch.stamp_ns
+    constant = Method("constant", Kind.sanity, True, VelocitySource.zero,
+                      "the training flights' mean ground-truth position, velocity 0",
+                      np.tile(prior_m, (n, 1)), np.zeros((n, 3)))
+
+    def cluster(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = hold_last_cluster(batch, idx, prior_m)
+        return pos, track_velocity(stamps[idx], pos, causal=True)
+
+    radar_pos, radar_known = radar_median(batch)
+
+    def radar(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = hold_gaps(radar_pos[idx], radar_known[idx], prior_m)
+        return pos, track_velocity(stamps[idx], pos, causal=True)
+
+    methods = [constant]
+    pos, vel = _per_sequence(batch, sequences, cluster)
+    methods.append(Method("hold_last_cluster", Kind.sanity, True, VelocitySource.backward_difference,
+                          "nearest-to-previous kept Mid-360 cluster, held through misses", pos, vel))
+    pos, vel = _per_sequence(batch, sequences, radar)
+    methods.append(Method("hold_last_radar", Kind.sanity, True, VelocitySource.backward_difference,
+                          "median of the radar points, held through empty frames", pos, vel))
+    anchor = reference_only(batch, main_modalities)
+    methods += [m for m in per_frame_forms(anchor, batch, sequences, prior_m, params)
+                if m.name.endswith((f":{CAUSAL}", f":{Post.both.value}"))]
+    return methods
 
 
-def evaluate(batch: SampleBatch, raw: dict[str, np.ndarray], params: ScoreParams) -> Evaluation:
-    """`raw`: each variant's per-frame predictions (N, 3) over `batch`."""
-    sequences = sequences_of(batch)
-    truth = batch.target.numpy().astype(np.float64)
-    valid = batch.gt_valid.numpy()
-    has_points = (batch.lidar_mask.any(1) | batch.radar_mask.any(1)).numpy()
-    tracks: dict[str, dict[Post, np.ndarray]] = {}
-    for name, predicted in raw.items():
-        per_post = {p: np.full_like(predicted, np.nan) for p in Post}
-        for idx in sequences.values():
-            filled = fill_gaps(batch.stamp_ns[idx], predicted[idx], has_points[idx])
-            for post, pos in post_process(filled, params).items():
-                per_post[post][idx] = pos
-        tracks[name] = per_post
-    baseline = np.full((len(batch), 3), np.nan)
-    baseline_ready = np.zeros(len(batch), bool)
+# --- the classical baseline -----------------------------------------------------------------
+
+
+def lidar_candidates(batch: SampleBatch, i: int, params: ScoreParams) -> FrameCandidates:
+    """Kept Mid-360 clusters, and the Avia points' median as the fallback (LiDAR only)."""
+    clusters = _kept_clusters(batch, i)
+    prob = batch.clusters[i, : len(clusters), 3].numpy().astype(np.float64)
+    n_avia = int(batch.lidar_avia_count[i])
+    positions, noise = [clusters], [np.full(len(clusters), params.kalman.cluster_noise_m)]
+    from_cluster, probability = [np.ones(len(clusters), bool)], [prob]
+    if n_avia:
+        avia = batch.lidar[i, :n_avia].numpy().astype(np.float64)
+        positions.append(np.median(avia, axis=0, keepdims=True))
+        noise.append(np.array([params.kalman.avia_noise_m]))
+        from_cluster.append(np.zeros(1, bool))
+        probability.append(np.zeros(1))
+    return FrameCandidates(np.concatenate(positions), np.concatenate(noise), np.concatenate(from_cluster),
+                           np.concatenate(probability))
+
+
+def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                     params: ScoreParams) -> list[Method]:
+    n = len(batch)
+    causal_pos, causal_vel = np.zeros((n, 3)), np.zeros((n, 3))
+    rts_pos, rts_vel = np.zeros((n, 3)), np.zeros((n, 3))
+    both_pos, both_vel = np.zeros((n, 3)), np.zeros((n, 3))
     for idx in sequences.values():
-        pos, ready = kalman_track(batch.stamp_ns[idx], baseline_candidates(batch, idx), params.kalman)
-        baseline[idx] = fill_gaps(batch.stamp_ns[idx], np.nan_to_num(pos), ready)
-        baseline_ready[idx] = ready
-    tracks[BASELINE] = {Post.none: baseline}  # the baseline has no post-processing variants
+        candidates = [lidar_candidates(batch, int(i), params) for i in idx]
+        causal, offline = track(batch.stamp_ns[idx], candidates, prior_m, params.kalman)
+        causal_pos[idx], causal_vel[idx] = causal.position_m, causal.velocity_mps
+        rts_pos[idx], rts_vel[idx] = offline.position_m, offline.velocity_mps
+        both_pos[idx] = post_process(causal.position_m, Post.both, params)
+        both_vel[idx] = track_velocity(batch.stamp_ns[idx], both_pos[idx], causal=False)
+    what = "LiDAR-only constant-velocity Kalman with M-of-N confirmation and re-seeding"
+    return [
+        Method("kalman:causal", Kind.baseline, True, VelocitySource.state, f"{what}; filter", causal_pos,
+               causal_vel),
+        Method("kalman:rts", Kind.baseline, False, VelocitySource.state, f"{what}; RTS smoother over each track",
+               rts_pos, rts_vel),
+        Method(f"kalman:{Post.both.value}", Kind.baseline, False, VelocitySource.central_difference,
+               f"{what}; filter track + outlier fix and smoothing", both_pos, both_vel),
+    ]
 
-    def metrics_of(pos: np.ndarray) -> MethodMetrics:
-        """Per sequence and pooled (velocities never across sequence boundaries)."""
-        errors = {s: trajectory_errors(batch.stamp_ns[idx], pos[idx], batch.gt_stamp_ns[idx], truth[idx],
-                                       valid[idx] & np.isfinite(pos[idx]).all(1)) for s, idx in sequences.items()}
-        pooled = summarize(np.concatenate([e[0] for e in errors.values()]),
-                           np.concatenate([e[1] for e in errors.values()]))
-        return MethodMetrics(overall=pooled, per_sequence={s: summarize(*e) for s, e in errors.items()})
 
-    metrics = {method: {post: metrics_of(pos) for post, pos in posts.items()} for method, posts in tracks.items()}
-    coverage = Coverage(samples=len(batch), with_ground_truth=int(valid.sum()), with_points=int(has_points.sum()),
-                        positions_from_track_fill=int((~has_points).sum()),
-                        baseline_initialised=int(baseline_ready.sum()))
-    return Evaluation(tracks, metrics, coverage, sequences)
+# --- scoring ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scores:
+    methods: dict[str, MethodResult]
+    per_sequence: dict[str, dict[str, Figures]]
+    verdict: Verdict
+    coverage: Coverage
+
+
+def _block_frames(stamps_ns: np.ndarray, block_s: float) -> int:
+    dt = np.median(np.diff(stamps_ns)) / 1e9 if len(stamps_ns) > 1 else 0.1
+    return max(1, round(float(block_s / max(dt, 1e-3))))
+
+
+def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams
+          ) -> Scores:
+    """Figures of every method, per flight and pooled, with the moving-block intervals."""
+    truth = batch.target.numpy().astype(np.float64)
+    truth[~batch.gt_valid.numpy()] = np.nan
+    truth_vel = batch.target_velocity.numpy().astype(np.float64)
+    names = list(sequences)
+    boot = params.bootstrap
+    seq_truth = {s: truth[idx] for s, idx in sequences.items()}
+    seq_truth_vel = {s: truth_vel[idx] for s, idx in sequences.items()}
+    blocks = [_block_frames(batch.stamp_ns[sequences[s]], boot.block_s) for s in names]
+    lengths = [int(np.isfinite(seq_truth[s]).all(1).sum()) for s in names]
+    vel_lengths = [int(np.isfinite(seq_truth_vel[s]).all(1).sum()) for s in names]
+    pooled_pos = Resampler(lengths, blocks, boot.replicates, boot.seed)
+    pooled_vel = Resampler(vel_lengths, blocks, boot.replicates, boot.seed + 1)
+    single = {s: (Resampler([lengths[k]], [blocks[k]], boot.replicates, boot.seed + 2 + 2 * k),
+                  Resampler([vel_lengths[k]], [blocks[k]], boot.replicates, boot.seed + 3 + 2 * k))
+              for k, s in enumerate(names)}
+    results: dict[str, MethodResult] = {}
+    per_sequence: dict[str, dict[str, Figures]] = {}
+    for m in methods:
+        pos_err = [errors(m.position_m[sequences[s]], seq_truth[s]) for s in names]
+        vel_err = [errors(m.velocity_mps[sequences[s]], seq_truth_vel[s]) for s in names]
+        pooled = figures(pos_err, vel_err, pooled_pos, pooled_vel, params.track_loss_m)
+        results[m.name] = MethodResult(**typed.plain(pooled), kind=m.kind.value, causal=m.causal,
+                                       velocity_source=m.velocity_source.value, description=m.description)
+        per_sequence[m.name] = {s: figures([pos_err[k]], [vel_err[k]], *single[s], params.track_loss_m)
+                                for k, s in enumerate(names)}
+    lidar = batch.lidar_mask.any(1).numpy()
+    radar = batch.radar_mask.any(1).numpy()
+    coverage = Coverage(samples=len(batch), with_ground_truth=int(sum(lengths)),
+                        with_truth_velocity=int(sum(vel_lengths)), with_lidar_points=int(lidar.sum()),
+                        with_radar_points=int(radar.sum()), with_no_points=int((~lidar & ~radar).sum()))
+    return Scores(results, per_sequence, verdict(results), coverage)
+
+
+def verdict(results: dict[str, MethodResult]) -> Verdict:
+    """A method beats the best sanity row only when its whole interval lies below that row's."""
+    sanity = {n: r for n, r in results.items() if r.kind == Kind.sanity}
+    others = [n for n, r in results.items() if r.kind != Kind.sanity]
+    best_pos = min(sanity, key=lambda n: sanity[n].position_rmse_m)
+    best_vel = min(sanity, key=lambda n: sanity[n].velocity_rmse_mps)
+    beat_pos = [n for n in others if results[n].position_rmse_ci95_hi_m < sanity[best_pos].position_rmse_ci95_lo_m]
+    beat_vel = [n for n in others
+                if results[n].velocity_rmse_ci95_hi_mps < sanity[best_vel].velocity_rmse_ci95_lo_mps]
+    return Verdict(best_sanity_position=best_pos, best_sanity_velocity=best_vel, beat_sanity_position=beat_pos,
+                   beat_sanity_velocity=beat_vel, not_beating_sanity_position=[n for n in others if n not in beat_pos],
+                   not_beating_sanity_velocity=[n for n in others if n not in beat_vel])
+
+
+def training_prior(truth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The constant predictor: the mean ground-truth position of the training frames."""
+    return np.asarray(truth_m, np.float64)[np.asarray(valid, bool)].mean(axis=0)

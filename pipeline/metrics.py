@@ -1,44 +1,100 @@
-"""Trajectory metrics: position RMSE (m), velocity RMSE (m/s), the challenge's pose MSE (m^2)."""
+"""Trajectory metrics with their uncertainty (docs/EVALUATION.md has the definitions).
+
+- Position error: 3-D distance to the ground truth interpolated to the frame stamp, over the
+  frames that have truth.
+- Velocity error: 3-D distance to the truth velocity (from the interpolated ground truth),
+  over the frames that have one. A method's velocity is its own estimate where it has one
+  (a filter or smoother state, a temporal model); otherwise differences of its track:
+  central for offline methods, backward for causal ones (`track_velocity`).
+- Each RMSE carries a 95 % block-bootstrap interval: (circular) blocks of about `block_s`,
+  resampled within each flight, the flights concatenated, a fixed seed.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.records import TrajectoryMetrics
+from pipeline.records import Figures
 
 
-def velocities(stamps_ns: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Finite-difference velocities between consecutive rows, and each pair's dt (s)."""
-    dt = np.diff(stamps_ns).astype(np.float64) / 1e9
-    return np.diff(positions, axis=0) / np.maximum(dt, 1e-9)[:, None], dt
+def track_velocity(stamps_ns: np.ndarray, positions: np.ndarray, causal: bool) -> np.ndarray:
+    """(n, 3) velocities of one sequence's track by differences: backward (uses only the past)
+    or central (one-sided at the ends). A single frame has velocity 0."""
+    n = len(stamps_ns)
+    out = np.zeros((n, 3))
+    if n < 2:
+        return out
+    t = np.asarray(stamps_ns, np.int64)
+    if causal:
+        out[1:] = np.diff(positions, axis=0) / (np.diff(t) / 1e9)[:, None]
+        out[0] = out[1]
+        return out
+    out[1:-1] = (positions[2:] - positions[:-2]) / ((t[2:] - t[:-2]) / 1e9)[:, None]
+    out[0] = (positions[1] - positions[0]) / ((t[1] - t[0]) / 1e9)
+    out[-1] = (positions[-1] - positions[-2]) / ((t[-1] - t[-2]) / 1e9)
+    return out
 
 
-def trajectory_errors(stamps_ns: np.ndarray, predicted: np.ndarray, truth_stamps_ns: np.ndarray,
-                      truth: np.ndarray, valid: np.ndarray, max_dt_s: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """3-D position errors over rows with ground truth, and velocity errors by finite
-    differences over consecutive valid rows <= max_dt_s apart: predictions over the row
-    stamps, truth over its own stamps (pairs that matched the same ground-truth sample are
-    skipped)."""
-    err = np.linalg.norm(predicted[valid] - truth[valid], axis=1)
-    v_pred, dt = velocities(stamps_ns, predicted)
-    v_true, dt_true = velocities(truth_stamps_ns, truth)
-    pair = valid[1:] & valid[:-1] & (dt <= max_dt_s) & (dt_true > 0) & (dt_true <= max_dt_s)
-    pair &= np.isfinite(v_pred).all(1) & np.isfinite(v_true).all(1)
-    return err, np.linalg.norm(v_pred[pair] - v_true[pair], axis=1)
+def errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """3-D error per row where the truth is finite (rows in time order)."""
+    known = np.isfinite(truth).all(axis=1)
+    return np.linalg.norm(estimate[known] - truth[known], axis=1)
 
 
-def summarize(position_err: np.ndarray, velocity_err: np.ndarray) -> TrajectoryMetrics:
-    """RMSEs and pose MSE from error arrays (pool several sequences by concatenating them)."""
+def block_indices(length: int, block: int, replicates: int, rng: np.random.Generator) -> np.ndarray:
+    """(replicates, length) indices of block bootstrap resamples of one series.
+
+    Circular blocks (Politis and Romano's circular block bootstrap): a block may wrap from
+    the end to the start, so every frame is equally likely to be drawn. Plain moving blocks
+    draw the first and last frames less often, which biases the interval low when a track's
+    large errors sit at the start (before it has locked on)."""
+    if length == 0:
+        return np.zeros((replicates, 0), np.int64)
+    block = max(1, min(block, length))
+    blocks = -(-length // block)
+    starts = rng.integers(0, length, size=(replicates, blocks))
+    return ((starts[:, :, None] + np.arange(block)) % length).reshape(replicates, -1)[:, :length]
+
+
+class Resampler:
+    """Moving-block resamples of several flights' series, drawn once and shared by every
+    method scored on the same frames (their intervals are then paired)."""
+
+    def __init__(self, lengths: list[int], blocks: list[int], replicates: int, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        self.lengths = lengths
+        self.indices = [block_indices(n, b, replicates, rng) for n, b in zip(lengths, blocks, strict=True)]
+
+    def rmse_interval(self, series: list[np.ndarray]) -> tuple[float, float]:
+        """2.5 and 97.5 percentiles of the pooled RMSE over the resamples."""
+        if sum(len(s) for s in series) == 0:
+            return float("nan"), float("nan")
+        squares = [s[idx] ** 2 for s, idx in zip(series, self.indices, strict=True) if len(s)]
+        pooled = np.sqrt(np.concatenate(squares, axis=1).mean(axis=1))
+        lo, hi = np.percentile(pooled, [2.5, 97.5])
+        return float(lo), float(hi)
+
+
+def _round(value: float | np.floating, digits: int = 4) -> float:
+    return round(float(value), digits) if np.isfinite(value) else float("nan")
+
+
+def figures(position_err: list[np.ndarray], velocity_err: list[np.ndarray], position_resampler: Resampler,
+            velocity_resampler: Resampler, track_loss_m: float) -> Figures:
+    """The contract's figures over one or more flights (lists hold one series per flight)."""
+    pos = np.concatenate(position_err) if position_err else np.zeros(0)
+    vel = np.concatenate(velocity_err) if velocity_err else np.zeros(0)
     nan = float("nan")
-    return TrajectoryMetrics(
-        position_rmse_m=round(float(np.sqrt(np.mean(position_err**2))), 4) if len(position_err) else nan,
-        velocity_rmse_mps=round(float(np.sqrt(np.mean(velocity_err**2))), 4) if len(velocity_err) else nan,
-        pose_mse_m2=round(float(np.mean(position_err**2)), 4) if len(position_err) else nan,
-        samples=len(position_err),
-    )
-
-
-def trajectory_metrics(stamps_ns: np.ndarray, predicted: np.ndarray, truth_stamps_ns: np.ndarray,
-                       truth: np.ndarray, valid: np.ndarray, max_dt_s: float = 0.25) -> TrajectoryMetrics:
-    """`summarize` of `trajectory_errors` for one sequence."""
-    return summarize(*trajectory_errors(stamps_ns, predicted, truth_stamps_ns, truth, valid, max_dt_s))
+    p_lo, p_hi = position_resampler.rmse_interval(position_err)
+    v_lo, v_hi = velocity_resampler.rmse_interval(velocity_err)
+    return Figures(
+        position_rmse_m=_round(np.sqrt(np.mean(pos**2))) if len(pos) else nan,
+        position_rmse_ci95_lo_m=_round(p_lo), position_rmse_ci95_hi_m=_round(p_hi),
+        velocity_rmse_mps=_round(np.sqrt(np.mean(vel**2))) if len(vel) else nan,
+        velocity_rmse_ci95_lo_mps=_round(v_lo), velocity_rmse_ci95_hi_mps=_round(v_hi),
+        position_median_m=_round(np.median(pos)) if len(pos) else nan,
+        position_p90_m=_round(np.percentile(pos, 90)) if len(pos) else nan,
+        position_p95_m=_round(np.percentile(pos, 95)) if len(pos) else nan,
+        track_loss_share=_round(np.mean(pos > track_loss_m)) if len(pos) else nan,
+        pose_mse_m2=_round(np.mean(pos**2)) if len(pos) else nan,
+        frames=len(pos), velocity_frames=len(vel))

@@ -10,8 +10,8 @@ Cross-attention comes in two forms (`attention`):
 - "token": the pooled query of one modality attends over the other modality's per-point
   tokens, padding masked, so the attention weights are not degenerate.
 
-Inputs are centred on a reference point (median of the real LiDAR points, else of the radar
-points) and divided by `scale_m`; the head predicts the offset from that reference. Centring
+Inputs are centred on a reference point (`reference_point`: the median of the real points of
+the network's own modalities) and divided by `scale_m`; the head predicts the offset from that reference. Centring
 removes where the cloud is, so an embedding of the reference (divided by `reference_scale_m`)
 is added to the fused vector: without it two one-point clouds at different places look the
 same to the network.
@@ -44,6 +44,29 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     # padding never wins the max; an empty cloud pools to zeros
     filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).amax(1)
     return torch.where(mask.any(1, keepdim=True), filled, torch.zeros_like(filled))
+
+
+def reference_point(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
+                    modalities: Modalities) -> torch.Tensor:
+    """(B, 3) anchor the network predicts an offset from, from its own modalities only: the
+    median of the real LiDAR points (fusion: else of the radar points), or of the radar
+    points; the origin for an empty frame. The median, not the mean: one clutter return must
+    not drag the frame of reference. A radar-only network never sees a LiDAR point here."""
+    if modalities == Modalities.radar:
+        return masked_median(radar, radar_mask)
+    if modalities == Modalities.lidar:
+        return masked_median(lidar, lidar_mask)
+    has_lidar = lidar_mask.any(1, keepdim=True)
+    return torch.where(has_lidar, masked_median(lidar, lidar_mask), masked_median(radar, radar_mask))
+
+
+def has_evidence(lidar_mask: torch.Tensor, radar_mask: torch.Tensor, modalities: Modalities) -> torch.Tensor:
+    """(B,) frames with at least one point the network of `modalities` reads."""
+    if modalities == Modalities.radar:
+        return radar_mask.any(1)
+    if modalities == Modalities.lidar:
+        return lidar_mask.any(1)
+    return lidar_mask.any(1) | radar_mask.any(1)
 
 
 class PointEncoder(nn.Module):
@@ -95,13 +118,9 @@ class FusionNet(nn.Module):
         self.head = nn.Sequential(nn.Linear(w, config.head_hidden), nn.ReLU(), nn.Dropout(config.dropout),
                                   nn.Linear(config.head_hidden, 3))
 
-    @staticmethod
-    def reference(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
+    def reference(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
                   radar_mask: torch.Tensor) -> torch.Tensor:
-        """(B, 3): median of the real LiDAR points, else of the radar points, else the origin.
-        The median, not the mean: one clutter return must not drag the frame of reference."""
-        has_lidar = lidar_mask.any(1, keepdim=True)
-        return torch.where(has_lidar, masked_median(lidar, lidar_mask), masked_median(radar, radar_mask))
+        return reference_point(lidar, lidar_mask, radar, radar_mask, self.config.modalities)
 
     def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
                 radar_mask: torch.Tensor) -> torch.Tensor:

@@ -114,6 +114,16 @@ class AlignmentStats(Record):
 
 
 @dataclass(frozen=True)
+class TruthStats(Record):
+    """Ground truth at the reference stamps (extract.gt_mode)."""
+
+    mode: str
+    rows: int  # rows with a truth position
+    interpolated_rows: int  # of them, strictly between two samples
+    velocity_rows: int  # rows with a truth velocity
+
+
+@dataclass(frozen=True)
 class SequenceSummary(Record):
     """`<sequence>.summary.json`, beside the extracted file."""
 
@@ -132,6 +142,7 @@ class SequenceSummary(Record):
     dropped_nonfinite_rows: dict[str, int]
     bad_messages_skipped: dict[str, int]
     stamp_from_bag_time: dict[str, int]
+    truth: TruthStats
     inputs: list[InputFile]  # names and sizes: a rerun skips the sequence when they are unchanged
     params: str  # fingerprint of the extract params
 
@@ -286,62 +297,99 @@ class ModelRecord(Record):
     model: dict[str, Any]
     train: dict[str, Any]
     shard_manifest_sha256: str
+    best_epoch: int  # the epoch whose weights these are (lowest validation RMSE)
 
 
 @dataclass(frozen=True)
 class TrainSummary(Record):
     variant: str
     samples: int
+    validation_samples: int
+    best_epoch: int
     final: EpochRecord | None
     files: dict[str, str]
 
     def lines(self) -> list[str]:
         final = typed.plain(self.final) if self.final else {}
-        return [f"{self.variant}: {self.samples} training samples, final {final}"]
+        return [f"{self.variant}: {self.samples} training samples, {self.validation_samples} validation samples; "
+                f"kept epoch {self.best_epoch}; last epoch {final}"]
 
 
 # --- score ------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class TrajectoryMetrics(Record):
+class Figures(Record):
+    """One method's figures over one flight or pooled over the test flights."""
+
     position_rmse_m: float
+    position_rmse_ci95_lo_m: float  # 95 % moving-block bootstrap interval
+    position_rmse_ci95_hi_m: float
     velocity_rmse_mps: float
-    pose_mse_m2: float
-    samples: int
+    velocity_rmse_ci95_lo_mps: float
+    velocity_rmse_ci95_hi_mps: float
+    position_median_m: float
+    position_p90_m: float
+    position_p95_m: float
+    track_loss_share: float  # frames with a position error above score.track_loss_m
+    pose_mse_m2: float  # the UG2+ challenge's ranking metric
+    frames: int  # frames with truth (position)
+    velocity_frames: int  # frames with a truth velocity
 
 
 @dataclass(frozen=True)
-class MethodMetrics(Record):
-    overall: TrajectoryMetrics
-    per_sequence: dict[str, TrajectoryMetrics]
+class MethodResult(Figures):
+    """`metrics/score.json` methods.<name>: pooled figures and what the method is."""
+
+    kind: str = ""  # sanity, baseline or learned
+    causal: bool = False  # could run live: uses no future frame
+    velocity_source: str = ""  # state, central_difference, backward_difference or zero
+    description: str = ""
 
 
 @dataclass(frozen=True)
 class Coverage(Record):
     samples: int
     with_ground_truth: int
-    with_points: int
-    positions_from_track_fill: int  # frames with no points, positioned by interpolating the track
-    baseline_initialised: int
+    with_truth_velocity: int
+    with_lidar_points: int
+    with_radar_points: int
+    with_no_points: int
+
+
+@dataclass(frozen=True)
+class Verdict(Record):
+    """Which methods beat the best sanity row: their 95 % interval wholly below its interval."""
+
+    best_sanity_position: str
+    best_sanity_velocity: str
+    beat_sanity_position: list[str]
+    beat_sanity_velocity: list[str]
+    not_beating_sanity_position: list[str]  # learned and baseline methods that do not
+    not_beating_sanity_velocity: list[str]
+
+
+@dataclass(frozen=True)
+class ScoreSummary(Record):
+    """`metrics/score.json` (the evaluation contract; keep it stable)."""
+
+    split: str
+    main: str
+    test_sequences: list[str]
+    bootstrap: dict[str, float]
+    coverage: Coverage
+    methods: dict[str, MethodResult]
+    per_sequence: dict[str, dict[str, Figures]]  # method -> sequence -> figures
+    verdict: Verdict
+    variants: dict[str, VariantInfo]
 
 
 @dataclass(frozen=True)
 class VariantInfo(Record):
     model: dict[str, Any]
     loss: str
-
-
-@dataclass(frozen=True)
-class ScoreSummary(Record):
-    """`metrics/score.json`."""
-
-    split: str
-    main: str
-    coverage: Coverage
-    results: dict[str, dict[str, TrajectoryMetrics]]  # method -> post-processing -> pooled
-    per_sequence: dict[str, dict[str, dict[str, TrajectoryMetrics]]]
-    variants: dict[str, VariantInfo]
+    epochs_trained: int
+    best_epoch: int  # the epoch whose weights were kept (lowest validation RMSE)
 
 
 # --- info -------------------------------------------------------------------------------------

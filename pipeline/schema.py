@@ -15,7 +15,7 @@ GT_BAG_SUFFIX = "_gt"  # each flight's ground truth is a separate bag, as in MMA
 
 # --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
 EXTRACT_FORMAT = "mmaud-pipe/extracted"
-EXTRACT_VERSION = 1
+EXTRACT_VERSION = 2  # 2: ground truth interpolated to the row stamp, with its velocity
 EXTRACT_FILE = "{sequence}.parquet"
 EXTRACT_SUMMARY_FILE = "{sequence}.summary.json"
 EXTRACT_RUN_SUMMARY = "extract_summary.json"
@@ -54,6 +54,9 @@ EXTRACT_SCHEMA = pa.schema(
         pa.field("gt_x_m", pa.float64(), nullable=True),
         pa.field("gt_y_m", pa.float64(), nullable=True),
         pa.field("gt_z_m", pa.float64(), nullable=True),
+        pa.field("gt_vx_mps", pa.float64(), nullable=True),
+        pa.field("gt_vy_mps", pa.float64(), nullable=True),
+        pa.field("gt_vz_mps", pa.float64(), nullable=True),
     ]
 )
 
@@ -93,7 +96,7 @@ def check_format(metadata: dict[bytes, bytes] | None, fmt: str, version: int, wh
 
 # --- shards: zero-padded training samples ------------------------------------------------
 SHARD_FORMAT = "mmaud-pipe/shards"
-SHARD_VERSION = 1
+SHARD_VERSION = 2  # 2: ground truth interpolated to the frame stamp, truth velocity
 SHARD_FILE = "{split}/{sequence}-{index:05d}.parquet"
 SHARD_MANIFEST = "manifest.json"
 SHARD_MAX_ROWS = 4096
@@ -132,6 +135,9 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("gt_x_m", pa.float64()),
         pa.field("gt_y_m", pa.float64()),
         pa.field("gt_z_m", pa.float64()),
+        pa.field("gt_vx_mps", pa.float64()),  # truth velocity, NaN where unknown
+        pa.field("gt_vy_mps", pa.float64()),
+        pa.field("gt_vz_mps", pa.float64()),
         pa.field("lidar_count", pa.int16()),
         pa.field("lidar_avia_count", pa.int16()),
         pa.field("lidar_points", pa.binary(lidar_pad * 12)),

@@ -3,22 +3,22 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from pipeline.config import FusionConfig, Loss, TrainParams
+from pipeline.config import FusionConfig, Loss, Modalities, TrainParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import InputError
-from pipeline.model import FusionNet
+from pipeline.model import FusionNet, has_evidence
 from pipeline.records import EpochRecord
 
 
-def trainable(batch: SampleBatch) -> np.ndarray:
-    """Samples with ground truth and at least one point in some modality."""
-    has_points = batch.lidar_mask.any(1) | batch.radar_mask.any(1)
-    return np.flatnonzero((batch.gt_valid & has_points).numpy())
+def trainable(batch: SampleBatch, modalities: Modalities) -> np.ndarray:
+    """Samples with ground truth and at least one point the network of `modalities` reads."""
+    return np.flatnonzero((batch.gt_valid & has_evidence(batch.lidar_mask, batch.radar_mask, modalities)).numpy())
 
 
 def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor):
@@ -36,7 +36,8 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> to
 
 @torch.no_grad()
 def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.ndarray:
-    """(N, 3) predictions for every sample (samples with no points get the model's output at the origin)."""
+    """(N, 3) predictions for every sample (frames without evidence get the network's output at
+    the origin: callers treat them as gaps, see `has_evidence`)."""
     model.eval()
     out = []
     device = next(model.parameters()).device
@@ -47,25 +48,40 @@ def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.n
     return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
 
-def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
-          on_epoch: Callable[[int, float, float], None] | None = None) -> tuple[FusionNet, list[EpochRecord]]:
-    """Adam on the trainable samples; a seeded hold-out reports validation RMSE per epoch."""
+@dataclass(frozen=True)
+class Trained:
+    model: FusionNet  # with the weights of `best_epoch`
+    curve: list[EpochRecord]
+    best_epoch: int  # lowest validation RMSE (the last epoch when there is no validation split)
+
+
+def _rmse(model: FusionNet, batch: SampleBatch) -> float:
+    if len(batch) == 0:
+        return float("nan")
+    pred = predict(model, batch)
+    return float(np.sqrt(((pred - batch.target.numpy()) ** 2).sum(1).mean()))
+
+
+def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConfig, params: TrainParams,
+          on_epoch: Callable[[int, float, float], None] | None = None) -> Trained:
+    """Adam on the trainable samples of `batch`; after every epoch the RMSE on the held-out
+    validation flights, and the weights of the best epoch are kept (early stopping)."""
     torch.manual_seed(params.seed)
     torch.set_num_threads(params.threads)
     torch.use_deterministic_algorithms(True)
     device = torch.device(params.device)
     rng = np.random.default_rng(params.seed)
-    index = rng.permutation(trainable(batch))
-    n_val = int(len(index) * params.validation_fraction)
-    val_idx, train_idx = index[:n_val], index[n_val:]
+    train_idx = rng.permutation(trainable(batch, config.modalities))
     if len(train_idx) == 0:
         raise InputError("no trainable samples (ground truth and points) in the training split; check params "
                          "cluster.splits and that the training sequences have ground truth")
+    val = validation.select(trainable(validation, config.modalities)) if validation is not None else None
     model = FusionNet(config).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
     generator = torch.Generator().manual_seed(params.seed)
     data = batch.select(train_idx)
-    curve = []
+    curve: list[EpochRecord] = []
+    best_epoch, best_rmse, best_state = 0, float("inf"), None
     for epoch in range(params.epochs):
         model.train()
         order = torch.randperm(len(train_idx), generator=generator)
@@ -80,12 +96,14 @@ def train(batch: SampleBatch, config: FusionConfig, params: TrainParams,
             optimiser.step()
             total += float(loss.detach()) * len(idx)
             count += len(idx)
-        val_rmse = float("nan")
-        if n_val:
-            pred = predict(model, batch.select(val_idx))
-            val_rmse = float(np.sqrt(((pred - batch.target[val_idx].numpy()) ** 2).sum(1).mean()))
+        val_rmse = _rmse(model, val) if val is not None else float("nan")
         curve.append(EpochRecord(epoch=epoch + 1, train_loss=round(total / count, 6), val_rmse_m=round(val_rmse, 6)))
         if on_epoch:
             on_epoch(epoch + 1, total / count, val_rmse)
+        if val is None or val_rmse < best_rmse:
+            best_epoch, best_rmse = epoch + 1, val_rmse
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    if best_state is not None:
+        model.load_state_dict(best_state)
     model.eval()
-    return model, curve
+    return Trained(model, curve, best_epoch)

@@ -12,10 +12,26 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from pipeline.align import align_sequence, alignment_stats
+import numpy as np
+
+from pipeline.align import (
+    SequenceAlignment,
+    TruthAtStamps,
+    align_sequence,
+    alignment_stats,
+    order_stream,
+    truth_at_stamps,
+)
 from pipeline.config import ExtractParams, fingerprint
 from pipeline.errors import InputError
-from pipeline.records import DecodeCounts, ExtractRunSummary, ExtractSummary, SequenceBrief, SequenceSummary
+from pipeline.records import (
+    DecodeCounts,
+    ExtractRunSummary,
+    ExtractSummary,
+    SequenceBrief,
+    SequenceSummary,
+    TruthStats,
+)
 from pipeline.schema import MODALITIES, SPILL_DIR_PREFIX
 from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_challenge
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
@@ -54,8 +70,9 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
             where = f"sequence {seq.name} ({', '.join(map(str, seq.paths))})"
             alignment = align_sequence({m: s.columns["stamp_ns"] for m, s in streams.items()}, params.tolerance_ms,
                                        where)
+            truth = _truth(alignment, streams["gt"], params)
             sources = [p.name for p in seq.paths]
-            write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, streams,
+            write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, truth, streams,
                             fingerprint(params), sources)
         finally:
             for stream in streams.values():
@@ -66,7 +83,20 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
         matched_rows=stats.matched_rows, unmatched_rows=stats.unmatched_rows, offset_abs_ms=stats.offset_abs_ms,
         messages=counts.messages, rows_total=counts.rows_total, dropped_zero_rows=counts.rows_zero,
         dropped_nonfinite_rows=counts.rows_nonfinite, bad_messages_skipped=counts.bad_messages,
-        stamp_from_bag_time=counts.stamp_from_bag_time, inputs=input_fingerprint(seq), params=fingerprint(params))
+        stamp_from_bag_time=counts.stamp_from_bag_time,
+        truth=TruthStats(mode=params.gt_mode.value, rows=int(truth.valid.sum()),
+                         interpolated_rows=truth.interpolated_rows,
+                         velocity_rows=int(np.isfinite(truth.velocity_mps).all(axis=1).sum())),
+        inputs=input_fingerprint(seq), params=fingerprint(params))
+
+
+def _truth(alignment: SequenceAlignment, gt: DecodedStream, params: ExtractParams) -> TruthAtStamps:
+    """The ground truth at every reference stamp (`extract.gt_mode`)."""
+    order = order_stream(gt.columns["stamp_ns"])
+    stamps = gt.columns["stamp_ns"][order.keep]
+    xyz = np.stack([gt.columns[f"{a}_m"][order.keep] for a in "xyz"], axis=1).astype(np.float64)
+    return truth_at_stamps(alignment.reference_ns, stamps, xyz, params.gt_mode, int(params.gt_max_gap_ms * 1e6),
+                           int(params.tolerance_ms.get("gt", 100.0) * 1e6))
 
 
 def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool = False,

@@ -1,38 +1,110 @@
-"""metrics/score.md: the score summary laid out like the paper's Tables 2 and 3."""
+"""metrics/score.md: the score summary in words and tables, sanity rows beside every method."""
 
 from __future__ import annotations
 
-import json
-
-from pipeline import typed
-from pipeline.evaluate import BASELINE, Post
-from pipeline.records import ScoreSummary, TrajectoryMetrics
+from pipeline.records import Figures, MethodResult, ScoreSummary
 
 
-def _row(name: str, r: TrajectoryMetrics) -> str:
-    return f"| {name} | {r.position_rmse_m:.2f} | {r.velocity_rmse_mps:.2f} | {r.pose_mse_m2:.2f} |"
+def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
+    return f"{value:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _pos(f: Figures) -> str:
+    return _ci(f.position_rmse_m, f.position_rmse_ci95_lo_m, f.position_rmse_ci95_hi_m)
+
+
+def _vel(f: Figures) -> str:
+    return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
+
+
+def _method_row(name: str, r: MethodResult) -> str:
+    return (f"| {name} | {r.kind} | {'yes' if r.causal else 'no'} | {_pos(r)} | {r.position_median_m:.2f} | "
+            f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} |")
+
+
+def _listing(names: list[str]) -> str:
+    return ", ".join(f"`{n}`" for n in names) if names else "none"
+
+
+def _verdict(summary: ScoreSummary) -> list[str]:
+    m, v = summary.methods, summary.verdict
+    bp, bv = m[v.best_sanity_position], m[v.best_sanity_velocity]
+    learned = [n for n, r in m.items() if r.kind == "learned"]
+    baseline = [n for n, r in m.items() if r.kind == "baseline"]
+    lines = [
+        f"- Best sanity row on position: `{v.best_sanity_position}`, {_pos(bp)} m; on velocity: "
+        f"`{v.best_sanity_velocity}`, {_vel(bv)} m/s.",
+        f"- Beat it on position (whole interval below): {_listing(v.beat_sanity_position)}.",
+        f"- Beat it on velocity: {_listing(v.beat_sanity_velocity)}.",
+    ]
+    lost_pos = [n for n in learned if n in v.not_beating_sanity_position]
+    lost_vel = [n for n in learned if n in v.not_beating_sanity_velocity]
+    if len(lost_pos) == len(learned):
+        lines.append(f"- **No learned method beats `{v.best_sanity_position}` on position**: the networks, as "
+                     "trained here, have not learned more than that simple predictor gives.")
+    elif lost_pos:
+        lines.append(f"- Learned methods that do **not** beat it on position: {_listing(lost_pos)}.")
+    if len(lost_vel) == len(learned):
+        lines.append(f"- **No learned method beats `{v.best_sanity_velocity}` on velocity.**")
+    elif lost_vel:
+        lines.append(f"- Learned methods that do **not** beat it on velocity: {_listing(lost_vel)}.")
+    lost_base = [n for n in baseline if n in v.not_beating_sanity_position]
+    if lost_base:
+        lines.append(f"- Baseline forms that do not beat it on position: {_listing(lost_base)}.")
+    if m["constant"].position_rmse_m <= min(m[n].position_rmse_m for n in baseline):
+        lines.append("- **The classical baseline does not beat the constant predictor: it is broken, not beaten.**")
+    else:
+        best = min(baseline, key=lambda n: m[n].position_rmse_m)
+        lines.append(f"- The classical baseline beats the constant predictor (best form `{best}`, {_pos(m[best])} m vs "
+                     f"{_pos(m['constant'])} m).")
+    return lines
+
+
+def _table(summary: ScoreSummary, names: list[str]) -> list[str]:
+    head = ["| method | kind | causal | position RMSE m [95 % CI] | median m | p90 m | error > loss | "
+            "velocity RMSE m/s [95 % CI] | velocity from |", "|---|---|---|---|---|---|---|---|---|"]
+    return head + [_method_row(n, summary.methods[n]) for n in names if n in summary.methods]
 
 
 def render_report(summary: ScoreSummary) -> str:
-    res, main = summary.results, summary.main
-    head = "| method | position RMSE (m) | velocity RMSE (m/s) | pose MSE (m²) |\n|---|---|---|---|"
-    lines = [f"# Scores on the {summary.split} split", "",
-             f"Coverage: {json.dumps(typed.plain(summary.coverage))}", "",
-             "## Table 2: baseline vs fusion", "", head,
-             _row("LiDAR-only Kalman baseline", res[BASELINE][Post.none]),
-             _row(f"fusion ({main}), outlier fix + smoothing", res[main][Post.both]), "",
-             "## Table 3: loss and post-processing", "", head]
-    if "fusion_rmse" in res:
-        lines.append(_row("RMSE loss, no post-processing", res["fusion_rmse"][Post.none]))
-    labels = {Post.none: "Smooth L1, no post-processing", Post.smoothing: "+ smoothing",
-              Post.outlier_fix: "+ outlier fix", Post.both: "+ outlier fix and smoothing"}
-    lines += [_row(labels[p], res[main][p]) for p in Post]
-    lines += ["", "## Cross-attention: paper form (one key, softmax = 1) vs per-point tokens", "", head]
-    for name in ("fusion_paper", "fusion_token"):
-        if name in res:
-            lines += [_row(f"{name}, raw", res[name][Post.none]), _row(f"{name}, both", res[name][Post.both])]
-    lines += ["", "## Modalities", "", head]
-    for name in ("lidar_only", "radar_only", main):
-        if name in res:
-            lines += [_row(f"{name}, raw", res[name][Post.none]), _row(f"{name}, both", res[name][Post.both])]
+    m = summary.methods
+    cov = summary.coverage
+    boot = summary.bootstrap
+    main = summary.main
+    seqs = summary.test_sequences
+    lines = [
+        f"# Trajectory scores on {len(seqs)} held-out flights (split `{summary.split}`)", "",
+        f"Flights: {', '.join(f'`{s}`' for s in seqs)}. {cov.samples} frames, {cov.with_ground_truth} with ground "
+        f"truth (interpolated to the LiDAR stamp), {cov.with_truth_velocity} with a truth velocity; "
+        f"{cov.with_lidar_points} with LiDAR points, {cov.with_radar_points} with radar points, "
+        f"{cov.with_no_points} with none.",
+        "",
+        f"Every RMSE has a 95 % moving-block bootstrap interval (blocks of {boot['block_s']:g} s resampled within "
+        f"flights, {int(boot['replicates'])} replicates, seed {int(boot['seed'])}); one method beats another only "
+        "when its whole interval lies below the other's. Velocities are each method's own estimate where it has "
+        "one (`state`), else differences of its track (central offline, backward causal); see "
+        "docs/EVALUATION.md. Causal methods use no future frame; offline ones may use the whole flight.",
+        "", "## Verdict", "", *_verdict(summary), "",
+        "## Every method, pooled over the test flights", "",
+        *_table(summary, sorted(m, key=lambda n: ({"sanity": 0, "baseline": 1, "learned": 2}[m[n].kind], n))), "",
+        "(error > loss: share of frames with a position error above the track-loss threshold.)", "",
+        "## Per flight (position RMSE m [95 % CI]; velocity RMSE m/s)", "",
+        "| method | " + " | ".join(seqs) + " |", "|---|" + "---|" * len(seqs),
+    ]
+    chosen = [summary.verdict.best_sanity_position, "constant", "kalman:causal", "kalman:rts", f"{main}:causal",
+              f"{main}:both"]
+    for name in dict.fromkeys(chosen):
+        if name in summary.per_sequence:
+            cells = [f"{_pos(summary.per_sequence[name][s])}; {summary.per_sequence[name][s].velocity_rmse_mps:.2f}"
+                     for s in seqs]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "## The paper's tables, in form", "",
+              "Table 2 (baseline vs fusion) and Table 3 (loss and post-processing), same rows as the paper, "
+              "measured here:", "",
+              *_table(summary, ["kalman:causal", "kalman:rts", "kalman:both", f"{main}:both", "fusion_rmse:none",
+                                f"{main}:none", f"{main}:smoothing", f"{main}:outlier_fix"]), "",
+              "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
+              "modalities (each network sees only its own points, anchor included):", "",
+              *_table(summary, [f"{v}:{form}" for v in ("fusion_paper", "fusion_token", "lidar_only", "radar_only")
+                                for form in ("causal", "both")])]
     return "\n".join(lines) + "\n"

@@ -16,16 +16,20 @@ from stages.progress import make_progress
 
 
 def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = False) -> TrainSummary:
-    read_manifest(shards_dir)
+    manifest = read_manifest(shards_dir)
     manifest_sha256 = sha256_file(shards_dir / SHARD_MANIFEST)
     batch = load_split(shards_dir, "train")
+    held_out = variant.train.validation_split
+    validation = load_split(shards_dir, held_out) if held_out in manifest.splits.values() else None
     with make_progress(disable=quiet) as progress:
         task = progress.add_task(f"train {variant.name}", total=variant.train.epochs, unit="epoch")
 
         def on_epoch(epoch: int, loss: float, val_rmse: float) -> None:
             progress.update(task, completed=epoch, description=f"train {variant.name} val {val_rmse:.2f} m")
 
-        model, curve = train(batch, variant.model, variant.train, on_epoch=on_epoch)
-    png = plots.training_curve(curve, f"{variant.name}: training")
-    files = save_model(model, variant, manifest_sha256, curve, png, model_dir)
-    return TrainSummary(variant=variant.name, samples=len(batch), final=curve[-1] if curve else None, files=files)
+        trained = train(batch, validation, variant.model, variant.train, on_epoch=on_epoch)
+    png = plots.training_curve(trained.curve, f"{variant.name}: training (kept epoch {trained.best_epoch})")
+    files = save_model(trained.model, variant, manifest_sha256, trained.curve, trained.best_epoch, png, model_dir)
+    return TrainSummary(variant=variant.name, samples=len(batch),
+                        validation_samples=len(validation) if validation is not None else 0,
+                        best_epoch=trained.best_epoch, final=trained.curve[-1] if trained.curve else None, files=files)

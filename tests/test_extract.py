@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipeline.align import nearest, order_stream
-from pipeline.config import ExtractParams
+from pipeline.config import ExtractParams, GtMode
 from pipeline.synth.world import FlightSim
 from stages import extract
 from stages.cli import app
@@ -32,6 +32,20 @@ def _points(row, modality: str) -> np.ndarray:
 
 def _expected(sim: FlightSim, modality: str) -> dict[int, object]:
     return {f.stamp_ns: f for f in sim.frames(modality)}
+
+
+def _interpolated_truth(gt: dict, stamp_ns: int):
+    """The written ground truth, linear between the samples around the stamp (<= 250 ms apart)."""
+    stamps = sorted(gt)
+    before = [t for t in stamps if t <= stamp_ns]
+    after = [t for t in stamps if t > stamp_ns]
+    if before and before[-1] == stamp_ns:
+        return gt[stamp_ns].xyz[0].astype(float)
+    if not before or not after or after[0] - before[-1] > 250_000_000:
+        return None
+    a, b = before[-1], after[0]
+    w = (stamp_ns - a) / (b - a)
+    return (1 - w) * gt[a].xyz[0].astype(float) + w * gt[b].xyz[0].astype(float)
 
 
 @pytest.mark.parametrize("key", ["ros1-none", "ros1-lz4", "ros1-bz2", "rosbag2-mcap", "rosbag2-sqlite3"])
@@ -55,12 +69,15 @@ def test_synth_bags_extract_to_exactly_what_was_written(tiny_bags, tmp_path, key
             assert row[f"{modality}_offset_ns"] == row[f"{modality}_stamp_ns"] - row["stamp_ns"]
         np.testing.assert_array_equal(np.asarray(row["radar_doppler"], np.float32),
                                       truth["radar"][row["radar_stamp_ns"]].doppler if row["radar_valid"] else [])
-        if row["gt_valid"]:
-            gt = truth["gt"][row["gt_stamp_ns"]].xyz[0]
-            assert (row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]) == tuple(float(v) for v in gt)
-            assert abs(row["gt_offset_ns"]) <= 100_000_000
+        expected = _interpolated_truth(truth["gt"], row["stamp_ns"])
+        if expected is None:
+            assert not row["gt_valid"] and row["gt_x_m"] is None
         else:
-            assert row["gt_x_m"] is None
+            assert row["gt_valid"]
+            np.testing.assert_allclose([row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]], expected, rtol=0, atol=1e-9)
+            assert np.isfinite([row["gt_vx_mps"], row["gt_vy_mps"], row["gt_vz_mps"]]).all()
+        if row["gt_stamp_ns"] is not None:  # the nearest sample, within tolerance
+            assert row["gt_stamp_ns"] in truth["gt"] and abs(row["gt_offset_ns"]) <= 100_000_000
     valid = np.array([r["gt_valid"] for r in rows])
     assert valid.any() and not valid.all()  # late start, early end and the gap leave rows without GT
     assert rows[0]["drone"] == "mavic3" and rows[0]["class_id"] == 1
@@ -176,7 +193,11 @@ def test_bags_written_by_genuine_rosbag_extract_exactly(tmp_path, compression):
         assert row["mid360_intensity"] == [0.0, 1.0, 2.0, 3.0]
         assert _points(row, "radar").tolist() == [[1.0, 2.0, float(k)]] and row["radar_doppler"] == [0.5 * k]
         assert row["radar_offset_ns"] == 20_000_000 and row["gt_offset_ns"] == 10_000_000
-        assert (row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]) == (10.0 + k, 2.0, 3.0)
+        if k == 0:  # the first ground-truth sample comes 10 ms after the first frame
+            assert not row["gt_valid"]
+        else:  # 90 % of the way from sample k-1 to sample k
+            assert row["gt_x_m"] == pytest.approx(10.0 + k - 0.1) and (row["gt_y_m"], row["gt_z_m"]) == (2.0, 3.0)
+            assert row["gt_vx_mps"] == pytest.approx(10.0)
 
 
 def _write_challenge(root: Path) -> None:
@@ -211,7 +232,10 @@ def test_challenge_folders_extract_with_empty_radar_and_no_val_ground_truth(tmp_
         cloud = np.load(path)
         np.testing.assert_array_equal(_points(row, "mid360"), cloud[cloud.any(axis=1)].astype(np.float32))
         assert row["avia_valid"] and row["avia_num_points"] == 0
-        assert row["gt_valid"] and row["gt_offset_ns"] == 20_000_000 and row["class_id"] == 2
+        assert row["gt_offset_ns"] == 20_000_000 and row["class_id"] == 2
+    # ground truth 20 ms after each frame, interpolated: none before the first sample
+    assert [r["gt_valid"] for r in train] == [False, True, True, True]
+    assert [r["gt_x_m"] for r in train[1:]] == pytest.approx([1.8, 2.8, 3.8])
     assert [r["radar_num_points"] for r in train] == [3, 0, 3, 0]
     assert train[0]["stamp_ns"] == 1_706_255_621_600_227_000
     assert not any(r["gt_valid"] for r in val) and val[0]["class_id"] == -1
@@ -242,7 +266,7 @@ def test_bag_with_duplicate_and_out_of_order_stamps_is_cleaned_and_counted(tmp_p
                 xyz_cloud(t0 + s * 1_000_000, np.full((2, 3), i + 1.0))) for i, s in enumerate(stamps)]
     records += [("/gt", "geometry_msgs/msg/PointStamped", t0 + 10**9, point_stamped(t0 + 195_000_000, (1, 2, 3)))]
     write_ros1(tmp_path / "dup.bag", records)
-    extract.run(ExtractParams(), [tmp_path / "dup.bag"], tmp_path / "out", quiet=True)
+    extract.run(ExtractParams(gt_mode=GtMode.nearest), [tmp_path / "dup.bag"], tmp_path / "out", quiet=True)
     summary = json.loads((tmp_path / "out" / "dup.summary.json").read_text())
     assert summary["streams"]["mid360"] == {"frames": 6, "out_of_order": 1, "duplicate_stamps": 1}
     rows = pq.read_table(tmp_path / "out" / "dup.parquet").to_pylist()
@@ -394,6 +418,6 @@ def test_pose_and_odometry_ground_truth(tmp_path, msgtype):
     cloud = xyz_cloud(t0, np.ones((2, 3)))
     write_ros1(tmp_path / "pose.bag", [("/livox/lidar", "sensor_msgs/msg/PointCloud2", t0, cloud),
                                        ("/gt", msgtype, t0 + 20_000_000, gt)])
-    extract.run(ExtractParams(), [tmp_path / "pose.bag"], tmp_path / "out", quiet=True)
+    extract.run(ExtractParams(gt_mode=GtMode.nearest), [tmp_path / "pose.bag"], tmp_path / "out", quiet=True)
     row = pq.read_table(tmp_path / "out" / "pose.parquet").to_pylist()[0]
     assert (row["gt_x_m"], row["gt_y_m"], row["gt_z_m"]) == (1.5, -2.0, 7.25) and row["gt_offset_ns"] == 10_000_000

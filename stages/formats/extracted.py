@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.align import SequenceAlignment
+from pipeline.align import SequenceAlignment, TruthAtStamps
 from pipeline.errors import FormatError, InputError
 from pipeline.records import ExtractRunSummary, SequenceSummary
 from pipeline.schema import (
@@ -48,7 +48,8 @@ def summary_file(out_dir: Path, sequence: str) -> Path:
 
 
 def write_extracted(path: Path, sequence: str, drone: str | None, class_id: int, alignment: SequenceAlignment,
-                    streams: dict[str, DecodedStream], params_fingerprint: str, sources: list[str]) -> None:
+                    truth: TruthAtStamps, streams: dict[str, DecodedStream], params_fingerprint: str,
+                    sources: list[str]) -> None:
     """The aligned rows of one sequence, a row group at a time from the decoded streams."""
     schema = with_format_metadata(EXTRACT_SCHEMA, EXTRACT_FORMAT, EXTRACT_VERSION, {
         "sequence": sequence, "params": params_fingerprint, "sources": json.dumps(sources)})
@@ -58,12 +59,12 @@ def write_extracted(path: Path, sequence: str, drone: str | None, class_id: int,
                                                     write_statistics=["stamp_ns", "frame_index"]) as writer:
         for start in range(0, len(ref_ns), EXTRACT_ROW_GROUP_ROWS):
             rows = slice(start, start + EXTRACT_ROW_GROUP_ROWS)
-            writer.write_table(_row_group(sequence, drone, class_id, start, ref_ns[rows], alignment, rows, streams,
-                                          schema))
+            writer.write_table(_row_group(sequence, drone, class_id, start, ref_ns[rows], alignment, truth, rows,
+                                          streams, schema))
 
 
 def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int, ref_ns: np.ndarray,
-               alignment: SequenceAlignment, rows: slice, streams: dict[str, DecodedStream],
+               alignment: SequenceAlignment, truth: TruthAtStamps, rows: slice, streams: dict[str, DecodedStream],
                schema: pa.Schema) -> pa.Table:
     n = len(ref_ns)
     cols: dict[str, pa.Array] = {
@@ -80,11 +81,15 @@ def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int
         stream = streams[modality]
         cols[f"{modality}_stamp_ns"] = pa.array(stream.scalar("stamp_ns", picked), pa.int64(), mask=~valid)
         cols[f"{modality}_offset_ns"] = pa.array(offset, pa.int64())
-        cols[f"{modality}_valid"] = pa.array(valid)
-        if modality == "gt":
-            for axis in ("x", "y", "z"):
-                cols[f"gt_{axis}_m"] = pa.array(stream.scalar(f"{axis}_m", picked), pa.float64(), mask=~valid)
+        if modality == "gt":  # the truth at the row stamp; gt_stamp_ns is the nearest sample's
+            known = truth.valid[rows]
+            cols["gt_valid"] = pa.array(known)
+            for a, axis in enumerate("xyz"):
+                cols[f"gt_{axis}_m"] = pa.array(truth.xyz_m[rows, a], pa.float64(), mask=~known)
+                velocity = truth.velocity_mps[rows, a]
+                cols[f"gt_v{axis}_mps"] = pa.array(velocity, pa.float64(), mask=~np.isfinite(velocity))
             continue
+        cols[f"{modality}_valid"] = pa.array(valid)
         xyz = stream.lists("xyz", picked)
         cols[f"{modality}_num_points"] = pa.array((np.diff(np.asarray(xyz.offsets)) // 3).astype(np.int32))
         cols[f"{modality}_xyz"] = xyz

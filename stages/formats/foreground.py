@@ -19,7 +19,7 @@ from stages.formats.extracted import list_column_frames
 
 # Columns copied from the extracted file as they are (their Arrow types are kept).
 CARRIED = ["sequence", "frame_index", "stamp_ns", "drone", "class_id", "gt_valid", "gt_stamp_ns", "gt_x_m", "gt_y_m",
-           "gt_z_m", "avia_xyz", "radar_xyz", "radar_doppler"]
+           "gt_z_m", "gt_vx_mps", "gt_vy_mps", "gt_vz_mps", "avia_xyz", "radar_xyz", "radar_doppler"]
 
 
 def foreground_file(directory: Path, sequence: str) -> Path:

@@ -29,13 +29,13 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 
 def save_model(model: FusionNet, variant: Variant, manifest_sha256: str, curve: list[EpochRecord],
-               curve_png: bytes, model_dir: Path) -> dict[str, str]:
+               best_epoch: int, curve_png: bytes, model_dir: Path) -> dict[str, str]:
     """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
     pairs new weights with an old config. Returns the sha256 of weights and config."""
     from safetensors.torch import save_file
 
     record = ModelRecord(variant=variant.name, model=typed.plain(variant.model), train=typed.plain(variant.train),
-                         shard_manifest_sha256=manifest_sha256)
+                         shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
         tmp.mkdir()

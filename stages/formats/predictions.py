@@ -1,4 +1,4 @@
-"""score's outputs per sample: every method's positions (Parquet) and the UG2+ submission CSV."""
+"""score's outputs per sample: every method's track (Parquet) and the UG2+ submission CSV."""
 
 from __future__ import annotations
 
@@ -14,17 +14,18 @@ from pipeline.dataset import SampleBatch
 from stages.formats.atomic import atomic_path, write_bytes_atomic
 
 
-def write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, dict[str, np.ndarray]]) -> None:
-    """Columns `<method>.<post>.<axis>_m` beside the ground truth, one row per sample."""
+def write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Columns `<method>.<axis>_m` and `<method>.v<axis>_mps` beside the ground truth, one row per sample."""
     cols: dict[str, pa.Array] = {"sequence": pa.array(batch.sequence.tolist(), pa.string()),
                                  "stamp_ns": pa.array(batch.stamp_ns, pa.int64()),
                                  "gt_valid": pa.array(batch.gt_valid.numpy())}
     for a, axis in enumerate("xyz"):
         cols[f"gt_{axis}_m"] = pa.array(batch.target[:, a].numpy().astype(np.float64))
-    for method, posts in tracks.items():
-        for post, pos in posts.items():
-            for a, axis in enumerate("xyz"):
-                cols[f"{method}.{post}.{axis}_m"] = pa.array(pos[:, a])
+        cols[f"gt_v{axis}_mps"] = pa.array(batch.target_velocity[:, a].numpy().astype(np.float64))
+    for method, (pos, vel) in tracks.items():
+        for a, axis in enumerate("xyz"):
+            cols[f"{method}.{axis}_m"] = pa.array(pos[:, a])
+            cols[f"{method}.v{axis}_mps"] = pa.array(vel[:, a])
     with atomic_path(path) as tmp:
         pq.write_table(pa.table(cols), tmp, compression="zstd")
 

@@ -52,6 +52,8 @@ def shard_rows(carried: pa.Table, split: str, inputs: ModelInputs, lidar_pad: in
         "gt_stamp_ns": pa.array(carried.column("gt_stamp_ns").fill_null(0).to_numpy(), pa.int64()),
         **{f"gt_{a}_m": pa.array(np.nan_to_num(carried.column(f"gt_{a}_m").to_numpy(zero_copy_only=False)
                                                .astype(np.float64), nan=0.0)) for a in "xyz"},
+        **{f"gt_v{a}_mps": pa.array(carried.column(f"gt_v{a}_mps").to_numpy(zero_copy_only=False).astype(np.float64))
+           for a in "xyz"},
         "lidar_count": pa.array(inputs.lidar_count), "lidar_avia_count": pa.array(inputs.lidar_avia_count),
         "lidar_points": _fixed(inputs.lidar_points, lidar_pad * 12, n),
         "radar_count": pa.array(inputs.radar_count), "radar_points": _fixed(inputs.radar_points, radar_pad * 12, n),
@@ -144,6 +146,18 @@ def verify(shards_dir: Path) -> list[str]:
         if not schema.remove_metadata().equals(expected_schema):
             problems.append(f"{path}: schema differs from the manifest's shard schema")
     return problems
+
+
+def ground_truth(shards_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) ground-truth positions and (N,) validity of one split, reading only those columns."""
+    manifest = read_manifest(shards_dir)
+    parts = [pq.read_table(shards_dir / e.path, columns=["gt_valid", "gt_x_m", "gt_y_m", "gt_z_m"])
+             for e in manifest.shards if e.split == split]
+    if not parts:
+        raise FormatError(f"{shards_dir}: no shards of split {split!r}; check params cluster.splits")
+    table = pa.concat_tables(parts)
+    xyz = np.stack([table.column(f"gt_{a}_m").to_numpy() for a in "xyz"], axis=1)
+    return xyz, table.column("gt_valid").to_numpy(zero_copy_only=False)
 
 
 def load_split(shards_dir: Path, split: str) -> SampleBatch:
