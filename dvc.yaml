@@ -54,6 +54,7 @@ stages:
       - extract.drone_pattern
       - extract.class_ids
       - extract.on_bad_message
+      - extract.on_damaged_bag
       - extract.gt_mode
       - extract.gt_max_gap_ms
     outs:

@@ -21,6 +21,7 @@ extract:
   drone_pattern: '(?i)(mavic2|mavic3|phantom4|avata|m300|m30)'
   class_ids: {mavic2: 0, mavic3: 1, phantom4: 2, avata: 3, m300: 4}
   on_bad_message: error
+  on_damaged_bag: error  # or salvage (--salvage): keep the intact chunks of a truncated or damaged bag
   gt_mode: interpolate  # or nearest (within tolerance_ms.gt)
   gt_max_gap_ms: 250.0
   workers: 2

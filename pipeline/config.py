@@ -43,6 +43,11 @@ class OnBadMessage(StrEnum):
     skip = "skip"  # count and leave out undecodable messages
 
 
+class OnDamagedBag(StrEnum):
+    error = "error"  # a truncated or damaged bag is a one-line error naming --salvage
+    salvage = "salvage"  # keep every intact chunk up to the first damaged record, report what was lost
+
+
 class GtMode(StrEnum):
     interpolate = "interpolate"  # linear between the samples around the stamp (the MMAUD maintainers' advice)
     nearest = "nearest"  # the nearest sample within tolerance_ms.gt
@@ -110,6 +115,9 @@ class ExtractParams:
     drone_pattern: str = r"(?i)(mavic2|mavic3|phantom4|avata|m300|m30)"
     class_ids: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_CLASS_IDS))
     on_bad_message: OnBadMessage = OnBadMessage.error
+    # Not in the fingerprint: intact bags give the same output either way, and a sequence
+    # salvaged earlier is redone (and refused) when this is `error` again.
+    on_damaged_bag: OnDamagedBag = OnDamagedBag.error
     # Ground truth at each reference stamp: interpolated between samples at most gt_max_gap_ms
     # apart (250 ms: the ~5 Hz Leica track of the V1 bags, with jitter), or the nearest sample.
     gt_mode: GtMode = GtMode.interpolate
@@ -309,7 +317,8 @@ def section(name: str, values: Any, **overrides: Any) -> Any:
     return typed.build(SECTIONS[name], merged, f"params {name}", ConfigError)
 
 
-def fingerprint(params: Any, ignore: tuple[str, ...] = ("workers",)) -> str:
-    """16 hex digits over every value that can change an output (`workers` never does)."""
+def fingerprint(params: Any, ignore: tuple[str, ...] = ("workers", "on_damaged_bag")) -> str:
+    """16 hex digits over every value that can change an output (`workers` never does;
+    `extract.on_damaged_bag` does not for an intact bag, and salvaged sequences say so)."""
     content = {k: v for k, v in typed.plain(params).items() if k not in ignore}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]

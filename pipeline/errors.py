@@ -15,6 +15,17 @@ class InputError(PipelineError):
     exit_code = 3
 
 
+class DamagedError(InputError):
+    """A recording is truncated or damaged; salvage mode (`--salvage`) may keep its intact part.
+
+    `path` is the recording (as the caller named it), so a stage can retry it in salvage mode.
+    """
+
+    def __init__(self, message: str, path: object = None) -> None:
+        super().__init__(message)
+        self.path = path
+
+
 class DecodeError(InputError):
     """A message's bytes do not match its declared layout."""
 
@@ -33,3 +44,15 @@ class FormatError(PipelineError):
     """A cached artefact (extracted file, shard, model) has the wrong version or schema."""
 
     exit_code = 4
+
+
+class BusyError(PipelineError):
+    """Another run of a stage is writing the same output directory."""
+
+    exit_code = 5
+
+
+class DiskFullError(PipelineError):
+    """The disk (or quota) filled up while writing an output."""
+
+    exit_code = 6

@@ -124,6 +124,48 @@ class TruthStats(Record):
 
 
 @dataclass(frozen=True)
+class TopicSalvage(Record):
+    """One topic of a damaged bag: what salvage mode recovered (bag time, int64 ns)."""
+
+    topic: str
+    type: str
+    messages: int
+    start_ns: int  # first and last recovered message; nothing after end_ns survived
+    end_ns: int
+
+
+@dataclass(frozen=True)
+class SalvageReport(Record):
+    """What salvage mode kept of one damaged bag, and what was lost (`--salvage`)."""
+
+    path: str
+    format: str
+    damage: str  # the first damaged record (where, what), or why strict reading failed
+    bytes_total: int  # the file(s) as found
+    bytes_read: int  # up to the end of the last intact record; the rest is lost
+    chunks_read: int  # intact chunks decoded
+    chunks_declared: int  # chunks the bag's header / summary declares (0: not recorded, e.g. never closed)
+    complete: bool  # every message record was intact: only an index or summary was lost
+    topics: list[TopicSalvage]
+
+    @property
+    def messages(self) -> int:
+        return sum(t.messages for t in self.topics)
+
+    def line(self) -> str:
+        name = self.path.rsplit("/", 1)[-1]
+        chunks = f"{self.chunks_read} of {self.chunks_declared}" if self.chunks_declared else f"{self.chunks_read}"
+        kept = (f"salvaged {self.messages} messages from {chunks} intact chunks, {self.bytes_read:,} of "
+                f"{self.bytes_total:,} bytes")
+        if self.complete:
+            return f"{name}: {kept}; every message record is intact ({self.damage})"
+        first = min((t.start_ns for t in self.topics), default=0)
+        last = max((t.end_ns for t in self.topics), default=0)
+        return (f"{name}: {kept}; lost {self.bytes_total - self.bytes_read:,} bytes and everything recorded after "
+                f"bag time {last / 1e9:.3f} s ({(last - first) / 1e9:.1f} s in): {self.damage}")
+
+
+@dataclass(frozen=True)
 class SequenceSummary(Record):
     """`<sequence>.summary.json`, beside the extracted file."""
 
@@ -145,6 +187,7 @@ class SequenceSummary(Record):
     truth: TruthStats
     inputs: list[InputFile]  # names and sizes: a rerun skips the sequence when they are unchanged
     params: str  # fingerprint of the extract params
+    salvaged: list[SalvageReport] = field(default_factory=list)  # damaged bags read in salvage mode
 
 
 @dataclass(frozen=True)
@@ -169,6 +212,7 @@ class ExtractRunSummary(Record):
 class ExtractSummary:
     run: ExtractRunSummary
     skipped_already_done: list[str]
+    salvaged: dict[str, list[SalvageReport]] = field(default_factory=dict)  # sequence -> its damaged bags
 
     def lines(self) -> list[str]:
         out = []
@@ -176,6 +220,7 @@ class ExtractSummary:
             s = self.run.per_sequence[name]
             note = " (already done)" if name in self.skipped_already_done else ""
             out.append(f"{name}: {s.rows} rows, matched {s.matched_rows}{note}")
+            out += [f"  {report.line()}" for report in self.salvaged.get(name, [])]
         return out
 
 
@@ -414,3 +459,4 @@ class BagReport(Record):
     duration_s: float
     messages: int
     topics: list[TopicReport]
+    salvage: SalvageReport | None = None  # `info --salvage`: what the scan found intact
