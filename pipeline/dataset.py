@@ -25,6 +25,7 @@ class ModelInputs:
     lidar_avia_count: np.ndarray  # (N,) int16
     radar_points: np.ndarray  # (N, radar_pad, 3) float32
     radar_doppler: np.ndarray  # (N, radar_pad) float32
+    radar_age_s: np.ndarray  # (N, radar_pad) float32: time since the point first appeared (repeats)
     radar_count: np.ndarray  # (N,) int16
     clusters: np.ndarray  # (N, MAX_CLUSTERS, 4) kept centroids + drone probability, most drone-like first
     cluster_count: np.ndarray  # (N,) int8
@@ -40,6 +41,7 @@ class SampleBatch:
     radar: torch.Tensor
     radar_mask: torch.Tensor
     radar_doppler: torch.Tensor
+    radar_age_s: torch.Tensor  # (N, radar_pad) seconds since the point first appeared (0: fresh)
     target: torch.Tensor  # (N, 3) ground-truth xyz at the frame stamp, zeros where gt_valid is False
     gt_valid: torch.Tensor  # (N,) bool
     target_velocity: torch.Tensor  # (N, 3) ground-truth velocity (m/s), NaN where unknown
@@ -65,6 +67,22 @@ class SampleBatch:
 TENSOR_FIELDS = frozenset(name for name, hint in typed.hints(SampleBatch).items() if hint is torch.Tensor)
 
 
+def sequences_of(batch: SampleBatch) -> dict[str, np.ndarray]:
+    """Sample indices of each sequence, in time order."""
+    out = {}
+    for name in sorted(set(batch.sequence.tolist())):
+        idx = np.flatnonzero(batch.sequence == name)
+        out[name] = idx[np.argsort(batch.stamp_ns[idx], kind="stable")]
+    return out
+
+
+
+def truth_mean(truth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The mean ground-truth position of the frames with truth (the constant predictor's
+    position, and where a temporal model starts)."""
+    return np.asarray(truth_m, np.float64)[np.asarray(valid, bool)].mean(axis=0)
+
+
 def _fixed_binary(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
     """fixed_size_binary column -> writable float32 array (copy: Arrow buffers are read-only)."""
     array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
@@ -84,6 +102,7 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         radar=torch.from_numpy(_fixed_binary(table.column("radar_points"), (radar_pad, 3))),
         radar_mask=torch.from_numpy(mask(radar_count, radar_pad)),
         radar_doppler=torch.from_numpy(_fixed_binary(table.column("radar_doppler"), (radar_pad,))),
+        radar_age_s=torch.from_numpy(_fixed_binary(table.column("radar_age_s"), (radar_pad,))),
         target=torch.from_numpy(gt),
         gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
         target_velocity=torch.from_numpy(np.stack([table.column(f"gt_v{a}_mps").to_numpy() for a in "xyz"], axis=1)

@@ -24,10 +24,12 @@ from pipeline import typed
 from pipeline.baseline import FrameCandidates, track
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
+from pipeline.evidence import candidate_evidence, kept_clusters, network_evidence
 from pipeline.metrics import Resampler, errors, figures, track_velocity
 from pipeline.model import has_evidence, masked_median, reference_point
 from pipeline.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average
 from pipeline.records import Coverage, Figures, MethodResult, Verdict
+from pipeline.smoother import FrameEvidence, filter_causal, smooth
 
 
 class Kind(StrEnum):
@@ -75,15 +77,6 @@ class PerFrame:
     description: str
     position_m: np.ndarray  # (N, 3)
     known: np.ndarray  # (N,) bool
-
-
-def sequences_of(batch: SampleBatch) -> dict[str, np.ndarray]:
-    """Sample indices of each sequence, in time order."""
-    out = {}
-    for name in sorted(set(batch.sequence.tolist())):
-        idx = np.flatnonzero(batch.sequence == name)
-        out[name] = idx[np.argsort(batch.stamp_ns[idx], kind="stable")]
-    return out
 
 
 def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
@@ -145,18 +138,13 @@ def radar_median(batch: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
     return med.numpy().astype(np.float64), batch.radar_mask.any(1).numpy()
 
 
-def _kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
-    """(C, 3) kept Mid-360 cluster centroids of frame i, most drone-like first."""
-    return batch.clusters[i, : int(batch.cluster_count[i]), :3].numpy().astype(np.float64)
-
-
 def hold_last_cluster(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray) -> np.ndarray:
     """The kept cluster nearest the previous estimate (first: the most drone-like); the last
     estimate is held through frames without one; the prior before the first."""
     out = np.zeros((len(idx), 3))
     last: np.ndarray | None = None
     for k, i in enumerate(idx):
-        cands = _kept_clusters(batch, int(i))
+        cands = kept_clusters(batch, int(i))
         if len(cands):
             last = cands[0] if last is None else cands[np.argmin(np.linalg.norm(cands - last, axis=1))]
         out[k] = prior_m if last is None else last
@@ -199,7 +187,7 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
 
 def lidar_candidates(batch: SampleBatch, i: int, params: ScoreParams) -> FrameCandidates:
     """Kept Mid-360 clusters, and the Avia points' median as the fallback (LiDAR only)."""
-    clusters = _kept_clusters(batch, i)
+    clusters = kept_clusters(batch, i)
     prob = batch.clusters[i, : len(clusters), 3].numpy().astype(np.float64)
     n_avia = int(batch.lidar_avia_count[i])
     positions, noise = [clusters], [np.full(len(clusters), params.kalman.cluster_noise_m)]
@@ -236,6 +224,33 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
         Method(f"kalman:{Post.both.value}", Kind.baseline, False, VelocitySource.central_difference,
                f"{what}; filter track + outlier fix and smoothing", both_pos, both_vel),
     ]
+
+
+# --- smoothers over per-frame evidence ---------------------------------------------------------
+
+
+def smoother_methods(name: str, kind: Kind, description: str, batch: SampleBatch, sequences: dict[str, np.ndarray],
+                     prior_m: np.ndarray, params: ScoreParams, est: PerFrame | None = None,
+                     std_m: np.ndarray | None = None) -> list[Method]:
+    """The offline smoother and the causal filter over the frames' candidates, with a per-frame
+    estimator's output (and its uncertainty) as one more candidate when `est` is given."""
+    sp = params.smoother
+    n = len(batch)
+    out = {form: (np.zeros((n, 3)), np.zeros((n, 3))) for form in ("smoother", "filter")}
+    for idx in sequences.values():
+        cands = [candidate_evidence(batch, int(i), sp) for i in idx]
+        own = [network_evidence(est.position_m, est.known, std_m, int(i), sp) if est is not None else FrameEvidence()
+               for i in idx]
+        pooled = [o.extended(c) for o, c in zip(own, cands, strict=True)]
+        offline = smooth(batch.stamp_ns[idx], pooled, pooled, prior_m, sp, keep_primary=False)
+        causal = (filter_causal(batch.stamp_ns[idx], own, cands, prior_m, sp) if est is not None
+                  else filter_causal(batch.stamp_ns[idx], cands, cands, prior_m, sp, keep_primary=False))
+        for form, result in (("smoother", offline), ("filter", causal)):
+            out[form][0][idx], out[form][1][idx] = result.position_m, result.velocity_mps
+    return [Method(f"{name}:smoother", kind, False, VelocitySource.state,
+                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *out["smoother"]),
+            Method(f"{name}:filter", kind, True, VelocitySource.state,
+                   f"{description}; robust causal filter, gated", *out["filter"])]
 
 
 # --- scoring ----------------------------------------------------------------------------------
@@ -302,8 +317,3 @@ def verdict(results: dict[str, MethodResult]) -> Verdict:
     return Verdict(best_sanity_position=best_pos, best_sanity_velocity=best_vel, beat_sanity_position=beat_pos,
                    beat_sanity_velocity=beat_vel, not_beating_sanity_position=[n for n in others if n not in beat_pos],
                    not_beating_sanity_velocity=[n for n in others if n not in beat_vel])
-
-
-def training_prior(truth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """The constant predictor: the mean ground-truth position of the training frames."""
-    return np.asarray(truth_m, np.float64)[np.asarray(valid, bool)].mean(axis=0)

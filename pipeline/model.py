@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from pipeline.config import Attention, FusionConfig, Modalities
+from pipeline.config import Attention, FusionConfig, Modalities, ReferenceInput
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -72,9 +72,9 @@ def has_evidence(lidar_mask: torch.Tensor, radar_mask: torch.Tensor, modalities:
 class PointEncoder(nn.Module):
     """Per-point MLP 3->64->128->256, channel attention, masked global max pool."""
 
-    def __init__(self, width: int, reduction: int) -> None:
+    def __init__(self, width: int, reduction: int, in_features: int = 3) -> None:
         super().__init__()
-        self.fc1, self.fc2, self.fc3 = nn.Linear(3, 64), nn.Linear(64, 128), nn.Linear(128, width)
+        self.fc1, self.fc2, self.fc3 = nn.Linear(in_features, 64), nn.Linear(64, 128), nn.Linear(128, width)
         self.att_down = nn.Linear(2 * width, width // reduction)  # W4 on z = [z_avg, z_max]
         self.att_up = nn.Linear(width // reduction, width)  # W5
 
@@ -104,27 +104,45 @@ class CrossAttention(nn.Module):
         return (weights @ v).squeeze(1)
 
 
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # predicted std within 0.03-37 m (times scale_m = 5)
+
+
 class FusionNet(nn.Module):
     def __init__(self, config: FusionConfig) -> None:
         super().__init__()
         self.config = config
         w = config.width
         self.lidar = PointEncoder(w, config.reduction) if config.modalities != Modalities.radar else None
-        self.radar = PointEncoder(w, config.reduction) if config.modalities != Modalities.lidar else None
+        radar_in = 5 if config.radar_motion else 3
+        self.radar = PointEncoder(w, config.reduction, radar_in) if config.modalities != Modalities.lidar else None
         if config.modalities == Modalities.fusion:
             self.lidar_to_radar = CrossAttention(w)
             self.radar_to_lidar = CrossAttention(w)
-        self.reference_embedding = nn.Linear(3, w)
+        self.reference_embedding = nn.Linear(3 if config.reference_input == ReferenceInput.absolute else 2, w)
+        outputs = 6 if config.uncertainty else 3  # xyz offset (+ per-axis log std)
         self.head = nn.Sequential(nn.Linear(w, config.head_hidden), nn.ReLU(), nn.Dropout(config.dropout),
-                                  nn.Linear(config.head_hidden, 3))
+                                  nn.Linear(config.head_hidden, outputs))
 
     def reference(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
                   radar_mask: torch.Tensor) -> torch.Tensor:
         return reference_point(lidar, lidar_mask, radar, radar_mask, self.config.modalities)
 
-    def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
-                radar_mask: torch.Tensor) -> torch.Tensor:
-        # lidar (B, NL, 3), radar (B, NR, 3), masks True for real points -> xyz (B, 3) metres
+    def _reference_features(self, ref: torch.Tensor) -> torch.Tensor:
+        if self.config.reference_input == ReferenceInput.absolute:
+            return ref / self.config.reference_scale_m
+        rng = ref.norm(dim=1, keepdim=True)
+        return torch.cat([rng / self.config.reference_scale_m, ref[:, 2:] / rng.clamp(min=1e-3)], dim=1)
+
+    def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
+                radar_features: torch.Tensor | None = None) -> torch.Tensor:
+        # lidar (B, NL, 3), radar (B, NR, 3), masks True for real points, radar_features (B, NR, 2)
+        # [Doppler m/s, age s] -> xyz (B, 3) metres
+        return self.distribution(lidar, lidar_mask, radar, radar_mask, radar_features)[0]
+
+    def distribution(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
+                     radar_mask: torch.Tensor, radar_features: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(mean (B, 3), per-axis std (B, 3) or None without the uncertainty head), metres."""
         ref = self.reference(lidar, lidar_mask, radar, radar_mask)  # (B, 3)
         s = self.config.scale_m
         parts = []
@@ -132,7 +150,12 @@ class FusionNet(nn.Module):
             f_l, tok_l = self.lidar((lidar - ref.unsqueeze(1)) / s * lidar_mask.unsqueeze(-1), lidar_mask)
             parts.append(f_l)
         if self.radar is not None:
-            f_r, tok_r = self.radar((radar - ref.unsqueeze(1)) / s * radar_mask.unsqueeze(-1), radar_mask)
+            radar_in = (radar - ref.unsqueeze(1)) / s
+            if self.config.radar_motion:
+                assert radar_features is not None, "this network reads radar Doppler and age: pass radar_features"
+                motion = radar_features * radar_features.new_tensor([1.0 / self.config.doppler_scale_mps, 1.0])
+                radar_in = torch.cat([radar_in, motion], dim=-1)  # (B, NR, 5)
+            f_r, tok_r = self.radar(radar_in * radar_mask.unsqueeze(-1), radar_mask)
             parts.append(f_r)
         if self.config.modalities == Modalities.fusion:
             if self.config.attention == Attention.paper:
@@ -144,5 +167,9 @@ class FusionNet(nn.Module):
                 a_rl = self.radar_to_lidar(f_r, tok_l, lidar_mask)
             parts += [a_lr, a_rl]
         fused = torch.stack(parts).sum(0)  # f = f_L + f_R + A_{L->R} + A_{R->L}
-        fused = fused + self.reference_embedding(ref / self.config.reference_scale_m)
-        return ref + self.head(fused) * s
+        fused = fused + self.reference_embedding(self._reference_features(ref))
+        out = self.head(fused)  # (B, 3) or (B, 6)
+        mean = ref + out[:, :3] * s
+        if not self.config.uncertainty:
+            return mean, None
+        return mean, torch.exp(out[:, 3:].clamp(LOG_STD_MIN, LOG_STD_MAX)) * s

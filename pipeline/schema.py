@@ -15,7 +15,7 @@ GT_BAG_SUFFIX = "_gt"  # each flight's ground truth is a separate bag, as in MMA
 
 # --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
 EXTRACT_FORMAT = "mmaud-pipe/extracted"
-EXTRACT_VERSION = 2  # 2: ground truth interpolated to the row stamp, with its velocity
+EXTRACT_VERSION = 2  # 2: ground truth interpolated to the row stamp, with its velocity; radar point ages
 EXTRACT_FILE = "{sequence}.parquet"
 EXTRACT_SUMMARY_FILE = "{sequence}.summary.json"
 EXTRACT_RUN_SUMMARY = "extract_summary.json"
@@ -35,6 +35,7 @@ def _cloud_fields(modality: str, doppler: bool) -> list[pa.Field]:
     ]
     if doppler:
         fields.append(pa.field(f"{modality}_doppler", pa.list_(pa.float32())))
+        fields.append(pa.field(f"{modality}_age_ns", pa.list_(pa.int64())))  # time since the point first appeared
     return fields
 
 
@@ -144,6 +145,7 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("radar_count", pa.int16()),
         pa.field("radar_points", pa.binary(radar_pad * 12)),
         pa.field("radar_doppler", pa.binary(radar_pad * 4)),
+        pa.field("radar_age_s", pa.binary(radar_pad * 4)),  # float32 seconds since the point first appeared
         pa.field("cluster_count", pa.int8()),
         pa.field("clusters", pa.binary(MAX_CLUSTERS * 16)),
     ])

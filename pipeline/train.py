@@ -21,11 +21,19 @@ def trainable(batch: SampleBatch, modalities: Modalities) -> np.ndarray:
     return np.flatnonzero((batch.gt_valid & has_evidence(batch.lidar_mask, batch.radar_mask, modalities)).numpy())
 
 
-def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor):
+def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
+         radar_features: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
     """Cut padding to the batch's own longest cloud (the biggest CPU saving; masks keep it exact)."""
     nl = max(int(lidar_mask.sum(1).max()), 1)
     nr = max(int(radar_mask.sum(1).max()), 1)
-    return lidar[:, :nl], lidar_mask[:, :nl], radar[:, :nr], radar_mask[:, :nr]
+    out = (lidar[:, :nl], lidar_mask[:, :nl], radar[:, :nr], radar_mask[:, :nr])
+    return out if radar_features is None else (*out, radar_features[:, :nr])
+
+
+def network_inputs(batch: SampleBatch, rows: slice | torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The trimmed input tensors of `rows`: lidar, its mask, radar, its mask, radar [Doppler, age]."""
+    features = torch.stack([batch.radar_doppler[rows], batch.radar_age_s[rows]], dim=-1)
+    return trim(batch.lidar[rows], batch.lidar_mask[rows], batch.radar[rows], batch.radar_mask[rows], features)
 
 
 def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> torch.Tensor:
@@ -35,17 +43,40 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> to
 
 
 @torch.no_grad()
-def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.ndarray:
-    """(N, 3) predictions for every sample (frames without evidence get the network's output at
-    the origin: callers treat them as gaps, see `has_evidence`)."""
+def predict_distribution(model: FusionNet, batch: SampleBatch, batch_size: int = 256
+                         ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) means and, with an uncertainty head, (N, 3) standard deviations for every sample
+    (frames without evidence get the network's output at the origin: callers treat them as
+    gaps, see `has_evidence`)."""
     model.eval()
-    out = []
+    means, stds = [], []
     device = next(model.parameters()).device
     for start in range(0, len(batch), batch_size):
-        sl = slice(start, start + batch_size)
-        args = trim(batch.lidar[sl], batch.lidar_mask[sl], batch.radar[sl], batch.radar_mask[sl])
-        out.append(model(*(a.to(device) for a in args)).cpu().numpy())
-    return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
+        args = network_inputs(batch, slice(start, start + batch_size))
+        mean, std = model.distribution(*(a.to(device) for a in args))
+        means.append(mean.cpu().numpy())
+        if std is not None:
+            stds.append(std.cpu().numpy())
+    mean_all = np.concatenate(means) if means else np.zeros((0, 3), np.float32)
+    return mean_all, (np.concatenate(stds) if stds else None)
+
+
+def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.ndarray:
+    """(N, 3) predicted positions for every sample."""
+    return predict_distribution(model, batch, batch_size)[0]
+
+
+def _rotated(args: tuple[torch.Tensor, ...], target: torch.Tensor, generator: torch.Generator
+             ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+    """Points and targets of each sample turned about the vertical axis through the rig by one
+    random angle (padding stays zero; Doppler and ages do not change under a rotation)."""
+    theta = torch.rand(len(target), generator=generator) * (2 * np.pi)
+    c, s = torch.cos(theta), torch.sin(theta)
+    rot = torch.zeros(len(target), 3, 3)
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    lidar, lidar_mask, radar, radar_mask, *rest = args
+    turn = lambda x: torch.einsum("bij,bnj->bni", rot, x)  # noqa: E731
+    return (turn(lidar), lidar_mask, turn(radar), radar_mask, *rest), torch.einsum("bij,bj->bi", rot, target)
 
 
 @dataclass(frozen=True)
@@ -88,9 +119,15 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
         total, count = 0.0, 0
         for start in range(0, len(order), params.batch_size):
             idx = order[start : start + params.batch_size]
-            args = trim(data.lidar[idx], data.lidar_mask[idx], data.radar[idx], data.radar_mask[idx])
-            pred = model(*(a.to(device) for a in args))
-            loss = loss_fn(pred, data.target[idx].to(device), params)
+            args = network_inputs(data, idx)
+            target = data.target[idx]
+            if params.augment_yaw:
+                args, target = _rotated(args, target, generator)
+            pred, std = model.distribution(*(a.to(device) for a in args))
+            target = target.to(device)
+            loss = loss_fn(pred, target, params)
+            if std is not None:  # the uncertainty head learns the error the mean makes, not the mean
+                loss = loss + F.gaussian_nll_loss(pred.detach(), target, std**2)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()

@@ -88,12 +88,14 @@ def info(
     bags: Annotated[list[Path], typer.Argument(help="Bags: .bag, .mcap, .db3 or rosbag2 directories.")],
     topic: Annotated[list[str] | None, typer.Option(help="MODALITY=TOPIC (repeatable).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+    salvage: Annotated[bool, typer.Option(help="Scan every record (damaged bags): show only what is intact, "
+                                               "and what was lost.")] = False,
 ) -> None:
     """Format, compression, duration, topics with types, counts, rates and modality."""
     from stages import info as stage
     from stages.params import parse_topic_overrides
 
-    reports = _run(lambda: stage.run(bags, dict(parse_topic_overrides(topic or []))))
+    reports = _run(lambda: stage.run(bags, dict(parse_topic_overrides(topic or [])), salvage=salvage))
     if as_json:
         sys.stdout.write(json.dumps([typed.plain(r) for r in reports], indent=2) + "\n")
         return
@@ -104,6 +106,8 @@ def info(
         for t in r.topics:
             table.add_row(t.topic, t.type, str(t.count), f"{t.rate_hz:.2f}", t.modality)
         OUT.print(table)
+        if r.salvage is not None:
+            OUT.print(r.salvage.line(), highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -113,6 +117,8 @@ def extract(
     topic: Annotated[list[str] | None, typer.Option(help="MODALITY=TOPIC, overrides params (repeatable).")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Processes decompressing ROS1 chunks.")] = None,
     force: Annotated[bool, typer.Option(help="Redo sequences that are already extracted.")] = False,
+    salvage: Annotated[bool, typer.Option(help="Keep the intact chunks of truncated or damaged bags "
+                                               "(extract.on_damaged_bag: salvage) and report what was lost.")] = False,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
@@ -132,8 +138,9 @@ def extract(
         if named := parse_topic_overrides(topic or []):
             in_params = values.get("topics") or {}
             values = {**values, "topics": {**in_params, **named} if isinstance(in_params, dict) else in_params}
-        return stage.run(config.section("extract", values, workers=workers), sources, out_dir, quiet=quiet,
-                         force=force)
+        return stage.run(config.section("extract", values, workers=workers,
+                                        on_damaged_bag="salvage" if salvage else None), sources, out_dir,
+                         quiet=quiet, force=force)
 
     _print(_run(call))
 

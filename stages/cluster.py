@@ -9,6 +9,7 @@ The main process holds one sequence's points at a time, however many sequences t
 
 from __future__ import annotations
 
+import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +39,15 @@ from pipeline.records import (
     SplitSequenceStats,
 )
 from pipeline.schema import FILTER_DIR, MAX_CLUSTERS, SHARD_FORMAT, SHARD_MANIFEST, SHARD_VERSION, shard_schema
-from stages.formats.atomic import TMP_PREFIX, clean_stale_temporaries, remove, sha256_file, write_json
+from stages.formats.atomic import (
+    TMP_PREFIX,
+    clean_stale_temporaries,
+    disk_full_as_error,
+    output_lock,
+    remove,
+    sha256_file,
+    write_json,
+)
 from stages.formats.extracted import finished_extraction, list_column_frames, read_extracted
 from stages.formats.filter import save_filter
 from stages.formats.foreground import CARRIED, Foreground, foreground_file, write_foreground
@@ -92,8 +101,30 @@ def _write_sequence_shards(seq: SequenceTracks, split: str, keep_probability: li
         spill.close()
 
 
+def _move_into_place(staged: Path, shards_dir: Path, entries: list[ShardEntry]) -> None:
+    """The staged shards and filter over the old ones; shards of an earlier run that this one
+    did not write go. The old manifest goes first."""
+    remove(shards_dir / SHARD_MANIFEST)
+    for path in sorted(p for p in staged.rglob("*") if p.is_file()):
+        target = shards_dir / path.relative_to(staged)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+    wanted = {e.path for e in entries}
+    for stale in shards_dir.rglob("*.parquet"):
+        rel = stale.relative_to(shards_dir)
+        if rel.as_posix() not in wanted and not rel.parts[0].startswith(TMP_PREFIX):
+            remove(stale)
+
+
 def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None = None,
         quiet: bool = False) -> ClusterSummary:
+    """Holds `shards_dir` for the whole run: a second run into it is a BusyError."""
+    with output_lock(shards_dir, "cluster"), disk_full_as_error(shards_dir):
+        return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet)
+
+
+def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None,
+         quiet: bool) -> ClusterSummary:
     files = finished_extraction(extracted_dir)
     import torch
 
@@ -102,35 +133,32 @@ def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics
     clean_stale_temporaries(shards_dir)
     with tempfile.TemporaryDirectory(prefix=f"{TMP_PREFIX}spill-", dir=shards_dir) as spill_name:
         spill_dir = Path(spill_name)
+        staged = spill_dir / "staged"  # the new shards and filter, moved into place only once all are written
         tasks = [Task(path.stem, pq.ParquetFile(path).metadata.num_rows, ClusterJob(path, spill_dir, params))
                  for path in files]
         sequences = run_tasks(cluster_sequence, tasks, workers=params.workers, description="cluster", unit="frame",
                               quiet=quiet)
         splits = {s.name: split_of(s.name, s.drone, params.splits) for s in sequences}
         result = train_and_score_filter(sequences, splits, params)
-        # All reading and training is done: only now does the old manifest go. It comes back
-        # last, so a run killed while writing leaves shards without a manifest, which every
-        # reader refuses, and a run that failed on its inputs leaves the earlier shards intact.
-        remove(shards_dir / SHARD_MANIFEST)
         overflow = Overflow()
         entries: list[ShardEntry] = []
         for s in sequences:
             entries += _write_sequence_shards(s, splits[s.name], result.keep_probability[s.name], spill_dir,
-                                              shards_dir, params, overflow)
-    wanted = {e.path for e in entries}
-    for stale in shards_dir.rglob("*.parquet"):  # shards of an earlier run that this one did not write
-        if stale.relative_to(shards_dir).as_posix() not in wanted:
-            remove(stale)
-    filter_files = save_filter(result.model, shards_dir / FILTER_DIR, params.filter, result.metrics.get("test"))
-    manifest = ShardManifest(
-        format=SHARD_FORMAT, format_version=SHARD_VERSION,
-        schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
-        lidar_pad=params.lidar_pad, radar_pad=params.radar_pad, max_clusters=MAX_CLUSTERS,
-        params=typed.plain(params) | {"workers": None}, params_hash=fingerprint(params),
-        inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
-        shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
-        filter=FilterRecord(files=filter_files, metrics=result.metrics))
-    write_manifest(shards_dir, manifest)
+                                              staged, params, overflow)
+        filter_files = save_filter(result.model, staged / FILTER_DIR, params.filter, result.metrics.get("test"))
+        manifest = ShardManifest(
+            format=SHARD_FORMAT, format_version=SHARD_VERSION,
+            schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
+            lidar_pad=params.lidar_pad, radar_pad=params.radar_pad, max_clusters=MAX_CLUSTERS,
+            params=typed.plain(params) | {"workers": None}, params_hash=fingerprint(params),
+            inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
+            shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
+            filter=FilterRecord(files=filter_files, metrics=result.metrics))
+        # Everything is written (a full disk or bad input stopped us before this line with the
+        # earlier shards intact); the manifest's content is complete too. Now renames only: the
+        # old manifest goes, the staged files move into place, the new manifest comes last, so a
+        # run killed in between leaves shards without a manifest, which every reader refuses.
+        write_manifest(shards_dir, manifest, before_replace=lambda: _move_into_place(staged, shards_dir, entries))
     summary = ClusterSummary(
         filter=result.metrics, overflow=overflow,
         sequences={s.name: SplitSequenceStats(**typed.plain(s.stats), split=splits[s.name]) for s in sequences},

@@ -3,7 +3,8 @@
 A sequence becomes a list of typed jobs (one per bag, or per chunk-aligned time slice of a
 ROS1 bag, or one per challenge folder); each job decodes its messages with
 `pipeline.codec` and spills them (`stages.formats.decoded`). Parts are named in time order,
-so the aligned output does not depend on how many processes decoded them.
+so the aligned output does not depend on how many processes decoded them. A damaged bag that
+salvage mode scanned is read from its scan (`BagScan`), sliced and decoded the same way.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pipeline.schema import MODALITIES
 from pipeline.topics import resolve_topics
 from stages.discover import SequenceInput
 from stages.formats import challenge
-from stages.formats.bags import BagSource, open_bag, time_slices
+from stages.formats.bags import BagScan, BagSource, open_bag, time_slices
 from stages.formats.decoded import DecodedWriter
 from stages.progress import Task, Ticker
 
@@ -33,6 +34,7 @@ class BagSliceJob:
     spill_dir: Path
     part: str
     on_bad_message: OnBadMessage
+    scan: BagScan | None = None  # salvage mode: the intact part of a damaged bag
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ def decode_bag_slice(job: BagSliceJob, ticker: Ticker) -> DecodeCounts:
     """Decode one bag (or one time slice of it) into spill files."""
     counts = DecodeCounts()
     spill = DecodedWriter(job.spill_dir, job.part)
-    with open_bag(job.path) as source:
+    with open_bag(job.path, job.scan) as source:
         types = {t: i.msgtype for t, i in source.topics.items()}
         topics = [t for t in job.topic_modality if t in source.topics]
         for topic, bag_ns, raw in source.messages(topics, job.start_ns, job.stop_ns):
@@ -95,12 +97,16 @@ def decode_challenge(job: ChallengeJob, ticker: Ticker) -> DecodeCounts:
     return counts
 
 
-def _bag_plan(seq: SequenceInput, params: ExtractParams) -> tuple[dict[Path, dict[str, str]], dict[Path, BagSource]]:
+def _bag_plan(seq: SequenceInput, params: ExtractParams, scans: dict[Path, BagScan]
+              ) -> tuple[dict[Path, dict[str, str]], dict[Path, BagSource]]:
     """For each bag of the sequence, which of its topics feed which modality."""
     sources: dict[Path, BagSource] = {}
     available: dict[str, str] = {}
     for path in seq.paths:
-        with open_bag(path) as source:
+        with open_bag(path, scans.get(path)) as source:
+            if not source.topics and path in scans:
+                raise InputError(f"{path}: salvage found no intact message ({scans[path].report.damage}); nothing "
+                                 "to recover: re-copy it")
             if not source.topics:
                 raise InputError(f"{path}: the bag holds no messages; re-record or drop it from the inputs")
             sources[path] = source
@@ -113,16 +119,21 @@ def _bag_plan(seq: SequenceInput, params: ExtractParams) -> tuple[dict[Path, dic
     return plan, sources
 
 
-def bag_tasks(seq: SequenceInput, params: ExtractParams, spill_dir: Path) -> list[Task[BagSliceJob]]:
-    """One job per bag, or per chunk-aligned slice of a ROS1 bag when several workers decode."""
-    plan, sources = _bag_plan(seq, params)
+def bag_tasks(seq: SequenceInput, params: ExtractParams, spill_dir: Path, scans: dict[Path, BagScan] | None = None
+              ) -> list[Task[BagSliceJob]]:
+    """One job per bag, or per chunk-aligned slice of a ROS1 (or salvaged) bag when several
+    workers decode; `scans` holds the damaged bags salvage mode read."""
+    scans = scans or {}
+    plan, sources = _bag_plan(seq, params, scans)
     tasks = []
     for b, (path, topic_modality) in enumerate(plan.items()):
         source = sources[path]
-        slices = time_slices(source, params.workers) if source.kind == "ros1" else [(None, None)]
+        sliced = source.kind == "ros1" or source.scan is not None
+        slices = time_slices(source, params.workers) if sliced else [(None, None)]
         total = sum(source.topics[t].count for t in topic_modality)
         for s, (start, stop) in enumerate(slices):
-            job = BagSliceJob(path, topic_modality, start, stop, spill_dir, f"p{b:04d}-{s:04d}", params.on_bad_message)
+            job = BagSliceJob(path, topic_modality, start, stop, spill_dir, f"p{b:04d}-{s:04d}", params.on_bad_message,
+                              scans.get(path))
             tasks.append(Task(f"{path.name}[{s}]", total // len(slices), job))
     return tasks
 

@@ -22,8 +22,8 @@ from pipeline.align import (
     order_stream,
     truth_at_stamps,
 )
-from pipeline.config import ExtractParams, fingerprint
-from pipeline.errors import InputError
+from pipeline.config import ExtractParams, OnDamagedBag, fingerprint
+from pipeline.errors import DamagedError, InputError
 from pipeline.records import (
     DecodeCounts,
     ExtractRunSummary,
@@ -35,9 +35,11 @@ from pipeline.records import (
 from pipeline.schema import MODALITIES, SPILL_DIR_PREFIX
 from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_challenge
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
-from stages.formats.atomic import clean_stale_temporaries
+from stages.formats.atomic import clean_stale_temporaries, disk_full_as_error, output_lock
+from stages.formats.bags import BagScan, scan_bag
 from stages.formats.decoded import DecodedStream
 from stages.formats.extracted import (
+    drop_run_summary,
     extracted_file,
     read_sequence_summary,
     write_extracted,
@@ -47,7 +49,24 @@ from stages.formats.extracted import (
 from stages.progress import run_tasks
 
 
-def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, quiet: bool) -> SequenceSummary:
+def extract_salvaging(seq: SequenceInput, out_dir: Path, params: ExtractParams, quiet: bool) -> SequenceSummary:
+    """`extract_sequence`; with `on_damaged_bag: salvage`, a bag that turns out damaged (when
+    opened or halfway through) is scanned and the sequence decoded again from its intact part."""
+    scans: dict[Path, BagScan] = {}
+    while True:
+        try:
+            return extract_sequence(seq, out_dir, params, quiet, scans)
+        except DamagedError as err:
+            bag = err.path if isinstance(err.path, Path) else None
+            if params.on_damaged_bag != OnDamagedBag.salvage or bag is None or bag in scans or bag not in seq.paths:
+                raise
+            scans[bag] = scan_bag(bag)
+
+
+def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, quiet: bool,
+                     scans: dict[Path, BagScan] | None = None) -> SequenceSummary:
+    """One sequence into `<sequence>.parquet`; `scans` are damaged bags read in salvage mode."""
+    scans = scans or {}
     drone, class_id = sequence_drone(seq, params)
     with tempfile.TemporaryDirectory(prefix=SPILL_DIR_PREFIX, dir=out_dir) as spill_name:
         spill_dir = Path(spill_name)
@@ -59,7 +78,7 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
             results = run_tasks(decode_challenge, challenge, workers=1, description=description, unit="msg",
                                 quiet=quiet)
         else:
-            bags = bag_tasks(seq, params, spill_dir)
+            bags = bag_tasks(seq, params, spill_dir, scans)
             parts = [t.job.part for t in bags]
             results = run_tasks(decode_bag_slice, bags, workers=params.workers, description=description, unit="msg",
                                 quiet=quiet, start_method="fork")
@@ -73,7 +92,7 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
             truth = _truth(alignment, streams["gt"], params)
             sources = [p.name for p in seq.paths]
             write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, truth, streams,
-                            fingerprint(params), sources)
+                            fingerprint(params), sources, before_replace=lambda: drop_run_summary(out_dir))
         finally:
             for stream in streams.values():
                 stream.close()
@@ -87,7 +106,7 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
         truth=TruthStats(mode=params.gt_mode.value, rows=int(truth.valid.sum()),
                          interpolated_rows=truth.interpolated_rows,
                          velocity_rows=int(np.isfinite(truth.velocity_mps).all(axis=1).sum())),
-        inputs=input_fingerprint(seq), params=fingerprint(params))
+        inputs=input_fingerprint(seq), params=fingerprint(params), salvaged=[s.report for s in scans.values()])
 
 
 def _truth(alignment: SequenceAlignment, gt: DecodedStream, params: ExtractParams) -> TruthAtStamps:
@@ -101,7 +120,13 @@ def _truth(alignment: SequenceAlignment, gt: DecodedStream, params: ExtractParam
 
 def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool = False,
         force: bool = False) -> ExtractSummary:
-    """Extract every sequence in `inputs` into `out_dir`; skips sequences already done."""
+    """Extract every sequence in `inputs` into `out_dir`; skips sequences already done. Holds
+    `out_dir` for the whole run: a second run into it is a BusyError."""
+    with output_lock(out_dir, "extract"), disk_full_as_error(out_dir):
+        return _run(params, inputs, out_dir, quiet=quiet, force=force)
+
+
+def _run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool, force: bool) -> ExtractSummary:
     sequences = discover(inputs, params)
     if not sequences:
         raise InputError(f"no bags or challenge sequences in {', '.join(map(str, inputs))}")
@@ -113,11 +138,12 @@ def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool
     for seq in sequences:
         previous = None if force else read_sequence_summary(out_dir, seq.name)
         if (previous is not None and extracted_file(out_dir, seq.name).exists()
-                and previous.inputs == input_fingerprint(seq) and previous.params == fingerprint(params)):
+                and previous.inputs == input_fingerprint(seq) and previous.params == fingerprint(params)
+                and (not previous.salvaged or params.on_damaged_bag == OnDamagedBag.salvage)):
             summaries.append(previous)
             skipped.append(seq.name)
             continue
-        summary = extract_sequence(seq, out_dir, params, quiet)
+        summary = extract_salvaging(seq, out_dir, params, quiet)
         write_sequence_summary(out_dir, summary)
         summaries.append(summary)
     run_summary = ExtractRunSummary(
@@ -127,4 +153,4 @@ def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool
                                                 bad_messages_skipped=s.bad_messages_skipped) for s in summaries})
     # Written last: `cluster` reads only the sequences it lists, so a killed run never looks complete.
     write_run_summary(out_dir, run_summary)
-    return ExtractSummary(run_summary, skipped)
+    return ExtractSummary(run_summary, skipped, {s.sequence: s.salvaged for s in summaries if s.salvaged})

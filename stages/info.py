@@ -1,4 +1,5 @@
-"""info: what `rosbag info` shows, plus the modality each topic would map to."""
+"""info: what `rosbag info` shows, plus the modality each topic would map to; with
+`--salvage`, what a damaged bag still holds."""
 
 from __future__ import annotations
 
@@ -7,13 +8,16 @@ from pathlib import Path
 from pipeline.errors import TopicError
 from pipeline.records import BagReport, TopicReport
 from pipeline.topics import resolve_topics
-from stages.formats.bags import open_bag
+from stages.formats.bags import open_bag, scan_bag
 
 
-def run(paths: list[Path], named_topics: dict[str, str | None]) -> list[BagReport]:
+def run(paths: list[Path], named_topics: dict[str, str | None], salvage: bool = False) -> list[BagReport]:
+    """One report per bag. With `salvage`, every bag is scanned record by record (every chunk
+    decompressed and checked) and the report shows only what is intact, and what was lost."""
     reports = []
     for path in paths:
-        with open_bag(path) as source:
+        scan = scan_bag(path) if salvage else None
+        with open_bag(path, scan) as source:
             available = {t: i.msgtype for t, i in source.topics.items()}
             try:
                 mapping = resolve_topics(available, named_topics, (), path.name)
@@ -27,5 +31,6 @@ def run(paths: list[Path], named_topics: dict[str, str | None]) -> list[BagRepor
                 messages=sum(i.count for i in source.topics.values()),
                 topics=[TopicReport(topic=t, type=i.msgtype, count=i.count,
                                     rate_hz=round(i.count / duration, 2) if duration > 0 else 0.0,
-                                    modality=modality_of.get(t, "-")) for t, i in sorted(source.topics.items())]))
+                                    modality=modality_of.get(t, "-")) for t, i in sorted(source.topics.items())],
+                salvage=scan.report if scan else None))
     return reports

@@ -79,7 +79,7 @@ def render_report(summary: ScoreSummary) -> str:
         f"{cov.with_lidar_points} with LiDAR points, {cov.with_radar_points} with radar points, "
         f"{cov.with_no_points} with none.",
         "",
-        f"Every RMSE has a 95 % moving-block bootstrap interval (blocks of {boot['block_s']:g} s resampled within "
+        f"Every RMSE has a 95 % block-bootstrap interval (circular blocks of {boot['block_s']:g} s resampled within "
         f"flights, {int(boot['replicates'])} replicates, seed {int(boot['seed'])}); one method beats another only "
         "when its whole interval lies below the other's. Velocities are each method's own estimate where it has "
         "one (`state`), else differences of its track (central offline, backward causal); see "

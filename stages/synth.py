@@ -1,11 +1,14 @@
 """synth stage: write the synthetic MMAUD world as bags, as MMAUD ships them.
 
 Per flight a sensor bag (Mid-360, Avia, radar) and a separate ground-truth bag, plus one
-`manifest.json` with flights, drone types, class ids, seeds and every file's sha256.
+`manifest.json` with flights, drone types, class ids, seeds and every file's sha256. Every
+bag is written into a staging directory and moved into place only once all are written, so
+a killed or failed run never leaves a flight without its ground-truth bag for `extract`.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -18,7 +21,15 @@ from pipeline.schema import CLOUD_MODALITIES, GT_BAG_SUFFIX, SYNTH_MANIFEST
 from pipeline.synth.config import MessageTypes, Topics, WorldConfig, preset_config
 from pipeline.synth.messages import serialize_frame
 from pipeline.synth.world import FlightSim
-from stages.formats.atomic import atomic_path, clean_stale_temporaries, sha256_file, write_json
+from stages.formats.atomic import (
+    TMP_PREFIX,
+    atomic_path,
+    clean_stale_temporaries,
+    disk_full_as_error,
+    output_lock,
+    remove,
+    sha256_file,
+)
 from stages.formats.bags import bag_path, write_bag
 from stages.progress import Task, Ticker, run_tasks
 
@@ -51,7 +62,8 @@ def _frame_count(world: WorldConfig, index: int) -> int:
 
 
 def write_flight(job: FlightJob, ticker: Ticker) -> FlightRecord:
-    """Simulate one flight and write its two bags atomically; returns its manifest entry."""
+    """Simulate one flight and write its two bags into `job.out_dir` (the staging directory);
+    returns its manifest entry."""
     world = job.world
     sim = FlightSim(world, job.index)
     flight = sim.flight
@@ -68,8 +80,7 @@ def write_flight(job: FlightJob, ticker: Ticker) -> FlightRecord:
                 ticker.tick()
 
         final = bag_path(job.out_dir, stem, job.fmt)
-        with atomic_path(final) as tmp:
-            write_bag(tmp, job.fmt, job.compression, topics, records())
+        write_bag(final, job.fmt, job.compression, topics, records())  # rosbag2 names its files after `final`
         for path in sorted([final] if final.is_file() else final.rglob("*")):
             if path.is_file():
                 files[path.relative_to(job.out_dir).as_posix()] = sha256_file(path)
@@ -87,21 +98,40 @@ def run(params: SynthParams, out_dir: Path, *, flights: list[str] | None = None,
 
 def run_world(world: WorldConfig, out_dir: Path, *, fmt: BagFormat, compression: Compression, workers: int,
               flights: list[str] | None = None, quiet: bool = False, preset_name: str = "custom") -> SynthManifest:
-    """Write the flights of `world` (all, or those named by drone or flight name)."""
+    """Write the flights of `world` (all, or those named by drone or flight name). Holds
+    `out_dir` for the whole run: a second run into it is a BusyError."""
     if fmt != BagFormat.ros1 and compression != Compression.none:
         raise ConfigError(f"--compression {compression} applies to ROS1 bags only; "
                           f"use --compression none with --format {fmt}")
     indices = [i for i, f in enumerate(world.flights) if not flights or f.drone in flights or f.name in flights]
     if not indices:
         raise ConfigError(f"--flight matches none of {[f.name for f in world.flights]}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    clean_stale_temporaries(out_dir)
-    tasks = [Task(world.flights[i].name, _frame_count(world, i), FlightJob(world, i, out_dir, fmt, compression))
-             for i in indices]
-    entries = run_tasks(write_flight, tasks, workers=workers, description="synth", unit="msg", quiet=quiet)
-    manifest = SynthManifest(
-        generator="mmaud-pipe synth", preset=preset_name, seed=world.seed, format=str(fmt),
-        compression=str(compression), topics=dict(world.topics.__dict__), types=dict(world.types.__dict__),
-        class_ids=world.class_ids, flights=entries)
-    write_json(out_dir / SYNTH_MANIFEST, manifest)
+    with output_lock(out_dir, "synth"), disk_full_as_error(out_dir):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        clean_stale_temporaries(out_dir)
+        staged = out_dir / f"{TMP_PREFIX}synth.{os.getpid()}"
+        staged.mkdir()
+        try:
+            tasks = [Task(world.flights[i].name, _frame_count(world, i),
+                          FlightJob(world, i, staged, fmt, compression)) for i in indices]
+            entries = run_tasks(write_flight, tasks, workers=workers, description="synth", unit="msg", quiet=quiet)
+            manifest = SynthManifest(
+                generator="mmaud-pipe synth", preset=preset_name, seed=world.seed, format=str(fmt),
+                compression=str(compression), topics=dict(world.topics.__dict__), types=dict(world.types.__dict__),
+                class_ids=world.class_ids, flights=entries)
+            # Renames only from here (a full disk stopped us earlier, with the old files intact);
+            # the manifest goes first and comes back last.
+            with atomic_path(out_dir / SYNTH_MANIFEST, lambda: _move_into_place(staged, out_dir)) as tmp:
+                tmp.write_bytes(manifest.to_json().encode())
+        finally:
+            remove(staged)
     return manifest
+
+
+def _move_into_place(staged: Path, out_dir: Path) -> None:
+    remove(out_dir / SYNTH_MANIFEST)
+    for path in sorted(staged.iterdir()):  # bag files and rosbag2 directories
+        target = out_dir / path.name
+        if target.is_dir():
+            remove(target)
+        os.replace(path, target)

@@ -4,7 +4,13 @@ Every case must end in a valid extraction (possibly of the undamaged part, damag
 or a one-line error with a non-zero exit; never a traceback, a hang, or a partial file.
 Run in a child with a memory limit (RLIMIT_AS) so unbounded allocation shows up too:
 
-    python -m tests.mutations --cases 300 --seed 0 [--work DIR]
+    python -m tests.mutations --cases 300 --seed 0 [--work DIR] [--salvage]
+
+With `--salvage`, extract runs with `--salvage`, and each case also counts the frames
+(messages of the damaged sensor bag) in chunks that lie wholly before the first damaged byte
+of the original file, against the frames the extraction recovered: fewer recovered than that,
+more than the file held, or (after a truncation) a Mid-360 stamp the intact file does not
+have, is a failure.
 """
 
 from __future__ import annotations
@@ -34,6 +40,50 @@ class CaseTimeout(Exception):
 
 def _alarm(_signum, _frame):
     raise CaseTimeout()
+
+
+def chunk_layout(form: str, target: Path) -> list[tuple[int, int, int]]:
+    """(record start, record end, messages) of every chunk of an intact target file, read with
+    the libraries' own indexed readers (rosbags for ROS1, the MCAP summary), not salvage code."""
+    if form.startswith("ros1"):
+        from rosbags.rosbag1 import Reader
+
+        with Reader(target) as reader:
+            return sorted((c.pos, reader.chunks[c.pos].datapos + reader.chunks[c.pos].datasize,
+                           sum(c.connection_counts.values())) for c in reader.chunk_infos)
+    if form in ("rosbag2-mcap", "mcap-ros1"):
+        from mcap.data_stream import ReadDataStream
+        from mcap.reader import make_reader
+        from mcap.records import Chunk, Message
+        from mcap.stream_reader import breakup_chunk
+
+        layout = []
+        with target.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+            assert summary is not None
+            for c in summary.chunk_indexes:
+                fh.seek(c.chunk_start_offset + 9)
+                records = breakup_chunk(Chunk.read(ReadDataStream(fh)))
+                layout.append((c.chunk_start_offset, c.chunk_start_offset + c.chunk_length,
+                               sum(isinstance(r, Message) for r in records)))
+        return sorted(layout)
+    return []  # sqlite3 and challenge folders: salvage mode does not apply
+
+
+def _reference_stamps(inputs: dict[str, Path]) -> dict[str, list[int]]:
+    """Mid-360 stamps of every intact input, extracted strictly."""
+    from pipeline.config import ExtractParams
+    from stages import extract
+    from stages.formats.extracted import read_extracted
+
+    stamps = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for form, path in inputs.items():
+            out = Path(tmp) / form
+            extract.run(ExtractParams(), [path], out, quiet=True)
+            stamps[form] = sorted(s for f in sorted(out.glob("*.parquet"))
+                                  for s in read_extracted(f, ["stamp_ns"]).column("stamp_ns").to_pylist())
+    return stamps
 
 
 def build_inputs(root: Path) -> dict[str, Path]:
@@ -156,7 +206,19 @@ BYTE_KINDS = ("truncate", "flip_header", "flip_middle", "flip_tail", "length_zer
 BAG_KINDS = ("duplicate", "reorder", "wrong_definition", "oversized_array")
 
 
-def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int) -> dict:
+def _first_change(original: bytes, damaged: bytes) -> int:
+    """The first byte offset where `damaged` differs from `original` (a cut is a change)."""
+    n = min(len(original), len(damaged))
+    a, b = np.frombuffer(original[:n], np.uint8), np.frombuffer(damaged[:n], np.uint8)
+    diff = np.nonzero(a != b)[0]
+    if len(diff):
+        return int(diff[0])
+    return n if len(original) != len(damaged) else len(original)
+
+
+def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int, salvage: bool = False,
+             layouts: dict[str, list[tuple[int, int, int]]] | None = None,
+             stamps: dict[str, list[int]] | None = None) -> dict:
     from typer.testing import CliRunner
 
     from stages.cli import app
@@ -169,19 +231,27 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int) -> dict:
     case_dir = work / f"case{case:05d}" / form
     shutil.copytree(inputs[form], case_dir)
     target = _target(form, case_dir, rng)
+    original = target.read_bytes()
     detail = rewrite_bag(target, kind, rng) if kind in BAG_KINDS else mutate(target, kind, rng)
+    layout = (layouts or {}).get(form, [])
+    frames: dict[str, int] = {}
+    if salvage and layout and kind in BYTE_KINDS:
+        first = _first_change(original, target.read_bytes())
+        frames = {"frames_total": sum(n for _, _, n in layout),
+                  "frames_undamaged": sum(n for _, end, n in layout if end <= first)}
     out = work / f"case{case:05d}" / "out"
     signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(CASE_TIMEOUT_S)
     start = time.perf_counter()
     try:
-        result = CliRunner().invoke(app, ["extract", str(case_dir), str(out), "-q", "--workers", "1"])
+        result = CliRunner().invoke(app, ["extract", str(case_dir), str(out), "-q", "--workers", "1",
+                                          *(["--salvage"] if salvage else [])])
     except CaseTimeout:
         return {"case": case, "form": form, "kind": kind, "detail": detail, "outcome": "failure", "why": "timeout"}
     finally:
         signal.alarm(0)
     seconds = time.perf_counter() - start
-    base = {"case": case, "form": form, "kind": kind, "detail": detail, "seconds": round(seconds, 3)}
+    base = {"case": case, "form": form, "kind": kind, "detail": detail, "seconds": round(seconds, 3), **frames}
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".")] if out.exists() else []
     if isinstance(result.exception, CaseTimeout):
         return {**base, "outcome": "failure", "why": "timeout"}
@@ -198,7 +268,19 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int) -> dict:
             return {**base, "outcome": "failure", "why": "exit 0 without output"}
         damage = sum(sum(s.get("bad_messages_skipped", {}).values()) + sum(
             v["duplicate_stamps"] + v["out_of_order"] for v in s["streams"].values()) for s in summaries)
-        return {**base, "outcome": "partial_recovery" if damage else "extracted", "rows": rows}
+        salvaged = any(s.get("salvaged") for s in summaries)
+        if frames:
+            recovered = sum(s["messages"].get(m, 0) for s in summaries for m in ("mid360", "avia", "radar"))
+            base["frames_recovered"] = recovered
+            if not frames["frames_undamaged"] <= recovered <= frames["frames_total"]:
+                return {**base, "outcome": "failure", "why": f"recovered {recovered} frames, the undamaged chunks "
+                                                             f"hold {frames['frames_undamaged']}"}
+            if kind == "truncate" and stamps is not None:
+                got = [t for f in files for t in read_extracted(f, ["stamp_ns"]).column("stamp_ns").to_pylist()]
+                if not set(got) <= set(stamps[form]):
+                    return {**base, "outcome": "failure", "why": "a Mid-360 stamp the intact file does not hold"}
+        outcome = "salvaged" if salvaged else "partial_recovery" if damage else "extracted"
+        return {**base, "outcome": outcome, "rows": rows}
     text = (result.stderr or "") + (result.stdout or "")
     lines = [x for x in text.strip().splitlines() if x.strip()]
     clean = isinstance(result.exception, SystemExit) and len(lines) == 1 and lines[0].startswith("error:")
@@ -217,21 +299,36 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int) -> dict:
     return {**base, "outcome": "clean_error", "message": lines[0][:200]}
 
 
-def run_suite(cases: int, seed: int, work: Path) -> dict:
+def run_suite(cases: int, seed: int, work: Path, salvage: bool = False) -> dict:
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT_BYTES, MEMORY_LIMIT_BYTES))
     inputs = build_inputs(work / "inputs")
+    layouts = {form: chunk_layout(form, _target(form, path, random.Random(0))) for form, path in inputs.items()}
+    stamps = _reference_stamps(inputs) if salvage else None
     results = []
     for case in range(cases):
-        results.append(run_case(inputs, work, case, seed))
+        results.append(run_case(inputs, work, case, seed, salvage, layouts, stamps))
         shutil.rmtree(work / f"case{case:05d}", ignore_errors=True)
     counts = Counter(r["outcome"] for r in results)
     by_kind: dict[str, Counter] = {}
     for r in results:
         by_kind.setdefault(f"{r['form']}/{r['kind']}", Counter())[r["outcome"]] += 1
-    return {"cases": cases, "seed": seed, "counts": dict(counts),
-            "failures": [r for r in results if r["outcome"] == "failure"],
-            "by_form_and_kind": {k: dict(v) for k, v in sorted(by_kind.items())},
-            "max_case_seconds": max((r.get("seconds", 0) for r in results), default=0)}
+    summary = {"cases": cases, "seed": seed, "salvage": salvage, "counts": dict(counts),
+               "failures": [r for r in results if r["outcome"] == "failure"],
+               "by_form_and_kind": {k: dict(v) for k, v in sorted(by_kind.items())},
+               "max_case_seconds": max((r.get("seconds", 0) for r in results), default=0)}
+    if salvage:  # frames in undamaged chunks vs frames recovered (0 for a case that ended in an error)
+        frames: dict[str, dict[str, int]] = {}
+        for r in results:
+            if "frames_undamaged" in r:
+                for key in (r["kind"], f"{r['form']}/all", "all"):
+                    row = frames.setdefault(key, {"cases": 0, "frames_undamaged": 0, "frames_recovered": 0,
+                                                  "cases_short": 0})
+                    row["cases"] += 1
+                    row["frames_undamaged"] += r["frames_undamaged"]
+                    row["frames_recovered"] += r.get("frames_recovered", 0)
+                    row["cases_short"] += r.get("frames_recovered", 0) < r["frames_undamaged"]
+        summary["frames"] = dict(sorted(frames.items()))
+    return summary
 
 
 def main() -> None:
@@ -240,17 +337,24 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--json", type=Path, default=None, help="write the summary here too")
+    parser.add_argument("--salvage", action="store_true",
+                        help="extract --salvage, and count frames recovered vs frames in undamaged chunks")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="mutations-"))
-    summary = run_suite(args.cases, args.seed, work)
+    summary = run_suite(args.cases, args.seed, work, args.salvage)
     text = json.dumps(summary, indent=2)
     if args.json:
         args.json.write_text(text + "\n")
     c = summary["counts"]
     print(text)
-    print(f"mutation suite: {summary['cases']} cases, {c.get('clean_error', 0)} clean errors, "
-          f"{c.get('partial_recovery', 0)} partial recoveries, {c.get('extracted', 0)} extracted, "
-          f"{c.get('failure', 0)} failures")
+    line = (f"mutation suite{' (salvage)' if args.salvage else ''}: {summary['cases']} cases, "
+            f"{c.get('clean_error', 0)} clean errors, {c.get('partial_recovery', 0)} partial recoveries, "
+            f"{c.get('extracted', 0)} extracted, ")
+    if args.salvage:
+        f = summary["frames"].get("all", {"frames_recovered": 0, "frames_undamaged": 0})
+        line += (f"{c.get('salvaged', 0)} salvaged ({f['frames_recovered']} frames recovered, "
+                 f"{f['frames_undamaged']} in undamaged chunks), ")
+    print(line + f"{c.get('failure', 0)} failures")
 
 
 if __name__ == "__main__":

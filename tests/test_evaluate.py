@@ -129,7 +129,9 @@ def test_kalman_reseeds_after_locking_onto_a_bird():
 def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shards, tmp_path):
     models = tmp_path / "models"
     base = {"epochs": 2, "width": 32, "head_hidden": 16, "variants": {
-        "fusion_paper": {"attention": "paper"}, "fusion_rmse": {"loss": "rmse"}, "radar_only": {"modalities": "radar"}}}
+        "fusion_paper": {"attention": "paper"}, "fusion_rmse": {"loss": "rmse"}, "radar_only": {"modalities": "radar"},
+        "fusion_nll": {"radar_motion": True, "uncertainty": True, "reference_input": "range"},
+        "temporal_causal": {"radar_motion": True, "temporal": {"bidirectional": False, "window_frames": 16}}}}
     for name in base["variants"]:
         train_stage.run(train_variant(base, name), small_shards, models / name, quiet=True)
     assert (models / "fusion_paper" / "curve.png").read_bytes()[:4] == b"\x89PNG"
@@ -141,7 +143,9 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     kinds = {r["kind"] for r in contract["methods"].values()}
     assert kinds == {"sanity", "baseline", "learned"}
     for name in ("constant", "hold_last_cluster", "hold_last_radar", "reference_only:causal", "kalman:causal",
-                 "kalman:rts", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none"):
+                 "kalman:rts", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none",
+                 "candidates:smoother", "candidates:filter", "fusion_nll:smoother", "fusion_nll:filter",
+                 "temporal_causal:gru"):
         r = contract["methods"][name]
         for key in ("position_rmse_m", "velocity_rmse_mps", "position_median_m", "position_p90_m",
                     "track_loss_share"):
@@ -151,6 +155,9 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
         assert isinstance(r["causal"], bool)
     assert contract["methods"]["kalman:causal"]["causal"] and not contract["methods"]["kalman:rts"]["causal"]
     assert contract["methods"]["kalman:rts"]["velocity_source"] == "state"
+    assert contract["methods"]["temporal_causal:gru"]["causal"] and contract["methods"]["fusion_nll:filter"]["causal"]
+    assert not contract["methods"]["fusion_nll:smoother"]["causal"]
+    assert contract["methods"]["candidates:smoother"]["kind"] == "baseline"
     assert contract["methods"]["constant"]["velocity_source"] == "zero"
     assert set(contract["per_sequence"]["constant"]) == set(contract["test_sequences"])
     report = (tmp_path / "score.md").read_text()
@@ -164,7 +171,8 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
 
 def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tmp_path):
     """A radar-only estimate sees no LiDAR anywhere: not in the network, its anchor or its gaps."""
-    from pipeline.evaluate import Kind, PerFrame, per_frame_forms, sequences_of
+    from pipeline.dataset import sequences_of
+    from pipeline.evaluate import Kind, PerFrame, per_frame_forms
     from pipeline.model import has_evidence
     from pipeline.train import predict
     from stages.formats.models import load_model

@@ -43,6 +43,22 @@ def test_mutation_suite_has_no_failures(tmp_path):
         "ros1-none", "ros1-lz4", "ros1-bz2", "rosbag2-sqlite3", "rosbag2-mcap", "mcap-ros1", "challenge"}
 
 
+def test_mutation_suite_in_salvage_mode_has_no_failures_and_keeps_every_undamaged_chunk(tmp_path):
+    """The same damage with `extract --salvage`: still no traceback or hang, never fewer frames
+    than the chunks before the first damaged byte hold, and after a cut exactly those."""
+    summary_path = tmp_path / "summary.json"
+    result = subprocess.run([sys.executable, "-m", "tests.mutations", "--cases", "140", "--seed", "7", "--salvage",
+                             "--work", str(tmp_path / "work"), "--json", str(summary_path)],
+                            capture_output=True, text=True, timeout=900, check=False)
+    print(result.stdout.splitlines()[-1] if result.stdout else result.stderr[-2000:])
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads(summary_path.read_text())
+    assert summary["counts"].get("failure", 0) == 0, summary["failures"][:5]
+    assert summary["counts"].get("salvaged", 0) >= 5 and summary["counts"].get("clean_error", 0) > 10
+    cuts = summary["frames"]["truncate"]
+    assert cuts["cases"] >= 10 and cuts["frames_recovered"] == cuts["frames_undamaged"] > 0
+
+
 # --- interrupt safety ---------------------------------------------------------------------------
 
 def _cli(*args: str) -> list[str]:
@@ -56,6 +72,12 @@ def _kill_after(cmd: list[str], delay_s: float, cwd: Path) -> None:
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)  # the stage and its worker processes
     proc.wait()
+    for _ in range(200):  # until the workers are gone too (and with them the output lock)
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
 
 
 def _files(d: Path) -> dict[str, bytes]:
@@ -106,6 +128,109 @@ def test_cluster_killed_at_random_points_recovers_identically(kill_bags, tmp_pat
             assert verify(out) == [] and _files(out) == _files(reference)
         cluster.run(params, extracted, out, quiet=True)
         assert _files(out) == _files(reference)
+
+
+def _visible(d: Path) -> dict[str, bytes]:
+    """What a reader of `d` sees: files outside hidden temporaries (`.tmp-*`)."""
+    return {k: v for k, v in _files(d).items() if not any(part.startswith(".") for part in k.split("/"))}
+
+
+def test_synth_killed_at_random_points_recovers_identically(tmp_path):
+    """Bags go to a staging directory and move into place only once all are written, so a killed
+    run leaves extract no flight without its ground-truth bag; a rerun gives the same bytes."""
+    from stages import synth
+    from stages.params import load_section
+
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text("synth:\n  duration_s: 2.0\n  workers: 1\n  compression: bz2\n")
+    names = ["2023-08-24-11-31-05_mavic3", "2023-08-24-12-20-44_m300"]  # two flights, four bags
+    flights = [arg for name in names for arg in ("--flight", name)]
+    reference = tmp_path / "reference"
+    synth.run(load_section(params_file, "synth"), reference, flights=names, quiet=True)
+    assert len(_files(reference)) == 5
+    rng = random.Random(7)
+    for attempt in range(3):
+        out = tmp_path / f"killed{attempt}"
+        if attempt == 2:  # an earlier finished run in place stays whole under a killed rerun
+            synth.run(load_section(params_file, "synth"), out, flights=names, quiet=True)
+        _kill_after(_cli("synth", str(out), "-q", "--params", str(params_file), *flights), rng.uniform(0.8, 3.0),
+                    tmp_path)
+        seen = _visible(out) if out.exists() else {}
+        assert seen in ({}, _files(reference)), "extract would read a partial set of bags"
+        assert attempt != 2 or seen == _files(reference)
+        synth.run(load_section(params_file, "synth"), out, flights=names, quiet=True)
+        assert _files(out) == _files(reference)  # no staging or temporaries left either
+
+
+TRAIN_PARAMS = "train:\n  epochs: 10\n  width: 32\n  head_hidden: 16\n  threads: 1\n  variants: {fusion_paper: {}}\n"
+
+
+def _train_reference(shards: Path, models: Path, params_file: Path) -> None:
+    from pipeline.config import train_variant
+    from stages import train as train_stage
+    from stages.params import section_values
+
+    train_stage.run(train_variant(section_values(params_file, "train"), "fusion_paper"), shards,
+                    models / "fusion_paper", quiet=True)
+
+
+def test_train_killed_at_random_points_recovers_identically(small_shards, tmp_path):
+    """The model directory is written whole: after a kill it is absent, the earlier one, or
+    complete, and `score` never lists a half-written one; a rerun gives the same bytes."""
+    from stages.formats.models import is_model_dir
+
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(TRAIN_PARAMS)
+    reference = tmp_path / "reference"
+    _train_reference(small_shards, reference, params_file)
+    rng = random.Random(11)
+    for attempt in range(3):
+        models = tmp_path / f"killed{attempt}"
+        models.mkdir()
+        if attempt == 2:
+            _train_reference(small_shards, models, params_file)
+        _kill_after(_cli("train", str(small_shards), str(models / "fusion_paper"), "--variant", "fusion_paper", "-q",
+                         "--params", str(params_file)), rng.uniform(0.5, 4.5), tmp_path)
+        listed = [p.name for p in models.iterdir() if is_model_dir(p)]  # what score would load
+        assert listed in ([], ["fusion_paper"])
+        if listed:
+            assert _files(models / "fusion_paper") == _files(reference / "fusion_paper")
+        _train_reference(small_shards, models, params_file)
+        assert _files(models) == _files(reference)  # and the killed run's temporary directory is gone
+
+
+def test_score_killed_at_random_points_recovers_identically(small_shards, tmp_path):
+    """Every score output (metrics, report, predictions, submission, plots) is written whole, so
+    a killed run leaves each absent or complete; a rerun gives the same bytes and no temporaries."""
+    from stages import score
+    from stages.params import load_section
+
+    models = tmp_path / "models"
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(TRAIN_PARAMS + "score:\n  bootstrap: {replicates: 50}\n")
+    _train_reference(small_shards, models, params_file)
+
+    def outputs(root: Path) -> list[str]:
+        return [str(small_shards), str(models), str(root / "out"), "--metrics", str(root / "metrics" / "score.json"),
+                "--report", str(root / "metrics" / "score.md"), "--plots-dir", str(root / "plots")]
+
+    def in_process(root: Path) -> None:
+        score.run(load_section(params_file, "score"), small_shards, models, root / "out",
+                  metrics_path=root / "metrics" / "score.json", report_path=root / "metrics" / "score.md",
+                  plots_dir=root / "plots")
+
+    reference = tmp_path / "reference"
+    in_process(reference)
+    expected = _files(reference)
+    assert "metrics/score.json" in expected and any(k.startswith("plots/") for k in expected)
+    rng = random.Random(13)
+    for attempt in range(2):
+        root = tmp_path / f"killed{attempt}"
+        _kill_after(_cli("score", *outputs(root), "--params", str(params_file)), rng.uniform(1.0, 5.0), tmp_path)
+        left = _visible(root) if root.exists() else {}
+        assert all(left[k] == expected[k] for k in left), "a score output is partial"
+        in_process(root)
+        assert _files(root) == expected  # no temporaries left beside any output
 
 
 # --- property tests -------------------------------------------------------------------------------

@@ -131,13 +131,16 @@ def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, st
 
 def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],
                  centroids: list[np.ndarray], keep_probability: list[np.ndarray], radar: list[np.ndarray],
-                 doppler: list[np.ndarray], params: ClusterParams, overflow: Overflow) -> ModelInputs:
-    """Avia + kept Mid-360 cluster points, range-gated radar, kept centroids; counts overflow."""
+                 doppler: list[np.ndarray], age_ns: list[np.ndarray], params: ClusterParams, overflow: Overflow
+                 ) -> ModelInputs:
+    """Avia + kept Mid-360 cluster points, range-gated radar (with Doppler and age), kept
+    centroids; counts overflow."""
     n = len(avia)
     out = ModelInputs(
         lidar_points=np.zeros((n, params.lidar_pad, 3), np.float32), lidar_count=np.zeros(n, np.int16),
         lidar_avia_count=np.zeros(n, np.int16), radar_points=np.zeros((n, params.radar_pad, 3), np.float32),
-        radar_doppler=np.zeros((n, params.radar_pad), np.float32), radar_count=np.zeros(n, np.int16),
+        radar_doppler=np.zeros((n, params.radar_pad), np.float32),
+        radar_age_s=np.zeros((n, params.radar_pad), np.float32), radar_count=np.zeros(n, np.int16),
         clusters=np.zeros((n, MAX_CLUSTERS, 4), np.float32), cluster_count=np.zeros(n, np.int8))
     threshold = params.filter.keep_threshold
     for f in range(n):
@@ -151,9 +154,10 @@ def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: l
         overflow.lidar += int(over)
         in_range = (radar[f] ** 2).sum(axis=1) <= params.radar_max_range_m**2
         overflow.radar_range_gated += int((~in_range).sum())
-        radar_in = np.concatenate([radar[f], doppler[f]], axis=1)[in_range]
+        age_s = (np.asarray(age_ns[f], np.float64) / 1e9).reshape(-1, 1)
+        radar_in = np.concatenate([radar[f], doppler[f], age_s], axis=1)[in_range]
         padded, out.radar_count[f], over = pad(radar_in, params.radar_pad)
-        out.radar_points[f], out.radar_doppler[f] = padded[:, :3], padded[:, 3]
+        out.radar_points[f], out.radar_doppler[f], out.radar_age_s[f] = padded[:, :3], padded[:, 3], padded[:, 4]
         overflow.radar += int(over)
         top = kept[:MAX_CLUSTERS]
         out.cluster_count[f] = len(top)

@@ -9,6 +9,7 @@ finished run, so `finished_extraction` never hands a killed run to `cluster`.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -48,24 +49,26 @@ def summary_file(out_dir: Path, sequence: str) -> Path:
 
 
 def write_extracted(path: Path, sequence: str, drone: str | None, class_id: int, alignment: SequenceAlignment,
-                    truth: TruthAtStamps, streams: dict[str, DecodedStream], params_fingerprint: str,
-                    sources: list[str]) -> None:
+                    truth: TruthAtStamps, radar_age_ns: list[np.ndarray], streams: dict[str, DecodedStream],
+                    params_fingerprint: str, sources: list[str],
+                    before_replace: Callable[[], None] | None = None) -> None:
+    """`radar_age_ns[r]`: the ages of the points of radar stream row r."""
     """The aligned rows of one sequence, a row group at a time from the decoded streams."""
     schema = with_format_metadata(EXTRACT_SCHEMA, EXTRACT_FORMAT, EXTRACT_VERSION, {
         "sequence": sequence, "params": params_fingerprint, "sources": json.dumps(sources)})
     ref_ns = alignment.reference_ns
-    with atomic_path(path) as tmp, pq.ParquetWriter(str(tmp), schema, compression="zstd", compression_level=1,
-                                                    use_dictionary=["sequence", "drone"],
-                                                    write_statistics=["stamp_ns", "frame_index"]) as writer:
+    with atomic_path(path, before_replace) as tmp, pq.ParquetWriter(
+            str(tmp), schema, compression="zstd", compression_level=1, use_dictionary=["sequence", "drone"],
+            write_statistics=["stamp_ns", "frame_index"]) as writer:
         for start in range(0, len(ref_ns), EXTRACT_ROW_GROUP_ROWS):
             rows = slice(start, start + EXTRACT_ROW_GROUP_ROWS)
-            writer.write_table(_row_group(sequence, drone, class_id, start, ref_ns[rows], alignment, truth, rows,
-                                          streams, schema))
+            writer.write_table(_row_group(sequence, drone, class_id, start, ref_ns[rows], alignment, truth,
+                                          radar_age_ns, rows, streams, schema))
 
 
 def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int, ref_ns: np.ndarray,
-               alignment: SequenceAlignment, truth: TruthAtStamps, rows: slice, streams: dict[str, DecodedStream],
-               schema: pa.Schema) -> pa.Table:
+               alignment: SequenceAlignment, truth: TruthAtStamps, radar_age_ns: list[np.ndarray], rows: slice,
+               streams: dict[str, DecodedStream], schema: pa.Schema) -> pa.Table:
     n = len(ref_ns)
     cols: dict[str, pa.Array] = {
         "sequence": pa.array([sequence] * n, pa.string()),
@@ -96,6 +99,10 @@ def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int
         cols[f"{modality}_intensity"] = stream.lists("intensity", picked)
         if f"{modality}_doppler" in schema.names:
             cols[f"{modality}_doppler"] = stream.lists("doppler", picked)
+            ages = [radar_age_ns[r] if r >= 0 else np.zeros(0, np.int64) for r in picked]
+            offsets = np.concatenate([[0], np.cumsum([len(a) for a in ages])]).astype(np.int32)
+            values = np.concatenate(ages) if ages else np.zeros(0, np.int64)
+            cols[f"{modality}_age_ns"] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, pa.int64()))
     return pa.table([cols[name] for name in schema.names], schema=schema)
 
 
@@ -105,6 +112,12 @@ def write_sequence_summary(out_dir: Path, summary: SequenceSummary) -> None:
 
 def write_run_summary(out_dir: Path, summary: ExtractRunSummary) -> None:
     write_json(out_dir / EXTRACT_RUN_SUMMARY, summary)
+
+
+def drop_run_summary(out_dir: Path) -> None:
+    """Before a run replaces its first sequence file: until it finishes, `cluster` refuses the
+    directory instead of reading old and new sequences side by side."""
+    (out_dir / EXTRACT_RUN_SUMMARY).unlink(missing_ok=True)
 
 
 # --- reading ----------------------------------------------------------------------------------

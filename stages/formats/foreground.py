@@ -19,7 +19,7 @@ from stages.formats.extracted import list_column_frames
 
 # Columns copied from the extracted file as they are (their Arrow types are kept).
 CARRIED = ["sequence", "frame_index", "stamp_ns", "drone", "class_id", "gt_valid", "gt_stamp_ns", "gt_x_m", "gt_y_m",
-           "gt_z_m", "gt_vx_mps", "gt_vy_mps", "gt_vz_mps", "avia_xyz", "radar_xyz", "radar_doppler"]
+           "gt_z_m", "gt_vx_mps", "gt_vy_mps", "gt_vz_mps", "avia_xyz", "radar_xyz", "radar_doppler", "radar_age_ns"]
 
 
 def foreground_file(directory: Path, sequence: str) -> Path:
@@ -47,7 +47,11 @@ class Foreground:
         return list_column_frames(self.table.column(column), width)
 
     def labels(self) -> list[np.ndarray]:
-        array = self.table.column("foreground_label").combine_chunks()
+        return self.integers("foreground_label")
+
+    def integers(self, column: str) -> list[np.ndarray]:
+        """An integer list column, one int64 array per frame."""
+        array = self.table.column(column).combine_chunks()
         offsets = np.asarray(array.offsets)
         values = array.values.to_numpy().astype(np.int64)
         return [values[offsets[i] : offsets[i + 1]] for i in range(len(array))]

@@ -18,7 +18,8 @@ from pipeline.errors import FormatError
 from pipeline.model import FusionNet
 from pipeline.records import EpochRecord, ModelRecord
 from pipeline.schema import MODEL_CONFIG, MODEL_CURVE, MODEL_CURVE_PLOT, MODEL_WEIGHTS
-from stages.formats.atomic import atomic_path, sha256_file
+from pipeline.temporal import TemporalNet
+from stages.formats.atomic import TMP_PREFIX, atomic_path, sha256_file
 
 RETRAIN = "retrain it with `mmaud-pipe train`"
 
@@ -28,14 +29,16 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.contiguous() for k, v in model.state_dict().items()}
 
 
-def save_model(model: FusionNet, variant: Variant, manifest_sha256: str, curve: list[EpochRecord],
-               best_epoch: int, curve_png: bytes, model_dir: Path) -> dict[str, str]:
+def save_model(model: FusionNet | TemporalNet, variant: Variant, manifest_sha256: str, curve: list[EpochRecord],
+               best_epoch: int, curve_png: bytes, model_dir: Path, prior_m: list[float] | None = None
+               ) -> dict[str, str]:
     """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
     pairs new weights with an old config. Returns the sha256 of weights and config."""
     from safetensors.torch import save_file
 
     record = ModelRecord(variant=variant.name, model=typed.plain(variant.model), train=typed.plain(variant.train),
-                         shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch)
+                         shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch,
+                         temporal=typed.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
         tmp.mkdir()
@@ -48,20 +51,24 @@ def save_model(model: FusionNet, variant: Variant, manifest_sha256: str, curve: 
 
 
 def is_model_dir(path: Path) -> bool:
-    return (path / MODEL_CONFIG).exists()
+    """A finished model directory; never a killed run's temporary (`.tmp-<variant>.<pid>`)."""
+    return not path.name.startswith(TMP_PREFIX) and (path / MODEL_CONFIG).exists()
 
 
-def load_model(model_dir: Path) -> tuple[FusionNet, ModelRecord]:
-    """Weights + the config that built them, in eval mode."""
+def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet, ModelRecord]:
+    """Weights + the config that built them, in eval mode: a per-frame FusionNet, or a
+    TemporalNet when the record carries a temporal config."""
     from safetensors.torch import load_file
 
-    from pipeline.config import FusionConfig
+    from pipeline.config import FusionConfig, TemporalConfig
 
     where = str(model_dir / MODEL_CONFIG)
     try:
         record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
         config = typed.build(FusionConfig, record.model, f"{where}: model", FormatError)
-        model = FusionNet(config)
+        model: FusionNet | TemporalNet = FusionNet(config)
+        if record.temporal is not None:
+            model = TemporalNet(config, typed.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError))
         model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
     except FormatError as err:
         raise FormatError(f"{err}; {RETRAIN}") from err

@@ -6,6 +6,7 @@ declared in `pipeline.schema.shard_schema` and documented in docs/FORMAT.md.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ from pipeline.schema import (
     shard_schema,
     with_format_metadata,
 )
-from stages.formats.atomic import atomic_path, sha256_file, write_json
+from stages.formats.atomic import atomic_path, sha256_file
 
 FIX = "rebuild the shards with `mmaud-pipe cluster` (or `dvc repro cluster`)"
 
@@ -58,6 +59,7 @@ def shard_rows(carried: pa.Table, split: str, inputs: ModelInputs, lidar_pad: in
         "lidar_points": _fixed(inputs.lidar_points, lidar_pad * 12, n),
         "radar_count": pa.array(inputs.radar_count), "radar_points": _fixed(inputs.radar_points, radar_pad * 12, n),
         "radar_doppler": _fixed(inputs.radar_doppler, radar_pad * 4, n),
+        "radar_age_s": _fixed(inputs.radar_age_s, radar_pad * 4, n),
         "cluster_count": pa.array(inputs.cluster_count), "clusters": _fixed(inputs.clusters, MAX_CLUSTERS * 16, n),
     }
     schema = shard_schema(lidar_pad, radar_pad)
@@ -84,9 +86,12 @@ def write_shards(rows: pa.Table, sequence: str, split: str, shards_dir: Path, li
     return entries
 
 
-def write_manifest(shards_dir: Path, manifest: ShardManifest) -> None:
-    """Written last: its presence is what tells readers the shards are whole."""
-    write_json(shards_dir / SHARD_MANIFEST, manifest)
+def write_manifest(shards_dir: Path, manifest: ShardManifest, before_replace: Callable[[], None] | None = None
+                   ) -> None:
+    """Written last: its presence is what tells readers the shards are whole. `before_replace`
+    runs once its text is on disk, just before the rename (cluster moves the new shards then)."""
+    with atomic_path(shards_dir / SHARD_MANIFEST, before_replace) as tmp:
+        tmp.write_bytes(manifest.to_json().encode())
 
 
 # --- reading ----------------------------------------------------------------------------------

@@ -1,0 +1,57 @@
+"""Per-frame evidence for the smoothers: the raw candidates a frame offers, and a per-frame
+estimator's output as a measurement with its uncertainty."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.config import SmootherParams
+from pipeline.dataset import SampleBatch
+from pipeline.smoother import FrameEvidence, Smoothed, filter_causal, smooth
+
+
+def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
+    """(C, 3) kept Mid-360 cluster centroids of frame i, most drone-like first."""
+    return batch.clusters[i, : int(batch.cluster_count[i]), :3].numpy().astype(np.float64)
+
+
+def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams) -> FrameEvidence:
+    """Frame i's raw candidates: radar points (with Doppler and repeat age) first, then the
+    kept Mid-360 cluster centroids and the Avia points' median."""
+    n = int(batch.radar_mask[i].sum())
+    radar = batch.radar[i, :n].numpy().astype(np.float64)
+    doppler = batch.radar_doppler[i, :n].numpy().astype(np.float64)
+    age = batch.radar_age_s[i, :n].numpy().astype(np.float64)
+    clusters = kept_clusters(batch, i)
+    n_avia = int(batch.lidar_avia_count[i])
+    avia = (np.median(batch.lidar[i, :n_avia].numpy().astype(np.float64), axis=0, keepdims=True) if n_avia
+            else np.zeros((0, 3)))
+    positions = np.concatenate([radar, clusters, avia])
+    var = np.concatenate([np.full((n, 3), params.radar_noise_m**2),
+                          np.full((len(clusters), 3), params.cluster_noise_m**2),
+                          np.full((len(avia), 3), params.avia_noise_m**2)])
+    ages = np.concatenate([age, np.zeros(len(clusters) + len(avia))])
+    direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
+    return FrameEvidence(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2))
+
+
+def network_evidence(position_m: np.ndarray, known: np.ndarray, std_m: np.ndarray | None, i: int,
+                     params: SmootherParams) -> FrameEvidence:
+    """A per-frame estimate (N, 3) as a measurement of frame i, with its predicted per-axis
+    std (N, 3), or a fixed one when the estimator has none; nothing where `known` is False."""
+    if not known[i]:
+        return FrameEvidence()
+    std = np.full(3, params.fixed_std_m) if std_m is None else np.maximum(std_m[i], params.min_std_m)
+    return FrameEvidence(position_m[i][None].astype(np.float64), (std**2)[None].astype(np.float64))
+
+
+
+
+def candidate_track(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray, params: SmootherParams,
+                    causal: bool) -> Smoothed:
+    """The classical track of one sequence (rows `idx`, in time order) from its candidates alone:
+    the offline smoother, or the causal filter."""
+    cands = [candidate_evidence(batch, int(i), params) for i in idx]
+    if causal:
+        return filter_causal(batch.stamp_ns[idx], cands, cands, prior_m, params, keep_primary=False)
+    return smooth(batch.stamp_ns[idx], cands, cands, prior_m, params, keep_primary=False)

@@ -1,0 +1,335 @@
+"""Salvage mode: truncated, unindexed and damaged bags give back every frame of every intact
+chunk, exactly, and nothing else; strict mode refuses them in one line naming --salvage."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import textwrap
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from rosbags.rosbag1 import Reader
+from rosbags.rosbag1.reader import Header
+from typer.testing import CliRunner
+
+from pipeline.config import ExtractParams, OnDamagedBag
+from pipeline.errors import DamagedError, InputError
+from stages import extract
+from stages.cli import app
+from stages.formats.bags import open_bag, scan_bag, time_slices
+from tests.bagtools import ros1_to_mcap
+from tests.conftest import SYSTEM_PYTHON, needs_rosbag
+
+SALVAGE = ExtractParams(on_damaged_bag=OnDamagedBag.salvage)
+FRAMES_PER_CHUNK = 4
+CHUNKS = 5
+T0_NS = 1_700_000_000_000_001_234
+
+# The genuine ROS1 writer (Debian's python3-rosbag). One chunk per group of frames: the
+# chunk threshold is out of reach and `flush()` closes the chunk. With `open` the recorder
+# dies (os._exit) in the middle of the last chunk: no index, no connection records at the
+# end, and a chunk header whose sizes were never filled in -- what a killed `rosbag record`
+# or an interrupted copy of a bag being written leaves.
+GENUINE = textwrap.dedent("""
+    import os, sys, struct, rosbag, rospy
+    from sensor_msgs.msg import PointCloud2, PointField, PointCloud, ChannelFloat32
+    from geometry_msgs.msg import PointStamped, Point32
+    from std_msgs.msg import Header
+    path, comp, chunks, per_chunk, mode = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+    bag = rosbag.Bag(path, "w", compression=comp, chunk_threshold=1 << 30)
+    for g in range(chunks):
+        for j in range(per_chunk):
+            k = g * per_chunk + j
+            stamp = rospy.Time(1700000000, k * 100000000 + 1234)
+            pts = [(k + 0.5, 1.25 * i, -1.5, float(i)) for i in range(4)] + [(0.0, 0.0, 0.0, 0.0)]
+            msg = PointCloud2(header=Header(stamp=stamp, frame_id="livox"), height=1, width=len(pts),
+                              fields=[PointField("x", 0, 7, 1), PointField("y", 4, 7, 1), PointField("z", 8, 7, 1),
+                                      PointField("intensity", 12, 7, 1)],
+                              is_bigendian=False, point_step=20, row_step=20 * len(pts), is_dense=True,
+                              data=b"".join(struct.pack("<ffff4x", *p) for p in pts))
+            bag.write("/livox/lidar", msg, stamp + rospy.Duration(0, 30000000))
+            radar = PointCloud(header=Header(stamp=stamp + rospy.Duration(0, 20000000)),
+                               points=[Point32(1.0, 2.0, k)], channels=[ChannelFloat32("Doppler", [0.5 * k])])
+            bag.write("/radar_enhanced_pcl", radar, stamp + rospy.Duration(0, 40000000))
+            gt = PointStamped(header=Header(stamp=stamp + rospy.Duration(0, 10000000), frame_id="world"))
+            gt.point.x, gt.point.y, gt.point.z = 10.0 + k, 2.0, 3.0
+            bag.write("/leica/point/relative", gt, stamp + rospy.Duration(0, 50000000))
+        if g < chunks - 1 or mode == "close":
+            bag.flush()
+    if mode == "close":
+        bag.close()
+    else:
+        bag._file.flush()
+        os._exit(0)
+""")
+
+
+def _genuine(path: Path, compression: str, mode: str = "close") -> Path:
+    subprocess.run([SYSTEM_PYTHON, "-c", GENUINE, str(path), compression, str(CHUNKS), str(FRAMES_PER_CHUNK), mode],
+                   check=True)
+    return path
+
+
+def _chunk_ends(bag: Path) -> list[int]:
+    """Where each chunk's data ends in an intact bag, in file order (rosbags reads its index)."""
+    with Reader(bag) as reader:
+        return sorted(reader.chunks[c.pos].datapos + reader.chunks[c.pos].datasize for c in reader.chunk_infos)
+
+
+def _strict_messages(bag: Path) -> list[tuple[str, int, bytes, int]]:
+    """(topic, bag time, raw bytes, end of its chunk) of an intact bag, in the strict reader's order."""
+    import heapq
+
+    with Reader(bag) as reader:
+        ends = {c.pos: reader.chunks[c.pos].datapos + reader.chunks[c.pos].datasize for c in reader.chunk_infos}
+        entries = list(heapq.merge(*[reader.indexes[c.id] for c in reader.connections]))
+        messages = list(reader.messages())
+    return [(c.topic, t, bytes(raw), ends[e.chunk_pos]) for (c, t, raw), e in zip(messages, entries, strict=True)]
+
+
+def _salvaged(bag: Path) -> list[tuple[str, int, bytes]]:
+    scan = scan_bag(bag)
+    with open_bag(bag, scan) as source:
+        return [(t, ns, bytes(raw)) for t, ns, raw in source.messages(sorted(source.topics))]
+
+
+def _cut(src: Path, dst: Path, at: int) -> Path:
+    dst.write_bytes(src.read_bytes()[:at])
+    return dst
+
+
+def _mid360_rows(out: Path, name: str) -> list[dict]:
+    return pq.read_table(out / f"{name}.parquet", columns=["stamp_ns", "mid360_xyz", "radar_stamp_ns"]).to_pylist()
+
+
+def _check_frames(out: Path, name: str, frames: int) -> None:
+    """The first `frames` frames of the genuine bag, exactly: stamps, points, counts."""
+    rows = _mid360_rows(out, name)
+    assert [r["stamp_ns"] for r in rows] == [T0_NS + k * 100_000_000 for k in range(frames)]
+    for k, row in enumerate(rows):
+        np.testing.assert_array_equal(np.asarray(row["mid360_xyz"], np.float32).reshape(-1, 3),
+                                      np.array([(k + 0.5, 1.25 * i, -1.5) for i in range(4)], np.float32))
+    summary = json.loads((out / f"{name}.summary.json").read_text())
+    assert summary["messages"] == {"mid360": frames, "radar": frames, "gt": frames}
+
+
+@needs_rosbag
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_genuine_bag_cut_anywhere_keeps_exactly_its_complete_chunks(tmp_path, compression):
+    bag = _genuine(tmp_path / "whole.bag", compression)
+    ends = _chunk_ends(bag)
+    assert len(ends) == CHUNKS
+    strict = _strict_messages(bag)
+    size = bag.stat().st_size
+    with bag.open("rb") as fh:  # the bag header says where the index section starts
+        fh.seek(13)
+        index_pos = Header.read(fh).get_uint64("index_pos")
+    assert max(ends) < index_pos < size
+    cuts = {"inside chunk 1": ends[0] - 7, "at the end of chunk 2's data": ends[1],
+            "inside chunk 3's index records": ends[2] + 30, "inside chunk 4's data": (ends[2] + ends[3]) // 2,
+            "inside the index section": index_pos + (size - index_pos) // 2, "one byte short": size - 1}
+    for where, at in cuts.items():
+        cut = _cut(bag, tmp_path / "cut.bag", at)
+        expected = [(t, ns, raw) for t, ns, raw, end in strict if end <= at]
+        chunks = sum(end <= at for end in ends)
+        assert _salvaged(cut) == expected, where  # the same bytes in the same order, nothing invented
+        report = scan_bag(cut).report
+        assert report.chunks_read == chunks and report.bytes_total == at and report.bytes_read <= at, where
+        assert report.complete == (chunks == CHUNKS), where
+        out = tmp_path / f"out-{at}"
+        with pytest.raises(DamagedError, match=r"cut\.bag: .*--salvage"):
+            extract.run(ExtractParams(), [cut], out, quiet=True)
+        assert not list(out.glob("*")), where  # strict mode left nothing
+        if chunks == 0:
+            with pytest.raises(InputError, match="salvage found no intact message"):
+                extract.run(SALVAGE, [cut], out, quiet=True)
+            continue
+        summary = extract.run(SALVAGE, [cut], out, quiet=True)
+        _check_frames(out, "cut", chunks * FRAMES_PER_CHUNK)
+        if chunks == CHUNKS:  # decode workers read time slices of the scan: the same messages, the same file
+            with open_bag(cut, scan_bag(cut)) as source:
+                slices = time_slices(source, 2)
+                assert len(slices) == 2 and [m for a, b in slices for m in source.messages(
+                    sorted(source.topics), a, b)] == list(source.messages(sorted(source.topics)))
+            extract.run(replace(SALVAGE, workers=2), [cut], tmp_path / "two", quiet=True)
+            assert (tmp_path / "two" / "cut.parquet").read_bytes() == (out / "cut.parquet").read_bytes()
+        (salvaged,) = summary.salvaged["cut"]
+        assert salvaged.messages == len(expected) and {t.topic for t in salvaged.topics} == {
+            "/livox/lidar", "/radar_enhanced_pcl", "/leica/point/relative"}
+        last_lidar = T0_NS + (chunks * FRAMES_PER_CHUNK - 1) * 100_000_000 + 30_000_000
+        assert {t.topic: t.end_ns for t in salvaged.topics}["/livox/lidar"] == last_lidar
+
+
+@needs_rosbag
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_genuine_bag_of_a_killed_recorder_keeps_every_closed_chunk(tmp_path, monkeypatch, compression):
+    monkeypatch.chdir(tmp_path)  # default params, not the repository's params.yaml
+    bag = _genuine(tmp_path / "killed.bag", compression, mode="open")
+    closed = CHUNKS - 1
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["extract", str(bag), str(out), "-q"])
+    assert result.exit_code == DamagedError.exit_code
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "killed.bag" in lines[0] and "--salvage" in lines[0]
+    assert not out.exists() or not list(out.glob("*.parquet"))
+    result = CliRunner().invoke(app, ["extract", str(bag), str(out), "-q", "--salvage"])
+    assert result.exit_code == 0, result.output
+    assert "salvaged" in result.output and "lost" in result.output and "unfinished chunk" in result.output
+    _check_frames(out, "killed", closed * FRAMES_PER_CHUNK)
+    (report,) = json.loads((out / "killed.summary.json").read_text())["salvaged"]
+    assert report["chunks_read"] == closed and report["chunks_declared"] == 0 and not report["complete"]
+    # info --salvage says the same, and --json carries the report
+    result = CliRunner().invoke(app, ["info", "--salvage", "--json", str(bag)])
+    assert result.exit_code == 0, result.output
+    (info,) = json.loads(result.output)
+    assert info["messages"] == 3 * closed * FRAMES_PER_CHUNK and info["salvage"]["chunks_read"] == closed
+    assert {t["topic"]: t["count"] for t in info["topics"]}["/livox/lidar"] == closed * FRAMES_PER_CHUNK
+    plain = CliRunner().invoke(app, ["info", "--salvage", str(bag)])
+    assert plain.exit_code == 0 and "salvaged 48 messages from 4 intact chunks" in plain.output
+    strict = CliRunner().invoke(app, ["info", str(bag)])
+    assert strict.exit_code == DamagedError.exit_code and "--salvage" in strict.output
+
+
+def test_synth_bags_cut_at_every_chunk_boundary(tiny_bags, tmp_path):
+    """rosbags-written ROS1 bags of every compression: cut just before and at each chunk's end."""
+    for key in ("ros1-none", "ros1-lz4", "ros1-bz2"):
+        (bag,) = [p for p in tiny_bags[key].glob("*.bag") if "_gt" not in p.name]
+        strict = _strict_messages(bag)
+        for end in _chunk_ends(bag):
+            for at in (end - 1, end):
+                cut = _cut(bag, tmp_path / "cut.bag", at)
+                assert _salvaged(cut) == [(t, ns, raw) for t, ns, raw, e in strict if e <= at], (key, at)
+
+
+def _mcap_chunks(path: Path) -> list[tuple[int, int]]:
+    """(start, end) of every chunk record of an intact MCAP file, from its summary."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    return sorted((c.chunk_start_offset, c.chunk_start_offset + c.chunk_length) for c in summary.chunk_indexes)
+
+
+@pytest.mark.parametrize("form", ["rosbag2-mcap", "mcap-ros1"])
+def test_mcap_cut_at_chunk_boundaries_keeps_exactly_the_complete_chunks(tiny_bags, tmp_path, form):
+    if form == "rosbag2-mcap":
+        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name]
+        (storage,) = bag.glob("*.mcap")
+    else:
+        (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
+        bag = storage = ros1_to_mcap(ros1, tmp_path / "whole.mcap")
+    with open_bag(bag) as source:
+        strict = list(source.messages(sorted(source.topics)))
+    chunks = _mcap_chunks(storage)
+    assert len(chunks) >= 2
+    data = storage.read_bytes()
+    for i, (start, end) in enumerate(chunks):
+        for at in ((start + end) // 2, end):
+            work = tmp_path / f"cut{at}"
+            if bag.is_dir():
+                shutil.copytree(bag, work / bag.name)
+                target = work / bag.name
+                (target / storage.name).write_bytes(data[:at])
+            else:
+                work.mkdir()
+                target = work / "cut.mcap"
+                target.write_bytes(data[:at])
+            kept = i + (at == end)
+            scan = scan_bag(target)
+            assert scan.report.chunks_read == kept, (form, at)
+            with open_bag(target, scan) as source:
+                got = list(source.messages(sorted(source.topics)))
+            # every message of the kept chunks, in the strict order, and none other
+            in_kept = {m for c in chunks[:kept] for m in _chunk_messages(storage, c)}
+            assert got == [m for m in strict if (m[1], m[2]) in in_kept] and len(got) == len(in_kept), (form, at)
+            with pytest.raises(DamagedError, match="--salvage"):
+                extract.run(ExtractParams(), [target], work / "out", quiet=True)
+            if kept:
+                summary = extract.run(SALVAGE, [target], work / "out", quiet=True)
+                assert summary.run.rows == sum(1 for t, _, _ in got if t == "/livox/lidar")
+
+
+def _chunk_messages(path: Path, chunk: tuple[int, int]) -> list[tuple[int, bytes]]:
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    with path.open("rb") as fh:
+        fh.seek(chunk[0] + 9)
+        record = Chunk.read(ReadDataStream(fh))
+    return [(r.log_time, bytes(r.data)) for r in breakup_chunk(record) if isinstance(r, Message)]
+
+
+def test_damaged_chunk_in_an_indexed_bag_is_salvaged_when_reading_fails_midway(tiny_bags, tmp_path):
+    """The index is intact, so the bag opens; chunk 2's bz2 data is not, so reading fails midway.
+    Salvage mode scans the bag then, keeps chunk 1 only, and any worker count gives the same file."""
+    (src,) = [p for p in tiny_bags["ros1-bz2"].glob("*.bag") if "_gt" not in p.name]
+    folder = tmp_path / "in"
+    shutil.copytree(tiny_bags["ros1-bz2"], folder, ignore=shutil.ignore_patterns("manifest.json"))
+    bag = folder / src.name
+    ends = _chunk_ends(bag)
+    data = bytearray(bag.read_bytes())
+    data[ends[1] - 100] ^= 0xFF  # inside chunk 2's compressed data
+    bag.write_bytes(bytes(data))
+    strict = _strict_messages(src)
+    with pytest.raises(DamagedError, match="--salvage"):
+        extract.run(ExtractParams(), [folder], tmp_path / "strict", quiet=True)
+    one = extract.run(SALVAGE, [folder], tmp_path / "one", quiet=True)
+    two = extract.run(ExtractParams(on_damaged_bag=OnDamagedBag.salvage, workers=2), [folder], tmp_path / "two",
+                      quiet=True)
+    name = src.stem
+    assert (tmp_path / "one" / f"{name}.parquet").read_bytes() == (tmp_path / "two" / f"{name}.parquet").read_bytes()
+    (report,) = one.salvaged[name]
+    assert report.chunks_read == 1 and report.chunks_declared == len(ends) and "chunk 2" in report.damage
+    lidar = [ns for t, ns, _, end in strict if t == "/livox/lidar" and end <= ends[0]]
+    assert one.run.rows == len(lidar) == two.run.rows
+    assert {t.topic: t.messages for t in report.topics} == {
+        topic: sum(1 for t, _, _, end in strict if t == topic and end <= ends[0]) for topic in
+        {t for t, *_ in strict}}
+
+
+def test_intact_bags_give_the_same_bytes_in_salvage_mode_and_a_salvaged_sequence_is_redone_strictly(
+        tiny_bags, tmp_path):
+    for key in ("ros1-bz2", "rosbag2-mcap"):
+        strict = extract.run(ExtractParams(), [tiny_bags[key]], tmp_path / key / "strict", quiet=True)
+        salvage = extract.run(SALVAGE, [tiny_bags[key]], tmp_path / key / "salvage", quiet=True)
+        assert salvage.salvaged == {} and strict.run == salvage.run
+        for f in (tmp_path / key / "strict").iterdir():
+            assert f.read_bytes() == (tmp_path / key / "salvage" / f.name).read_bytes(), f.name
+    # a salvaged sequence: skipped by a salvage rerun, refused (not silently kept) by a strict one
+    folder = tmp_path / "cut"
+    shutil.copytree(tiny_bags["ros1-lz4"], folder, ignore=shutil.ignore_patterns("manifest.json"))
+    (bag,) = [p for p in folder.glob("*.bag") if "_gt" not in p.name]
+    _cut(bag, bag, _chunk_ends(bag)[0] + 40)
+    out = tmp_path / "out"
+    extract.run(SALVAGE, [folder], out, quiet=True)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    again = extract.run(SALVAGE, [folder], out, quiet=True)
+    assert again.skipped_already_done == [bag.stem] and again.salvaged[bag.stem][0].chunks_read == 1
+    with pytest.raises(DamagedError, match="--salvage"):
+        extract.run(ExtractParams(), [folder], out, quiet=True)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the earlier output stays as it was
+
+
+def test_what_salvage_cannot_read_is_a_clean_error(tiny_bags, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (db,) = [p for p in tiny_bags["rosbag2-sqlite3"].iterdir() if p.is_dir() and "_gt" not in p.name]
+    with pytest.raises(InputError, match=r"salvage mode reads ROS1 \.bag and MCAP"):
+        scan_bag(db)
+    not_a_bag = tmp_path / "x.bag"
+    not_a_bag.write_bytes(b"#ROSBAG V1.2\n" + bytes(100))
+    with pytest.raises(InputError, match=r"does not start like a ROS1 v2\.0 bag"):
+        scan_bag(not_a_bag)
+    (bag,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
+    header_cut = _cut(bag, tmp_path / "header.bag", 2000)  # inside the 4 KB bag header
+    report = scan_bag(header_cut).report
+    assert report.chunks_read == 0 and report.messages == 0 and "bag header" in report.damage
+    result = CliRunner().invoke(app, ["extract", str(header_cut), str(tmp_path / "out"), "-q", "--salvage"])
+    lines = result.output.strip().splitlines()
+    assert result.exit_code == InputError.exit_code and len(lines) == 1 and "no intact message" in lines[0]
