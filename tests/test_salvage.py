@@ -333,3 +333,22 @@ def test_what_salvage_cannot_read_is_a_clean_error(tiny_bags, tmp_path, monkeypa
     result = CliRunner().invoke(app, ["extract", str(header_cut), str(tmp_path / "out"), "-q", "--salvage"])
     lines = result.output.strip().splitlines()
     assert result.exit_code == InputError.exit_code and len(lines) == 1 and "no intact message" in lines[0]
+
+
+def test_a_damaged_index_record_is_refused_strictly_and_salvaged_whole(tiny_bags, tmp_path):
+    """A flipped connection id in an index record made the indexed reader drop that chunk's
+    messages of the topic silently (found by the salvage mutation suite); now the counts are
+    checked against the chunk infos, strict mode refuses, and salvage keeps every message."""
+    folder = tmp_path / "in"
+    shutil.copytree(tiny_bags["ros1-none"], folder, ignore=shutil.ignore_patterns("manifest.json"))
+    (bag,) = [p for p in folder.glob("*.bag") if "_gt" not in p.name]
+    strict = _strict_messages(bag)
+    data = bytearray(bag.read_bytes())
+    at = data.index(b"conn=", max(_chunk_ends(bag))) + 5  # the last chunk's first index record
+    data[at : at + 4] = (7).to_bytes(4, "little")
+    bag.write_bytes(bytes(data))
+    with pytest.raises(DamagedError, match=r"damaged index: topic .* index entries; re-copy it, or rerun with --salv"):
+        extract.run(ExtractParams(), [folder], tmp_path / "strict", quiet=True)
+    assert _salvaged(bag) == [(t, ns, raw) for t, ns, raw, _ in strict]
+    summary = extract.run(SALVAGE, [folder], tmp_path / "out", quiet=True)
+    assert summary.salvaged[bag.stem][0].complete and summary.run.rows == sum(t == "/livox/lidar" for t, *_ in strict)

@@ -138,6 +138,7 @@ def _describe(path: Path, kind: str) -> BagSource:
     if kind == "ros1":
         with Ros1Reader(path) as reader:
             compression = _ros1_compression(reader)
+            _check_ros1_index(path, reader)
             topics = {t: TopicInfo(t, normalize_msgtype(i.msgtype or "?"), i.msgcount)
                       for t, i in reader.topics.items()}
             starts = sorted(c.start_time for c in reader.chunk_infos)
@@ -165,6 +166,17 @@ def _describe(path: Path, kind: str) -> BagSource:
     with AnyReader([path]) as reader:
         topics = {t: TopicInfo(t, normalize_msgtype(i.msgtype or "?"), i.msgcount) for t, i in reader.topics.items()}
         return BagSource(path, kind, "cdr", "none", reader.start_time, reader.end_time, topics, [])
+
+
+def _check_ros1_index(path: Path, reader: Ros1Reader) -> None:
+    """The chunk infos' message counts against the index entries per connection: a damaged
+    index record (e.g. its connection id) would otherwise drop messages without a word."""
+    for conn in reader.connections:
+        counted = sum(c.connection_counts.get(conn.id, 0) for c in reader.chunk_infos)
+        indexed = len(reader.indexes.get(conn.id, []))
+        if counted != indexed:
+            raise DamagedError(f"{path}: damaged index: topic {conn.topic} has {counted} messages by the chunk "
+                               f"infos but {indexed} index entries; {SALVAGE_HINT}", path)
 
 
 def _ros1_compression(reader: Ros1Reader) -> str:
