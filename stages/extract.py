@@ -24,6 +24,7 @@ from pipeline.align import (
 )
 from pipeline.config import ExtractParams, OnDamagedBag, fingerprint
 from pipeline.errors import DamagedError, InputError
+from pipeline.radar import repeat_ages_ns
 from pipeline.records import (
     DecodeCounts,
     ExtractRunSummary,
@@ -90,9 +91,10 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
             alignment = align_sequence({m: s.columns["stamp_ns"] for m, s in streams.items()}, params.tolerance_ms,
                                        where)
             truth = _truth(alignment, streams["gt"], params)
+            ages = _radar_ages(streams["radar"], params)
             sources = [p.name for p in seq.paths]
-            write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, truth, streams,
-                            fingerprint(params), sources, before_replace=lambda: drop_run_summary(out_dir))
+            write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, truth, ages,
+                            streams, fingerprint(params), sources, before_replace=lambda: drop_run_summary(out_dir))
         finally:
             for stream in streams.values():
                 stream.close()
@@ -107,6 +109,25 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
                          interpolated_rows=truth.interpolated_rows,
                          velocity_rows=int(np.isfinite(truth.velocity_mps).all(axis=1).sum())),
         inputs=input_fingerprint(seq), params=fingerprint(params), salvaged=[s.report for s in scans.values()])
+
+
+def _radar_ages(radar: DecodedStream, params: ExtractParams) -> list[np.ndarray]:
+    """Age of every radar point (by stream row), from exact repeats in stamp order."""
+    n = len(radar)
+    if n == 0:
+        return []
+    order = np.argsort(radar.columns["stamp_ns"], kind="stable")
+    rows = np.arange(n)
+    xyz, doppler = radar.lists("xyz", rows), radar.lists("doppler", rows)
+    xyz_off, dop_off = np.asarray(xyz.offsets), np.asarray(doppler.offsets)
+    xyz_v, dop_v = xyz.values.to_numpy(), doppler.values.to_numpy()
+    frames = [np.concatenate([xyz_v[xyz_off[r]:xyz_off[r + 1]].reshape(-1, 3),
+                              dop_v[dop_off[r]:dop_off[r + 1]].reshape(-1, 1)], axis=1) for r in order]
+    ages = repeat_ages_ns(radar.columns["stamp_ns"][order], frames, int(params.radar_repeat_window_ms * 1e6))
+    by_row: list[np.ndarray] = [np.zeros(0, np.int64)] * n
+    for r, age in zip(order, ages, strict=True):
+        by_row[int(r)] = age
+    return by_row
 
 
 def _truth(alignment: SequenceAlignment, gt: DecodedStream, params: ExtractParams) -> TruthAtStamps:
