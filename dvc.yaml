@@ -32,6 +32,7 @@ stages:
       - pipeline/schema.py
       - pipeline/typed.py
       - pipeline/align.py
+      - pipeline/radar.py
       - pipeline/codec.py
       - pipeline/rosmsg.py
       - pipeline/topics.py
@@ -57,6 +58,7 @@ stages:
       - extract.on_damaged_bag
       - extract.gt_mode
       - extract.gt_max_gap_ms
+      - extract.radar_repeat_window_ms
     outs:
       - data/extracted
 
@@ -115,6 +117,11 @@ stages:
         - pipeline/padding.py
         - pipeline/model.py
         - pipeline/train.py
+        - pipeline/temporal.py
+        - pipeline/evidence.py
+        - pipeline/smoother.py
+        - pipeline/classify.py
+        - pipeline/metrics.py
         - stages/cli.py
         - stages/params.py
         - stages/progress.py
@@ -147,6 +154,10 @@ stages:
       - data/models/fusion_rmse
       - data/models/lidar_only
       - data/models/radar_only
+      - data/models/fusion_nll
+      - data/models/temporal_offline
+      - data/models/temporal_causal
+      - data/models/drone_type
       - pipeline/config.py
       - pipeline/errors.py
       - pipeline/records.py
@@ -161,10 +172,15 @@ stages:
       - pipeline/postprocess.py
       - pipeline/baseline.py
       - pipeline/kalman.py
+      - pipeline/smoother.py
+      - pipeline/evidence.py
+      - pipeline/temporal.py
       - stages/cli.py
       - stages/params.py
       - stages/formats/atomic.py
       - stages/score.py
+      - stages/estimators.py
+      - pipeline/classify.py
       - stages/report.py
       - stages/plots.py
       - stages/formats/models.py
@@ -192,3 +208,6 @@ plots:
         data/models/fusion_rmse/curve.json: val_rmse_m
         data/models/lidar_only/curve.json: val_rmse_m
         data/models/radar_only/curve.json: val_rmse_m
+        data/models/fusion_nll/curve.json: val_rmse_m
+        data/models/temporal_offline/curve.json: val_rmse_m
+        data/models/temporal_causal/curve.json: val_rmse_m

@@ -24,6 +24,7 @@ extract:
   on_damaged_bag: error  # or salvage (--salvage): keep the intact chunks of a truncated or damaged bag
   gt_mode: interpolate  # or nearest (within tolerance_ms.gt)
   gt_max_gap_ms: 250.0
+  radar_repeat_window_ms: 1500.0  # the radar repeats past points ~1 s: ages of exact repeats
   workers: 2
 
 cluster:
@@ -57,11 +58,27 @@ train:
     fusion_rmse: {attention: paper, modalities: fusion, loss: rmse}
     lidar_only: {modalities: lidar, loss: smooth_l1}
     radar_only: {modalities: radar, loss: smooth_l1}
+    # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
+    # only the anchor's range and elevation (nothing to memorise the training flights by)
+    fusion_nll: {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true, uncertainty: true,
+                 reference_input: range}
+    # learned temporal models: a GRU over per-frame encoders centred on the classical track;
+    # small, dropout and random turns about the vertical: five training flights are few
+    temporal_offline: {modalities: fusion, radar_motion: true, width: 64, learning_rate: 0.002, dropout: 0.3,
+                       augment_yaw: true, temporal: {bidirectional: true, hidden_size: 32}}
+    temporal_causal: {modalities: fusion, radar_motion: true, width: 64, learning_rate: 0.002, dropout: 0.3,
+                      augment_yaw: true, temporal: {bidirectional: false, hidden_size: 32}}
+    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split)
+    drone_type:
+      classifier:
+        train_flights: [2023-08-24-11-14-40_mavic2, 2023-08-24-11-31-05_mavic3, 2023-08-24-11-52-17_phantom4,
+                        2023-08-24-12-20-44_m300]
+        test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
+                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300]
 
 score:
   main: fusion_paper
   split: test
-  prior_split: train
   outlier_jump_m: 2.0
   smoothing_window: 5
   track_loss_m: 2.0
@@ -69,3 +86,8 @@ score:
            init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
+
+predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
+  method: fusion_nll:smoother
+  classifier: drone_type
+  split: null  # every sequence of the shards

@@ -22,15 +22,16 @@ import torch
 
 from benchmarks.common import OUT, report
 from pipeline.config import ScoreParams
-from pipeline.dataset import sequences_of, truth_mean
+from pipeline.dataset import sequences_of
 from pipeline.evaluate import baseline_methods
 from pipeline.evidence import candidate_evidence, candidate_track, network_evidence
 from pipeline.model import has_evidence
 from pipeline.smoother import filter_causal, smooth
 from pipeline.temporal import TemporalNet, flight_inputs, predict_flight
 from pipeline.train import predict_distribution
+from stages.estimators import load_variants, training_prior
 from stages.formats.models import load_model
-from stages.formats.shards import ground_truth, load_split
+from stages.formats.shards import load_split
 
 
 def _best_ms_per_frame(fn, frames: int, repeats: int) -> float:
@@ -53,7 +54,7 @@ def main() -> None:
     batch = load_split(args.shards, "test")
     sequences = sequences_of(batch)
     frames = len(batch)
-    prior = truth_mean(*ground_truth(args.shards, "train"))
+    prior = training_prior(load_variants(args.models), params.main)
     net, _ = load_model(args.models / "fusion_nll")
     mean, std = predict_distribution(net, batch)
     known = has_evidence(batch.lidar_mask, batch.radar_mask, net.config.modalities).numpy()

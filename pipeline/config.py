@@ -63,6 +63,11 @@ class Attention(StrEnum):
     token = "token"  # pooled query over the other modality's per-point tokens
 
 
+class ReferenceInput(StrEnum):
+    absolute = "absolute"  # the anchor's xyz: lets the network learn where the training drones flew
+    range = "range"  # only the anchor's range and elevation: nothing to memorise a flight by
+
+
 class Modalities(StrEnum):
     fusion = "fusion"
     lidar = "lidar"
@@ -122,6 +127,9 @@ class ExtractParams:
     # apart (250 ms: the ~5 Hz Leica track of the V1 bags, with jitter), or the nearest sample.
     gt_mode: GtMode = GtMode.interpolate
     gt_max_gap_ms: float = 250.0
+    # The radar's "enhanced" cloud repeats past points for ~1 s: a point identical to one seen
+    # at most this long before gets its age (0: no age column, every point fresh).
+    radar_repeat_window_ms: float = 1500.0
     workers: int = 1
 
     def __post_init__(self) -> None:
@@ -191,13 +199,36 @@ class ClusterParams:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        if "train" not in self.splits:
-            raise ConfigError("splits needs a 'train' split for the LSTM filter")
         if self.lidar_pad < 1 or self.radar_pad < 1:
             raise ConfigError("lidar_pad and radar_pad must be at least 1")
 
 
 # --- train ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SmootherParams:
+    """The robust smoother over per-frame evidence (`pipeline.smoother`). Measurement noise
+    figures are the sensors' (MMAUD.md, DESIGN.md); the process noise was chosen on the
+    training flights (the synthetic drones manoeuvre hard near the rig), never on a test flight."""
+
+    motion_order: int = 2  # 2: constant velocity (white acceleration); 3: constant acceleration (white jerk)
+    process_noise: float = 8.0  # std of the white noise: m/s^2 (order 2) or m/s^3 (order 3)
+    init_velocity_std_mps: float = 3.0
+    init_accel_std_mps2: float = 5.0
+    restart_after_s: float = 2.0  # causal: a track without gated evidence this long restarts
+    student_t_dof: float = 4.0  # robust weights: heavy tails for outliers
+    robust_iterations: int = 3  # reweighting passes per round
+    refine_rounds: int = 2  # rounds of adding the raw candidates inside the gate of the track
+    gate_chi2: float = 11.34  # chi-square, 3 dof, 99 %
+    radar_noise_m: float = 0.5  # per radar point, per axis
+    doppler_noise_mps: float = 0.3  # per radar point (the vendor's accumulation repeats stale ones)
+    cluster_noise_m: float = 0.2  # a kept Mid-360 cluster centroid
+    avia_noise_m: float = 0.3  # the Avia points' median
+    fixed_std_m: float = 1.0  # per-frame estimates that carry no uncertainty of their own
+    min_std_m: float = 0.05  # floor on a network's predicted standard deviation
+
+
 
 
 @dataclass(frozen=True)
@@ -212,6 +243,10 @@ class FusionConfig:
     dropout: float = 0.1
     scale_m: float = 5.0
     reference_scale_m: float = 20.0
+    reference_input: ReferenceInput = ReferenceInput.absolute  # what the network is told of its anchor
+    radar_motion: bool = False  # radar points carry [Doppler / doppler_scale_mps, age_s] beside xyz
+    doppler_scale_mps: float = 5.0
+    uncertainty: bool = False  # a second head predicts the per-axis log std (trained by Gaussian NLL)
 
 
 @dataclass(frozen=True)
@@ -225,15 +260,55 @@ class TrainParams:
     device: str = "cpu"
     threads: int = 2  # fixed, so results do not depend on the machine's core count
     validation_split: str = "val"  # held-out flights (cluster.splits); the best epoch on them is kept
+    augment_yaw: bool = False  # rotate each training sample about the vertical by a random angle
+
+
+@dataclass(frozen=True)
+class TemporalConfig:
+    """A sequence model over the frames of a flight (`pipeline.temporal`): per-frame point
+    encoders centred on a classical reference track, a GRU over time, corrections of the
+    track's position and velocity per frame."""
+
+    bidirectional: bool = True  # offline; False: causal (a forward GRU over the causal filter's track)
+    hidden_size: int = 64
+    num_layers: int = 1
+    window_frames: int = 48  # training windows (inference runs over whole flights)
+    window_stride_frames: int = 16
+    windows_per_batch: int = 8
+    velocity_loss_weight: float = 0.5
+    velocity_scale_mps: float = 5.0
+    reference: SmootherParams = field(default_factory=SmootherParams)
+
+
+@dataclass(frozen=True)
+class ClassifierParams:
+    """The drone-type classifier (`pipeline.classify`): trained on held-out-flight splits where
+    every type appears on both sides (not the trajectories' held-out-type split)."""
+
+    train_flights: list[str] = field(default_factory=list)  # sequence names or globs
+    test_flights: list[str] = field(default_factory=list)  # scored by `score`
+    classes: list[str] = field(default_factory=lambda: ["mavic2", "mavic3", "phantom4", "m300"])
+    window_frames: int = 10  # features over +- this many frames
+    hidden_size: int = 32
+    epochs: int = 60
+    batch_size: int = 128
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-3
+    seed: int = 0
+    track: SmootherParams = field(default_factory=SmootherParams)  # the track the features follow
 
 
 @dataclass(frozen=True)
 class Variant:
-    """One trained model: its name (a key of `train.variants`), shape and training values."""
+    """One trained model: its name (a key of `train.variants`), shape and training values;
+    `temporal` set: a sequence model whose per-frame encoders take their shape from `model`;
+    `classifier` set: the drone-type classifier."""
 
     name: str
     model: FusionConfig = field(default_factory=FusionConfig)
     train: TrainParams = field(default_factory=TrainParams)
+    temporal: TemporalConfig | None = None
+    classifier: ClassifierParams | None = None
 
 
 def train_variant(section_values: dict[str, Any], name: str) -> Variant:
@@ -246,19 +321,25 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
     if name not in variants:
         raise ConfigError(f"params train.variants: no variant {name!r} (variants: {', '.join(sorted(variants))})")
     model_keys, train_keys = typed.field_names(FusionConfig), typed.field_names(TrainParams)
+    known = (*model_keys, *train_keys, "temporal", "classifier")
     merged: dict[str, tuple[Any, str]] = {}
     for where, mapping in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
         if not isinstance(mapping, dict):
             raise ConfigError(f"{where}: expected a mapping, got {mapping!r}")
         for key, value in mapping.items():
-            if key not in model_keys and key not in train_keys:
-                raise ConfigError(f"{where}.{key}: unknown key; known keys: {', '.join(model_keys + train_keys)}")
+            if key not in known:
+                raise ConfigError(f"{where}.{key}: unknown key; known keys: {', '.join(known)}")
             merged[key] = (value, f"{where}.{key}")
     model = typed.with_changes(FusionConfig(), "params train", ConfigError,
                                **{k: v for k, (v, _) in merged.items() if k in model_keys})
     train = typed.with_changes(TrainParams(), "params train", ConfigError,
                                **{k: v for k, (v, _) in merged.items() if k in train_keys})
-    return Variant(name, model, train)
+    nested: dict[str, Any] = {}
+    for key, cls in (("temporal", TemporalConfig), ("classifier", ClassifierParams)):
+        if key in merged:
+            value, where = merged[key]
+            nested[key] = typed.build(cls, value, where, ConfigError)
+    return Variant(name, model, train, **nested)
 
 
 # --- score ------------------------------------------------------------------------------------
@@ -294,18 +375,28 @@ class BootstrapParams:
 class ScoreParams:
     main: str = "fusion_paper"  # the variant of the paper's Table 2
     split: str = "test"
-    prior_split: str = "train"  # the constant predictor is this split's mean ground-truth position
     outlier_jump_m: float = 2.0
     smoothing_window: int = 5
     track_loss_m: float = 2.0  # a frame with a larger error counts as track loss
     kalman: KalmanParams = field(default_factory=KalmanParams)
+    smoother: SmootherParams = field(default_factory=SmootherParams)
     bootstrap: BootstrapParams = field(default_factory=BootstrapParams)
+
+
+@dataclass(frozen=True)
+class PredictParams:
+    """`predict`: which estimator and classifier to run on new recordings (the estimators
+    themselves are defined by the `score` section)."""
+
+    method: str = "fusion_nll:smoother"  # a method name of metrics/score.json
+    classifier: str | None = "drone_type"  # a classifier variant; None: no type prediction
+    split: str | None = None  # None: every sequence of the shards
 
 
 # --- loading ----------------------------------------------------------------------------------
 
 SECTIONS: dict[str, type] = {"synth": SynthParams, "extract": ExtractParams, "cluster": ClusterParams,
-                             "score": ScoreParams}
+                             "score": ScoreParams, "predict": PredictParams}
 
 
 def section(name: str, values: Any, **overrides: Any) -> Any:

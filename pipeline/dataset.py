@@ -50,6 +50,7 @@ class SampleBatch:
     stamp_ns: np.ndarray  # (N,) int64
     gt_stamp_ns: np.ndarray  # (N,) int64, the nearest ground-truth sample's own stamp (0: none)
     sequence: np.ndarray  # (N,) str
+    drone: np.ndarray  # (N,) str or None: the drone type the recording names
     class_id: np.ndarray  # (N,) int16
 
     def __len__(self) -> int:
@@ -112,6 +113,7 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         stamp_ns=table.column("stamp_ns").to_numpy().copy(),
         gt_stamp_ns=table.column("gt_stamp_ns").to_numpy().copy(),
         sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
+        drone=np.asarray(table.column("drone").to_pylist(), dtype=object),
         class_id=table.column("class_id").to_numpy().copy(),
     )
 

@@ -67,12 +67,28 @@ class Resampler:
 
     def rmse_interval(self, series: list[np.ndarray]) -> tuple[float, float]:
         """2.5 and 97.5 percentiles of the pooled RMSE over the resamples."""
+        lo, hi = self.mean_interval([np.asarray(s, np.float64) ** 2 for s in series])
+        return float(np.sqrt(lo)), float(np.sqrt(hi))
+
+    def mean_interval(self, series: list[np.ndarray]) -> tuple[float, float]:
+        """2.5 and 97.5 percentiles of the pooled mean over the resamples (the square root is
+        monotonic, so the RMSE interval is the root of the mean-square one)."""
         if sum(len(s) for s in series) == 0:
             return float("nan"), float("nan")
-        squares = [s[idx] ** 2 for s, idx in zip(series, self.indices, strict=True) if len(s)]
-        pooled = np.sqrt(np.concatenate(squares, axis=1).mean(axis=1))
+        picked = [np.asarray(s, np.float64)[idx] for s, idx in zip(series, self.indices, strict=True) if len(s)]
+        pooled = np.concatenate(picked, axis=1).mean(axis=1)
         lo, hi = np.percentile(pooled, [2.5, 97.5])
         return float(lo), float(hi)
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion (sound for few trials, e.g. flights)."""
+    if trials == 0:
+        return float("nan"), float("nan")
+    p = successes / trials
+    centre = (p + z**2 / (2 * trials)) / (1 + z**2 / trials)
+    half = z * np.sqrt(p * (1 - p) / trials + z**2 / (4 * trials**2)) / (1 + z**2 / trials)
+    return float(centre - half), float(centre + half)
 
 
 def _round(value: float | np.floating, digits: int = 4) -> float:

@@ -286,6 +286,7 @@ class SchemaField(Record):
 class FilterRecord(Record):
     files: dict[str, str]
     metrics: dict[str, FilterMetrics]
+    trained: bool = True  # False: a trained filter was given (`cluster --filter`) and applied
 
 
 @dataclass(frozen=True)
@@ -343,6 +344,10 @@ class ModelRecord(Record):
     train: dict[str, Any]
     shard_manifest_sha256: str
     best_epoch: int  # the epoch whose weights these are (lowest validation RMSE)
+    temporal: dict[str, Any] | None = None  # a sequence model's config (TemporalConfig)
+    classifier: dict[str, Any] | None = None  # the drone-type classifier's config (ClassifierParams)
+    class_ids: dict[str, int] | None = None  # classifier: drone type -> the class id the recordings use
+    prior_m: list[float] | None = None  # the training flights' mean position (a temporal model starts there)
 
 
 @dataclass(frozen=True)
@@ -415,6 +420,26 @@ class Verdict(Record):
 
 
 @dataclass(frozen=True)
+class ClassificationScores(Record):
+    """Drone-type classification on held-out flights of every type (`score`, key `classification`)."""
+
+    classes: list[str]
+    train_flights: list[str]
+    test_flights: dict[str, str]  # flight -> its drone type (from the recording's name)
+    predicted: dict[str, str]  # flight -> the predicted type
+    confidence: dict[str, float]
+    flight_accuracy: float
+    flight_accuracy_ci95: list[float]  # Wilson interval over the flights
+    frame_accuracy: float
+    frame_accuracy_ci95: list[float]  # block bootstrap over each flight's frames
+    frames: int
+    chance_accuracy: float  # 1 / number of classes
+    majority_frame_share: float  # the frames of the test flights' most common type
+    confusion_flights: list[list[int]]  # rows: true class, columns: predicted
+    confusion_frames: list[list[int]]
+
+
+@dataclass(frozen=True)
 class ScoreSummary(Record):
     """`metrics/score.json` (the evaluation contract; keep it stable)."""
 
@@ -427,6 +452,7 @@ class ScoreSummary(Record):
     per_sequence: dict[str, dict[str, Figures]]  # method -> sequence -> figures
     verdict: Verdict
     variants: dict[str, VariantInfo]
+    classification: ClassificationScores | None = None
 
 
 @dataclass(frozen=True)
@@ -435,6 +461,28 @@ class VariantInfo(Record):
     loss: str
     epochs_trained: int
     best_epoch: int  # the epoch whose weights were kept (lowest validation RMSE)
+
+
+# --- predict ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PredictedFlight(Record):
+    frames: int
+    drone_type: str | None
+    confidence: float | None
+
+
+@dataclass(frozen=True)
+class PredictSummary(Record):
+    method: str
+    classifier: str | None
+    flights: dict[str, PredictedFlight]
+
+    def lines(self) -> list[str]:
+        return [f"{name}: {f.frames} frames by {self.method}"
+                + (f", {f.drone_type} ({f.confidence:.2f})" if f.drone_type else "")
+                for name, f in self.flights.items()]
 
 
 # --- info -------------------------------------------------------------------------------------

@@ -114,6 +114,22 @@ MODEL_CONFIG = "config.json"
 MODEL_CURVE = "curve.json"
 MODEL_CURVE_PLOT = "curve.png"
 
+# --- predict: trajectories of new recordings -------------------------------------------------
+TRAJECTORY_FORMAT = "mmaud-pipe/trajectory"
+TRAJECTORY_VERSION = 1
+TRAJECTORY_FILE = "trajectories/{sequence}.parquet"
+TRAJECTORY_SCHEMA = pa.schema([
+    pa.field("sequence", pa.string()),
+    pa.field("stamp_ns", pa.int64()),
+    *(pa.field(f"{a}_m", pa.float64()) for a in "xyz"),
+    *(pa.field(f"v{a}_mps", pa.float64()) for a in "xyz"),
+    pa.field("has_lidar", pa.bool_()),  # the frame had LiDAR points (Avia or kept Mid-360 clusters)
+    pa.field("has_radar", pa.bool_()),
+    pa.field("drone_type", pa.string(), nullable=True),  # the flight's predicted type (null: no classifier)
+    pa.field("frame_type", pa.string(), nullable=True),  # this frame's most likely type
+    pa.field("frame_type_probability", pa.float64(), nullable=True),
+])
+
 # --- score ----------------------------------------------------------------------------------
 PREDICTIONS_FILE = "predictions.parquet"
 SUBMISSION_FILE = "mmaud_results.csv"  # the UG2+ challenge's name

@@ -151,6 +151,10 @@ def cluster(
     shards_dir: Annotated[Path, typer.Argument(help="Where the shards, manifest and filter weights go.")],
     metrics: Annotated[Path | None, typer.Option(help="Write filter and cluster metrics (JSON) here.")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Sequences clustered in parallel.")] = None,
+    filter_dir: Annotated[Path | None, typer.Option("--filter", exists=True, file_okay=False,
+                                                    help="Apply this trained LSTM filter (a shards dir's filter/) "
+                                                         "instead of training one: recordings without ground "
+                                                         "truth.")] = None,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
@@ -159,7 +163,7 @@ def cluster(
     from stages.params import load_section
 
     _print(_run(lambda: stage.run(load_section(params, "cluster", workers=workers), extracted_dir, shards_dir,
-                                  metrics_path=metrics, quiet=quiet)))
+                                  metrics_path=metrics, quiet=quiet, filter_dir=filter_dir)))
 
 
 @app.command()
@@ -218,3 +222,26 @@ def score(
     summary = _run(lambda: stage.run(load_section(params, "score"), shards_dir, models_dir, out_dir,
                                      metrics_path=metrics, report_path=report, plots_dir=plots_dir))
     OUT.print(render_report(summary))
+
+
+@app.command()
+def predict(
+    shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
+    models_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="One sub-directory per variant.")],
+    out_dir: Annotated[Path, typer.Argument(help="Trajectories, submission CSV and plots.")],
+    method: Annotated[str | None, typer.Option(help="A method name of metrics/score.json (default: params "
+                                                    "predict.method).")] = None,
+    classifier: Annotated[str | None, typer.Option(help="The drone-type classifier variant.")] = None,
+    split: Annotated[str | None, typer.Option(help="Only this split of the shards (default: all).")] = None,
+    stamps: Annotated[Path | None, typer.Option(exists=True, dir_okay=False,
+                                                help="CSV of Sequence,Timestamp to give positions at (the "
+                                                     "challenge's query); default: every frame.")] = None,
+    params: ParamsOption = None,
+) -> None:
+    """Run a trained estimator (and the drone-type classifier) on recordings with or without
+    ground truth: per-flight trajectories, the UG2+ CSV, plots."""
+    from stages import predict as stage
+    from stages.params import load_section
+
+    _print(_run(lambda: stage.run(load_section(params, "predict", method=method, classifier=classifier, split=split),
+                                  load_section(params, "score"), shards_dir, models_dir, out_dir, stamps_file=stamps)))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,9 @@ import pyarrow.parquet as pq
 
 from pipeline import typed
 from pipeline.cluster.sequence import (
+    FilterResult,
     SequenceTracks,
+    apply_filter,
     foreground_clusters,
     label_tracks,
     model_inputs,
@@ -27,7 +29,7 @@ from pipeline.cluster.sequence import (
     static_background,
     train_and_score_filter,
 )
-from pipeline.config import ClusterParams, fingerprint
+from pipeline.config import ClusterParams, FilterParams, fingerprint
 from pipeline.errors import InputError
 from pipeline.records import (
     ClusterSummary,
@@ -49,7 +51,7 @@ from stages.formats.atomic import (
     write_json,
 )
 from stages.formats.extracted import finished_extraction, list_column_frames, read_extracted
-from stages.formats.filter import save_filter
+from stages.formats.filter import load_filter, save_filter
 from stages.formats.foreground import CARRIED, Foreground, foreground_file, write_foreground
 from stages.formats.shards import shard_rows, write_manifest, write_shards
 from stages.progress import Task, Ticker, run_tasks
@@ -117,14 +119,26 @@ def _move_into_place(staged: Path, shards_dir: Path, entries: list[ShardEntry]) 
 
 
 def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None = None,
-        quiet: bool = False) -> ClusterSummary:
-    """Holds `shards_dir` for the whole run: a second run into it is a BusyError."""
+        quiet: bool = False, filter_dir: Path | None = None) -> ClusterSummary:
+    """Holds `shards_dir` for the whole run: a second run into it is a BusyError. With
+    `filter_dir` (a trained run's `filter/`) the LSTM filter is not trained but applied, so
+    recordings without ground truth can be clustered."""
     with output_lock(shards_dir, "cluster"), disk_full_as_error(shards_dir):
-        return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet)
+        return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet, filter_dir=filter_dir)
+
+
+def _filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams, filter_dir: Path | None
+            ) -> tuple[FilterResult, FilterParams, bool]:
+    """(result, the filter's params, whether it was trained here)."""
+    if filter_dir is None:
+        return train_and_score_filter(sequences, splits, params), params.filter, True
+    model, given = load_filter(filter_dir)
+    given = replace(given, keep_threshold=params.filter.keep_threshold)
+    return apply_filter(model, sequences, splits, replace(params, filter=given)), given, False
 
 
 def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None,
-         quiet: bool) -> ClusterSummary:
+         quiet: bool, filter_dir: Path | None) -> ClusterSummary:
     files = finished_extraction(extracted_dir)
     import torch
 
@@ -139,13 +153,13 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
         sequences = run_tasks(cluster_sequence, tasks, workers=params.workers, description="cluster", unit="frame",
                               quiet=quiet)
         splits = {s.name: split_of(s.name, s.drone, params.splits) for s in sequences}
-        result = train_and_score_filter(sequences, splits, params)
+        result, filter_params, trained = _filter(sequences, splits, params, filter_dir)
         overflow = Overflow()
         entries: list[ShardEntry] = []
         for s in sequences:
             entries += _write_sequence_shards(s, splits[s.name], result.keep_probability[s.name], spill_dir,
                                               staged, params, overflow)
-        filter_files = save_filter(result.model, staged / FILTER_DIR, params.filter, result.metrics.get("test"))
+        filter_files = save_filter(result.model, staged / FILTER_DIR, filter_params, result.metrics.get("test"))
         manifest = ShardManifest(
             format=SHARD_FORMAT, format_version=SHARD_VERSION,
             schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
@@ -153,7 +167,7 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
             params=typed.plain(params) | {"workers": None}, params_hash=fingerprint(params),
             inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
             shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
-            filter=FilterRecord(files=filter_files, metrics=result.metrics))
+            filter=FilterRecord(files=filter_files, metrics=result.metrics, trained=trained))
         # Everything is written (a full disk or bad input stopped us before this line with the
         # earlier shards intact); the manifest's content is complete too. Now renames only: the
         # old manifest goes, the staged files move into place, the new manifest comes last, so a

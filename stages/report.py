@@ -107,4 +107,29 @@ def render_report(summary: ScoreSummary) -> str:
               "modalities (each network sees only its own points, anchor included):", "",
               *_table(summary, [f"{v}:{form}" for v in ("fusion_paper", "fusion_token", "lidar_only", "radar_only")
                                 for form in ("causal", "both")])]
+    if summary.classification is not None:
+        lines += ["", *_classification(summary)]
     return "\n".join(lines) + "\n"
+
+
+def _classification(summary: ScoreSummary) -> list[str]:
+    c = summary.classification
+    assert c is not None
+    lo, hi = c.flight_accuracy_ci95
+    f_lo, f_hi = c.frame_accuracy_ci95
+    above = f_lo > max(c.chance_accuracy, c.majority_frame_share)
+    lines = ["## Drone-type classification (held-out flights, every type on both sides)", "",
+             f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} other "
+             f"flights. Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson); frame accuracy "
+             f"{c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
+             f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
+             + ("The frame accuracy's interval lies above both." if above else
+                "**The frame accuracy is not above both chance levels.**"), "",
+             "| flight | type | predicted | confidence |", "|---|---|---|---|"]
+    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} |" for f, t in c.test_flights.items()]
+    lines += ["", "Frames (rows: true type, columns: predicted):", "",
+              "| | " + " | ".join(c.classes) + " |", "|---|" + "---|" * len(c.classes)]
+    lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c.classes,
+                                                                                       c.confusion_frames,
+                                                                                       strict=True)]
+    return lines

@@ -13,77 +13,55 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import typed
-from pipeline.config import Modalities, ScoreParams
-from pipeline.dataset import SampleBatch, sequences_of, truth_mean
+from pipeline.classify import TypeClassifier, score_classification
+from pipeline.config import ScoreParams
+from pipeline.dataset import sequences_of
 from pipeline.errors import InputError
-from pipeline.evaluate import (
-    Kind,
-    Method,
-    PerFrame,
-    Post,
-    VelocitySource,
-    baseline_methods,
-    per_frame_forms,
-    sanity_methods,
-    score,
-    smoother_methods,
-)
-from pipeline.model import has_evidence
-from pipeline.records import ModelRecord, ScoreSummary, VariantInfo
+from pipeline.evaluate import Method, Post, score
+from pipeline.records import ClassificationScores, ScoreSummary, VariantInfo
 from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_FILE, TRAJECTORY_PLOT
-from pipeline.temporal import TemporalNet, flight_inputs, predict_flight
-from pipeline.train import predict_distribution
 from stages import plots
+from stages.estimators import (
+    Trained,
+    classifier_params,
+    flight_class_ids,
+    load_variants,
+    training_prior,
+    trajectory_methods,
+)
 from stages.formats.atomic import write_bytes_atomic, write_json
-from stages.formats.models import is_model_dir, load_model
 from stages.formats.predictions import write_predictions, write_submission
-from stages.formats.shards import ground_truth, load_split
+from stages.formats.shards import load_all, load_split
 from stages.report import render_report
 
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
         report_path: Path | None = None, plots_dir: Path | None = None) -> ScoreSummary:
-    variants = sorted(p.name for p in models_dir.iterdir() if is_model_dir(p)) if models_dir.is_dir() else []
-    if params.main not in variants:
-        raise InputError(f"{models_dir}: no trained model {params.main!r} (found {variants}); run `mmaud-pipe train`")
+    variants = load_variants(models_dir)
+    if params.main not in [v.name for v in variants]:
+        raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "
+                         "run `mmaud-pipe train`")
     batch = load_split(shards_dir, params.split)
-    prior = truth_mean(*ground_truth(shards_dir, params.prior_split))
+    prior = training_prior(variants, params.main)
     sequences = sequences_of(batch)
-    main_modalities = Modalities.fusion
-    methods: list[Method] = []
-    learned: list[Method] = []
-    infos = {}
-    for name in variants:
-        model, record = load_model(models_dir / name)
-        infos[name] = VariantInfo(model=record.model, loss=str(record.train["loss"]),
-                                  epochs_trained=int(record.train["epochs"]), best_epoch=record.best_epoch)
-        if isinstance(model, TemporalNet):
-            learned.append(_temporal_method(name, model, record, batch, sequences))
-            continue
-        if name == params.main:
-            main_modalities = model.config.modalities
-        known = has_evidence(batch.lidar_mask, batch.radar_mask, model.config.modalities).numpy()
-        what = f"fusion network {name} ({model.config.modalities.value}, {infos[name].loss}), per frame"
-        mean, std = predict_distribution(model, batch)
-        est = PerFrame(name, Kind.learned, what, mean.astype(np.float64), known)
-        learned += per_frame_forms(est, batch, sequences, prior, params)
-        if name == params.main or std is not None:  # the smoothers: for the main variant and uncertainty heads
-            learned += smoother_methods(name, Kind.learned, what + (" with its predicted std" if std is not None
-                                                                    else ""), batch, sequences, prior, params, est, std)
-    methods += sanity_methods(batch, sequences, prior, main_modalities, params)
-    methods += baseline_methods(batch, sequences, prior, params)
-    methods += smoother_methods("candidates", Kind.baseline, "classical: LiDAR clusters, Avia median and radar points "
-                                "(Doppler, repeat age) as candidates, no network", batch, sequences, prior, params)
-    methods += learned
+    methods = trajectory_methods(batch, sequences, prior, variants, params)
     scores = score(batch, methods, sequences, params)
+    infos = {v.name: VariantInfo(model=v.record.model, loss=str(v.record.train["loss"]),
+                                 epochs_trained=int(v.record.train["epochs"]), best_epoch=v.record.best_epoch)
+             for v in variants}
+    classifier = next((v for v in variants if isinstance(v.model, TypeClassifier)), None)
+    classification = _classification(classifier, shards_dir, params) if classifier is not None else None
     summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences),
                            bootstrap=typed.plain(params.bootstrap), coverage=scores.coverage, methods=scores.methods,
-                           per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos)
+                           per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
+                           classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)
     by_name = {m.name: m for m in methods}
     write_predictions(out_dir / PREDICTIONS_FILE, batch, {m.name: (m.position_m, m.velocity_mps) for m in methods})
+    classes = (flight_class_ids(classifier, batch, sequences) if classifier is not None  # predicted, never the label
+               else {s: -1 for s in sequences})
     write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.both.value}"].position_m,
-                     sequences)
+                     sequences, classes)
     if metrics_path:
         write_json(metrics_path, summary)
     if report_path:
@@ -92,18 +70,12 @@ def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, 
     return summary
 
 
-def _temporal_method(name: str, model: TemporalNet, record: ModelRecord, batch: SampleBatch,
-                     sequences: dict[str, np.ndarray]) -> Method:
-    """A sequence model over each whole test flight."""
-    n = len(batch)
-    pos, vel = np.zeros((n, 3)), np.zeros((n, 3))
-    prior = np.asarray(record.prior_m if record.prior_m is not None else np.zeros(3), np.float64)
-    for rows in sequences.values():
-        pos[rows], vel[rows] = predict_flight(model, batch, flight_inputs(batch, rows, prior, model.temporal))
-    form = "bidirectional GRU over the offline smoother's track" if model.temporal.bidirectional else \
-        "forward GRU over the causal filter's track"
-    return Method(f"{name}:gru", Kind.learned, not model.temporal.bidirectional, VelocitySource.state,
-                  f"learned temporal model {name}: {form}", pos, vel)
+def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) -> ClassificationScores:
+    """The classifier on its held-out flights, which may sit in any split."""
+    assert isinstance(classifier.model, TypeClassifier)
+    prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
+    return score_classification(classifier.model, load_all(shards_dir), prior, classifier_params(classifier.record),
+                                params.bootstrap)
 
 
 def _plots(batch, sequences: dict[str, np.ndarray], methods: dict[str, Method], summary: ScoreSummary,

@@ -2,19 +2,39 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.config import Variant
+import numpy as np
+
+from pipeline.classify import TypeClassifier, train_classifier, training_set
+from pipeline.config import ClassifierParams, Variant
 from pipeline.dataset import truth_mean
-from pipeline.records import TrainSummary
+from pipeline.records import EpochRecord, TrainSummary
 from pipeline.schema import SHARD_MANIFEST
 from pipeline.temporal import TrainedTemporal, train_temporal
 from pipeline.train import Trained, train
 from stages import plots
 from stages.formats.atomic import sha256_file
 from stages.formats.models import save_model
-from stages.formats.shards import load_split, read_manifest
+from stages.formats.shards import load_all, load_split, read_manifest
 from stages.progress import make_progress
+
+
+@dataclass(frozen=True)
+class _TrainedClassifier:
+    model: TypeClassifier
+    curve: list[EpochRecord]
+    best_epoch: int
+
+
+def _train_classifier(shards_dir: Path, prior_m: np.ndarray, params: ClassifierParams) -> _TrainedClassifier:
+    """The drone-type classifier on its training flights, from any split."""
+    features, labels, _ = training_set(load_all(shards_dir), prior_m, params)
+    model, losses = train_classifier(features, labels, len(params.classes), params)
+    curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
+             for k, loss in enumerate(losses)]
+    return _TrainedClassifier(model, curve, len(curve))
 
 
 def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = False) -> TrainSummary:
@@ -29,16 +49,22 @@ def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = Fa
         def on_epoch(epoch: int, loss: float, val_rmse: float) -> None:
             progress.update(task, completed=epoch, description=f"train {variant.name} val {val_rmse:.2f} m")
 
-        prior = None
-        if variant.temporal is not None:
-            prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
-            trained: Trained | TrainedTemporal = train_temporal(batch, validation, variant.model, variant.temporal,
-                                                                variant.train, prior, on_epoch=on_epoch)
+        prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
+        class_ids = None
+        if variant.classifier is not None:
+            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(shards_dir, prior,
+                                                                                       variant.classifier)
+            everything = load_all(shards_dir)
+            class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
+                         if d is not None}
+        elif variant.temporal is not None:
+            trained = train_temporal(batch, validation, variant.model, variant.temporal, variant.train, prior,
+                                     on_epoch=on_epoch)
         else:
             trained = train(batch, validation, variant.model, variant.train, on_epoch=on_epoch)
     png = plots.training_curve(trained.curve, f"{variant.name}: training (kept epoch {trained.best_epoch})")
     files = save_model(trained.model, variant, manifest_sha256, trained.curve, trained.best_epoch, png, model_dir,
-                       prior_m=[float(v) for v in prior] if prior is not None else None)
+                       prior_m=[float(v) for v in prior], class_ids=class_ids)
     return TrainSummary(variant=variant.name, samples=len(batch),
                         validation_samples=len(validation) if validation is not None else 0,
                         best_epoch=trained.best_epoch, final=trained.curve[-1] if trained.curve else None, files=files)

@@ -22,7 +22,7 @@ from pipeline.cluster.lstm_filter import ClusterLSTM, classification_metrics, dr
 from pipeline.cluster.tracks import Track, build_tracks, track_features, track_label
 from pipeline.config import ClusterParams
 from pipeline.dataset import ModelInputs
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.padding import pad
 from pipeline.records import FilterMetrics, Overflow, SequenceClusterStats
 from pipeline.schema import MAX_CLUSTERS
@@ -99,6 +99,9 @@ class FilterResult:
 def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
                            ) -> FilterResult:
     """The LSTM trained on the training split's labelled tracks only, then applied everywhere."""
+    if "train" not in splits.values() and "train" not in params.splits:
+        raise ConfigError("params cluster.splits needs a 'train' split to train the LSTM filter (or pass a trained "
+                          "one with `mmaud-pipe cluster --filter DIR`)")
     features = {s.name: s.track_features() for s in sequences}
     train_x, train_y = [], []
     for s in sequences:
@@ -110,7 +113,14 @@ def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, st
     if not train_x or len(set(train_y)) < 2:
         raise InputError("the training split has no labelled drone and non-drone tracks; check the split "
                          f"params ({params.splits}) and that the training sequences have ground truth")
-    model = train_filter(train_x, np.array(train_y), params.filter)
+    return apply_filter(train_filter(train_x, np.array(train_y), params.filter), sequences, splits, params)
+
+
+def apply_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
+                 ) -> FilterResult:
+    """A trained LSTM over every track: per-cluster keep probabilities, and its precision and
+    recall per split on the tracks that have ground-truth labels."""
+    features = {s.name: s.track_features() for s in sequences}
     keep: dict[str, list[np.ndarray]] = {}
     buckets: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     for s in sequences:

@@ -11,6 +11,7 @@ from pathlib import Path
 from pipeline import typed
 from pipeline.cluster.lstm_filter import ClusterLSTM, config_dict
 from pipeline.config import FilterParams
+from pipeline.errors import FormatError
 from pipeline.records import FilterMetrics
 from pipeline.schema import FILTER_CONFIG, FILTER_WEIGHTS
 from stages.formats.atomic import atomic_path, sha256_file, write_bytes_atomic
@@ -31,3 +32,23 @@ def save_filter(model: ClusterLSTM, directory: Path, params: FilterParams, test_
     write_bytes_atomic(config, (json.dumps({"config": config_dict(params), "test_metrics": metrics},
                                            indent=2, sort_keys=True) + "\n").encode())
     return {p.name: sha256_file(p) for p in (weights, config)}
+
+
+def load_filter(directory: Path) -> tuple[ClusterLSTM, FilterParams]:
+    """A filter written by `save_filter` (e.g. `data/shards/filter/` of a training run)."""
+    from safetensors.torch import load_file
+
+    config_path = directory / FILTER_CONFIG
+    fix = "point --filter at the filter/ directory a `mmaud-pipe cluster` run wrote beside its shards"
+    try:
+        config = json.loads(config_path.read_text())["config"]
+        params = typed.build(FilterParams, {k: v for k, v in config.items() if k not in ("model", "input_size")},
+                             str(config_path), FormatError)
+        model = ClusterLSTM(params.hidden_size, params.num_layers)
+        model.load_state_dict(load_file(str(directory / FILTER_WEIGHTS)))
+    except FormatError as err:
+        raise FormatError(f"{err}; {fix}") from err
+    except (OSError, KeyError, ValueError, RuntimeError) as err:
+        raise FormatError(f"{directory}: not a trained LSTM filter ({type(err).__name__}: {err}); {fix}") from err
+    model.eval()
+    return model, params

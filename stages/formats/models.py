@@ -1,4 +1,5 @@
-"""A trained fusion-network variant on disk: `data/models/<variant>/`.
+"""A trained variant on disk (fusion network, temporal model or drone-type classifier):
+`data/models/<variant>/`.
 
 Weights are safetensors (no pickle from data) with their config in the metadata as well as
 beside them in JSON, so a directory is never a set of weights without the shape that built
@@ -13,6 +14,7 @@ from pathlib import Path
 import torch
 
 from pipeline import typed
+from pipeline.classify import TypeClassifier
 from pipeline.config import Variant
 from pipeline.errors import FormatError
 from pipeline.model import FusionNet
@@ -29,16 +31,18 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.contiguous() for k, v in model.state_dict().items()}
 
 
-def save_model(model: FusionNet | TemporalNet, variant: Variant, manifest_sha256: str, curve: list[EpochRecord],
-               best_epoch: int, curve_png: bytes, model_dir: Path, prior_m: list[float] | None = None
-               ) -> dict[str, str]:
+def save_model(model: FusionNet | TemporalNet | TypeClassifier, variant: Variant, manifest_sha256: str,
+               curve: list[EpochRecord], best_epoch: int, curve_png: bytes, model_dir: Path,
+               prior_m: list[float] | None = None, class_ids: dict[str, int] | None = None) -> dict[str, str]:
     """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
     pairs new weights with an old config. Returns the sha256 of weights and config."""
     from safetensors.torch import save_file
 
     record = ModelRecord(variant=variant.name, model=typed.plain(variant.model), train=typed.plain(variant.train),
                          shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch,
-                         temporal=typed.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m)
+                         temporal=typed.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
+                         classifier=typed.plain(variant.classifier) if variant.classifier else None,
+                         class_ids=class_ids)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
         tmp.mkdir()
@@ -55,20 +59,23 @@ def is_model_dir(path: Path) -> bool:
     return not path.name.startswith(TMP_PREFIX) and (path / MODEL_CONFIG).exists()
 
 
-def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet, ModelRecord]:
-    """Weights + the config that built them, in eval mode: a per-frame FusionNet, or a
-    TemporalNet when the record carries a temporal config."""
+def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifier, ModelRecord]:
+    """Weights + the config that built them, in eval mode: a per-frame FusionNet, a
+    TemporalNet when the record carries a temporal config, a TypeClassifier for a classifier."""
     from safetensors.torch import load_file
 
-    from pipeline.config import FusionConfig, TemporalConfig
+    from pipeline.config import ClassifierParams, FusionConfig, TemporalConfig
 
     where = str(model_dir / MODEL_CONFIG)
     try:
         record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
         config = typed.build(FusionConfig, record.model, f"{where}: model", FormatError)
-        model: FusionNet | TemporalNet = FusionNet(config)
+        model: FusionNet | TemporalNet | TypeClassifier = FusionNet(config)
         if record.temporal is not None:
             model = TemporalNet(config, typed.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError))
+        if record.classifier is not None:
+            classifier = typed.build(ClassifierParams, record.classifier, f"{where}: classifier", FormatError)
+            model = TypeClassifier(len(classifier.classes), classifier.hidden_size)
         model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
     except FormatError as err:
         raise FormatError(f"{err}; {RETRAIN}") from err

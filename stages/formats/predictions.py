@@ -30,15 +30,42 @@ def write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, tuple[np
         pq.write_table(pa.table(cols), tmp, compression="zstd")
 
 
-def write_submission(path: Path, batch: SampleBatch, positions: np.ndarray, sequences: dict[str, np.ndarray]) -> None:
+def write_submission(path: Path, batch: SampleBatch, positions: np.ndarray, sequences: dict[str, np.ndarray],
+                     class_ids: dict[str, int]) -> None:
+    """The UG2+ CSV at every frame stamp (see `write_submission_rows`)."""
+    write_submission_rows(path, [(name, int(batch.stamp_ns[i]), positions[i], class_ids[name])
+                                 for name, idx in sequences.items() for i in idx])
+
+
+def write_submission_rows(path: Path, rows: list[tuple[str, int, np.ndarray, int]]) -> None:
     """UG2+ format `Sequence,Timestamp,Position,Classification`: ROS seconds with six decimals,
-    `(x,y,z)`. Classification is the class id the recording carries; mmaud-pipe does not classify."""
+    `(x,y,z)`, and the flight's predicted class id (-1 without a classifier; never the label
+    the recording carries)."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["Sequence", "Timestamp", "Position", "Classification"])
-    for name, idx in sequences.items():
-        for i in idx:
-            sec, nsec = divmod(int(batch.stamp_ns[i]), 1_000_000_000)
-            x, y, z = positions[i]
-            writer.writerow([name, f"{sec}.{nsec // 1000:06d}", f"({x:.4f},{y:.4f},{z:.4f})", int(batch.class_id[i])])
+    for name, stamp_ns, (x, y, z), class_id in rows:
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        writer.writerow([name, f"{sec}.{nsec // 1000:06d}", f"({x:.4f},{y:.4f},{z:.4f})", class_id])
     write_bytes_atomic(path, buf.getvalue().encode())
+
+
+def read_query_stamps(path: Path) -> dict[str, np.ndarray]:
+    """The stamps a challenge asks positions at: a CSV with `Sequence` and `Timestamp` (ROS
+    seconds, e.g. `1706255621.600227`) columns -> sequence -> int64 ns, parsed exactly."""
+    from pipeline.errors import InputError
+
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as err:
+        raise InputError(f"{path}: cannot read the query stamps ({err})") from err
+    out: dict[str, list[int]] = {}
+    for k, row in enumerate(rows):
+        try:
+            sec, _, frac = row["Timestamp"].strip().partition(".")
+            stamp = int(sec) * 1_000_000_000 + int((frac + "000000000")[:9])
+            out.setdefault(row["Sequence"].strip(), []).append(stamp)
+        except (KeyError, ValueError) as err:
+            raise InputError(f"{path}: row {k + 2} needs Sequence and Timestamp (seconds.fraction) columns") from err
+    return {name: np.array(sorted(v), np.int64) for name, v in out.items()}

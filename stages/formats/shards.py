@@ -153,16 +153,10 @@ def verify(shards_dir: Path) -> list[str]:
     return problems
 
 
-def ground_truth(shards_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) ground-truth positions and (N,) validity of one split, reading only those columns."""
+def load_all(shards_dir: Path) -> SampleBatch:
+    """Every split's samples (e.g. for a classifier whose flights cross the trajectory splits)."""
     manifest = read_manifest(shards_dir)
-    parts = [pq.read_table(shards_dir / e.path, columns=["gt_valid", "gt_x_m", "gt_y_m", "gt_z_m"])
-             for e in manifest.shards if e.split == split]
-    if not parts:
-        raise FormatError(f"{shards_dir}: no shards of split {split!r}; check params cluster.splits")
-    table = pa.concat_tables(parts)
-    xyz = np.stack([table.column(f"gt_{a}_m").to_numpy() for a in "xyz"], axis=1)
-    return xyz, table.column("gt_valid").to_numpy(zero_copy_only=False)
+    return concat([load_split(shards_dir, split) for split in sorted({e.split for e in manifest.shards})])
 
 
 def load_split(shards_dir: Path, split: str) -> SampleBatch:

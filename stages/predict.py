@@ -1,0 +1,98 @@
+"""predict stage: trained estimators on new recordings (with or without ground truth).
+
+Per flight a trajectory Parquet (position, velocity, evidence flags, predicted drone type),
+the UG2+ submission CSV (positions at the frame stamps, or at the stamps a query file lists)
+and trajectory plots. The estimator is built by the same code `score` uses, so a flight gets
+the same trajectory here as there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.classify import FlightTypes, TypeClassifier, classify_flights
+from pipeline.config import PredictParams, ScoreParams
+from pipeline.dataset import SampleBatch, sequences_of
+from pipeline.errors import ConfigError, InputError
+from pipeline.records import PredictedFlight, PredictSummary
+from pipeline.schema import PLOTS_DIR, SUBMISSION_FILE, TRAJECTORY_PLOT
+from stages import plots
+from stages.estimators import Trained, classifier_params, load_variants, training_prior, trajectory_methods
+from stages.formats.atomic import write_bytes_atomic
+from stages.formats.predictions import read_query_stamps, write_submission_rows
+from stages.formats.shards import load_all, load_split
+from stages.formats.trajectories import trajectory_file, write_trajectory
+
+
+def run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *,
+        stamps_file: Path | None = None) -> PredictSummary:
+    variants = load_variants(models_dir)
+    batch = load_split(shards_dir, params.split) if params.split else load_all(shards_dir)
+    sequences = sequences_of(batch)
+    prior = training_prior(variants, estimators.main)
+    (method,) = trajectory_methods(batch, sequences, prior, variants, estimators, wanted=params.method)
+    types = _types(params, variants, batch, sequences)
+    queries = read_query_stamps(stamps_file) if stamps_file is not None else None
+    if queries is not None and (unknown := sorted(set(queries) - set(sequences))):
+        raise InputError(f"{stamps_file}: sequence {unknown[0]!r} is not in {shards_dir} (it holds "
+                         f"{', '.join(sequences)})")
+    rows: list[tuple[str, int, np.ndarray, int]] = []
+    flights = {}
+    for name, idx in sequences.items():
+        stamps = batch.stamp_ns[idx]
+        typed_flight = types.get(name)
+        write_trajectory(trajectory_file(out_dir, name), name, method.name, stamps, method.position_m[idx],
+                         method.velocity_mps[idx], batch.lidar_mask[idx].any(1).numpy(),
+                         batch.radar_mask[idx].any(1).numpy(), typed_flight.drone_type if typed_flight else None,
+                         typed_flight.frame_types() if typed_flight else None,
+                         typed_flight.result.frame_probabilities.max(axis=1) if typed_flight else None)
+        if queries is None or name in queries:
+            at = queries[name] if queries is not None else stamps
+            position = np.stack([np.interp(at, stamps, method.position_m[idx][:, a]) for a in range(3)], axis=1)
+            class_id = typed_flight.class_id if typed_flight else -1
+            rows += [(name, int(t), p, class_id) for t, p in zip(at, position, strict=True)]
+        t_s = (stamps - stamps[0]) / 1e9
+        write_bytes_atomic(out_dir / PLOTS_DIR / TRAJECTORY_PLOT.format(sequence=name),
+                           plots.trajectories(t_s, np.zeros((len(idx), 3)), np.zeros(len(idx), bool),
+                                              {method.name: method.position_m[idx]}, name))
+        flights[name] = PredictedFlight(frames=len(idx), drone_type=typed_flight.drone_type if typed_flight else None,
+                                        confidence=typed_flight.result.flight.confidence if typed_flight else None)
+    write_submission_rows(out_dir / SUBMISSION_FILE, rows)
+    return PredictSummary(method=method.name, classifier=params.classifier, flights=flights)
+
+
+@dataclass(frozen=True)
+class _TypedFlight:
+    classes: list[str]
+    result: FlightTypes
+    class_id: int  # the predicted type as the class id the recordings use (-1: not in the map)
+
+    @property
+    def drone_type(self) -> str:
+        return self.classes[self.result.flight.index]
+
+    def frame_types(self) -> list[str]:
+        return [self.classes[k] for k in self.result.frame_probabilities.argmax(axis=1)]
+
+
+def _types(params: PredictParams, variants: list[Trained], batch: SampleBatch, sequences: dict[str, np.ndarray]
+           ) -> dict[str, _TypedFlight]:
+    """Each flight's predicted drone type (none without a classifier)."""
+    if params.classifier is None:
+        return {}
+    found = [v for v in variants if v.name == params.classifier]
+    if not found or not isinstance(found[0].model, TypeClassifier):
+        raise ConfigError(f"params predict.classifier: no trained classifier {params.classifier!r} among "
+                          f"{[v.name for v in variants]}; train it (`mmaud-pipe train --variant drone_type`) or "
+                          "set predict.classifier: null")
+    classifier = found[0]
+    assert isinstance(classifier.model, TypeClassifier)
+    cparams = classifier_params(classifier.record)
+    prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
+    ids = classifier.record.class_ids or {}
+    results = classify_flights(classifier.model, batch, sequences, prior, cparams)
+    return {name: _TypedFlight(cparams.classes, r, int(ids.get(cparams.classes[r.flight.index], -1)))
+            for name, r in results.items()}

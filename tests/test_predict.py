@@ -1,0 +1,135 @@
+"""New recordings in, trajectories out: cluster with a trained filter, predict, classify."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.classify import score_classification
+from pipeline.config import (
+    BagFormat,
+    ClusterParams,
+    Compression,
+    ExtractParams,
+    FilterParams,
+    PredictParams,
+    Preset,
+    ScoreParams,
+    train_variant,
+)
+from pipeline.dataset import sequences_of
+from pipeline.synth.config import NEAR, preset_config
+from stages import cluster, extract, predict, synth
+from stages import train as train_stage
+from stages.estimators import classifier_params, load_variants, training_prior, trajectory_methods
+from stages.formats.shards import load_all, load_split
+from stages.formats.trajectories import read_trajectory, trajectory_file
+
+METHOD = "fusion_nll:smoother"
+TINY = {"epochs": 2, "width": 32, "head_hidden": 16, "variants": {
+    "fusion_paper": {}, "fusion_nll": {"radar_motion": True, "uncertainty": True, "reference_input": "range"},
+    "drone_type": {"classifier": {"train_flights": ["*"], "epochs": 5}}}}
+
+
+@pytest.fixture(scope="module")
+def tiny_models(small_shards, tmp_path_factory) -> Path:
+    models = tmp_path_factory.mktemp("models")
+    for name in TINY["variants"]:
+        train_stage.run(train_variant(TINY, name), small_shards, models / name, quiet=True)
+    return models
+
+
+def test_a_flight_without_ground_truth_gets_the_trajectory_score_gives_it(small_extracted, small_shards, tiny_models,
+                                                                          tmp_path):
+    """The M300 flight's sensor bag alone (its ground-truth bag left out) through extract,
+    cluster with the trained filter and predict: the same trajectory as with ground truth."""
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    sensor = next(p for p in (small_extracted.parent / "bags").glob("*_m300.bag"))
+    shutil.copy(sensor, bags / sensor.name)
+    extract.run(ExtractParams(), [bags], tmp_path / "extracted", quiet=True)
+    summary = cluster.run(ClusterParams(workers=1), tmp_path / "extracted", tmp_path / "shards", quiet=True,
+                          filter_dir=small_shards / "filter")
+    name = sensor.stem
+    assert summary.sequences[name].frames_with_gt == 0
+    result = predict.run(PredictParams(method=METHOD), ScoreParams(), tmp_path / "shards", tiny_models,
+                         tmp_path / "out")
+    assert result.flights[name].drone_type in ("mavic2", "mavic3", "phantom4", "m300")
+    got = read_trajectory(trajectory_file(tmp_path / "out", name))
+    reference = load_split(small_shards, "test")
+    variants = load_variants(tiny_models)
+    seqs = sequences_of(reference)
+    (method,) = trajectory_methods(reference, seqs, training_prior(variants, "fusion_paper"), variants, ScoreParams(),
+                                   wanted=METHOD)
+    rows = seqs[name]
+    assert got.column("stamp_ns").to_numpy().tolist() == reference.stamp_ns[rows].tolist()
+    position = np.stack([got.column(f"{a}_m").to_numpy() for a in "xyz"], axis=1)
+    np.testing.assert_allclose(position, method.position_m[rows], atol=1e-5)
+    csv_rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
+    assert csv_rows[0] == ["Sequence", "Timestamp", "Position", "Classification"] and len(csv_rows) == len(rows) + 1
+    assert (tmp_path / "out" / "plots" / f"{name}-trajectory.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_classes(small_shards, tiny_models,
+                                                                                    tmp_path):
+    from tests.test_extract import _write_challenge
+
+    _write_challenge(tmp_path / "challenge")
+    shutil.rmtree(tmp_path / "challenge" / "train")  # only val/: no class/ and no ground truth
+    extract.run(ExtractParams(), [tmp_path / "challenge"], tmp_path / "extracted", quiet=True)
+    cluster.run(ClusterParams(workers=1, splits={"test": ["val-*"]}), tmp_path / "extracted", tmp_path / "shards",
+                quiet=True, filter_dir=small_shards / "filter")
+    queries = tmp_path / "queries.csv"
+    queries.write_text("Sequence,Timestamp\nval-seq0001,1706255621.650227\nval-seq0001,1706255621.750227\n")
+    predict.run(PredictParams(method="candidates:smoother"), ScoreParams(), tmp_path / "shards", tiny_models,
+                tmp_path / "out", stamps_file=queries)
+    rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
+    assert [r[:2] for r in rows[1:]] == [["val-seq0001", "1706255621.650227"], ["val-seq0001", "1706255621.750227"]]
+    classes = {r[3] for r in rows[1:]}
+    assert len(classes) == 1 and int(classes.pop()) in (0, 1, 2, 3, 4)  # a predicted type, not "no label" (-1)
+
+
+def test_cluster_refuses_to_train_a_filter_without_a_training_split(small_extracted, tmp_path):
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--filter"):
+        cluster.run(ClusterParams(workers=1, splits={"test": ["*"]}), small_extracted, tmp_path / "shards", quiet=True)
+
+
+@pytest.fixture(scope="module")
+def two_types(tmp_path_factory) -> Path:
+    """Two flights each of a Mavic 3 and an M300, near the rig, 10 s each: shards of all four."""
+    root = tmp_path_factory.mktemp("types")
+    world = preset_config(Preset.demo, duration_s=10.0)
+    template = world.flights[0]
+    flights = tuple(replace(template, name=f"2023-08-24-1{i}-00-00_{d}", drone=d, split="train",
+                            start_ns=template.start_ns + i * 3_600_000_000_000, distance_m=NEAR[0], height_m=NEAR[1])
+                    for i, d in enumerate(("mavic3", "m300", "mavic3", "m300")))
+    world = replace(world, flights=flights, gt=replace(world.gt, start_delay_s=0.5, end_early_s=0.5, gap_s=0.5))
+    synth.run_world(world, root / "bags", fmt=BagFormat.ros1, compression=Compression.none, workers=2, quiet=True)
+    extract.run(ExtractParams(workers=1), [root / "bags"], root / "extracted", quiet=True)
+    cluster.run(ClusterParams(workers=1, splits={"train": ["*"]}, filter=FilterParams(epochs=10)),
+                root / "extracted", root / "shards", quiet=True)
+    return root / "shards"
+
+
+def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights(two_types, tmp_path):
+    """A M300 (0.45 m^2, <= 5 m/s) and a Mavic 3 (0.10 m^2, <= 10 m/s), one flight each to
+    train on and one each to test on. The figure is reported; the bar is only "above chance"."""
+    section = {"variants": {"types": {"classifier": {
+        "classes": ["mavic3", "m300"], "train_flights": ["*-10-00-00_*", "*-11-00-00_*"],
+        "test_flights": ["*-12-00-00_*", "*-13-00-00_*"]}}}}
+    train_stage.run(train_variant(section, "types"), two_types, tmp_path / "types", quiet=True)
+    (classifier,) = load_variants(tmp_path)
+    scores = score_classification(classifier.model, load_all(two_types),
+                                  np.asarray(classifier.record.prior_m), classifier_params(classifier.record),
+                                  ScoreParams().bootstrap)
+    print(f"two-type classifier: flights {scores.predicted}, frame accuracy {scores.frame_accuracy} "
+          f"{scores.frame_accuracy_ci95}")
+    assert scores.frame_accuracy_ci95[0] > scores.chance_accuracy
+    assert scores.predicted == scores.test_flights
