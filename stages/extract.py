@@ -37,7 +37,7 @@ from pipeline.schema import MODALITIES, SPILL_DIR_PREFIX
 from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_challenge
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
 from stages.formats.atomic import clean_stale_temporaries, disk_full_as_error, output_lock
-from stages.formats.bags import BagScan, scan_bag
+from stages.formats.bags import SALVAGE_KINDS, BagScan, detect_kind, scan_bag
 from stages.formats.decoded import DecodedStream
 from stages.formats.extracted import (
     drop_run_summary,
@@ -52,16 +52,25 @@ from stages.progress import run_tasks
 
 def extract_salvaging(seq: SequenceInput, out_dir: Path, params: ExtractParams, quiet: bool) -> SequenceSummary:
     """`extract_sequence`; with `on_damaged_bag: salvage`, a bag that turns out damaged (when
-    opened or halfway through) is scanned and the sequence decoded again from its intact part."""
+    opened or halfway through) is scanned and the sequence decoded again from its intact part.
+    Strict reading trusts a bag's index or summary, and damage there can surface as a message
+    that does not decode or a topic that is not there instead: after any other input error,
+    every bag of the sequence is read once more from its records, ignoring both."""
     scans: dict[Path, BagScan] = {}
     while True:
         try:
             return extract_sequence(seq, out_dir, params, quiet, scans)
-        except DamagedError as err:
-            bag = err.path if isinstance(err.path, Path) else None
-            if params.on_damaged_bag != OnDamagedBag.salvage or bag is None or bag in scans or bag not in seq.paths:
+        except InputError as err:
+            if params.on_damaged_bag != OnDamagedBag.salvage or seq.kind != InputKind.bags:
                 raise
-            scans[bag] = scan_bag(bag)
+            bag = err.path if isinstance(err, DamagedError) and isinstance(err.path, Path) else None
+            if bag is not None and bag in seq.paths and bag not in scans:
+                scans[bag] = scan_bag(bag)
+                continue
+            rest = [p for p in seq.paths if p not in scans and detect_kind(p) in SALVAGE_KINDS]
+            if not rest:
+                raise
+            scans.update({p: scan_bag(p) for p in rest})
 
 
 def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, quiet: bool,

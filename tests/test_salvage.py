@@ -352,3 +352,28 @@ def test_a_damaged_index_record_is_refused_strictly_and_salvaged_whole(tiny_bags
     assert _salvaged(bag) == [(t, ns, raw) for t, ns, raw, _ in strict]
     summary = extract.run(SALVAGE, [folder], tmp_path / "out", quiet=True)
     assert summary.salvaged[bag.stem][0].complete and summary.run.rows == sum(t == "/livox/lidar" for t, *_ in strict)
+
+
+def test_damage_the_strict_reader_trusts_in_an_index_is_read_past_in_salvage_mode(tiny_bags, tmp_path):
+    """A topic name flipped in the index section's connection record: the indexed reader
+    reports a topic that is not there (a TopicError, not a damaged bag); salvage mode reads
+    every bag of the sequence from its records instead and keeps every message."""
+    from pipeline.config import DEFAULT_TOPICS
+    from pipeline.errors import TopicError
+
+    folder = tmp_path / "in"
+    shutil.copytree(tiny_bags["ros1-none"], folder, ignore=shutil.ignore_patterns("manifest.json"))
+    (bag,) = [p for p in folder.glob("*.bag") if "_gt" not in p.name]
+    strict = _strict_messages(bag)
+    data = bytearray(bag.read_bytes())
+    at = data.index(b"topic=/livox/lidar", max(_chunk_ends(bag)))
+    data[at : at + 18] = b"topic=/livox/lidaX"
+    bag.write_bytes(bytes(data))
+    params = ExtractParams(topics=dict(DEFAULT_TOPICS))
+    with pytest.raises(TopicError, match="/livox/lidar"):
+        extract.run(params, [folder], tmp_path / "strict", quiet=True)
+    summary = extract.run(replace(params, on_damaged_bag=OnDamagedBag.salvage), [folder], tmp_path / "out",
+                          quiet=True)
+    reports = summary.salvaged[bag.stem]
+    assert len(reports) == 2 and all(r.complete for r in reports)  # both bags read from their records
+    assert summary.run.rows == sum(t == "/livox/lidar" for t, *_ in strict)

@@ -316,7 +316,7 @@ class BagScan:
 
     def source(self) -> BagSource:
         counts = np.bincount(self.topic, minlength=len(self.topics))
-        topics = {t: TopicInfo(t, self.types[i], int(counts[i])) for i, t in enumerate(self.topics) if counts[i]}
+        topics = {t: TopicInfo(t, self.types[i], int(counts[i])) for i, t in enumerate(self.topics)}
         start = int(self.time_ns.min()) if len(self.time_ns) else 0
         end = int(self.time_ns.max()) + 1 if len(self.time_ns) else 0
         starts = np.full(len(self.blocks), np.iinfo(np.int64).max, np.int64)
@@ -349,6 +349,9 @@ class _ScanState:
             self.topics.append(topic)
             self.types.append(msgtype)
         return self.topics.index(topic)
+
+
+SALVAGE_KINDS = ("ros1", "rosbag2-mcap", "mcap-ros1")  # what `scan_bag` reads
 
 
 def scan_bag(path: Path) -> BagScan:
@@ -393,6 +396,8 @@ def _rosbag2_files(directory: Path) -> tuple[Path, ...]:
 
 def _finish(path: Path, kind: str, serialization: Serialization, files: tuple[Path, ...],
             state: _ScanState) -> BagScan:
+    for name, msgtype in state.conn_topic.values():  # topics without an intact message count too, as 0
+        state.topic_index(name, msgtype)
     time_parts, topic_parts, conn_parts, block_parts, offset_parts, length_parts = [], [], [], [], [], []
     orphans = 0
     for b, (rows, conns) in enumerate(zip(state.rows, state.pending_conns, strict=True)):
@@ -677,6 +682,13 @@ def _scan_mcap(path: Path, file_no: int, state: _ScanState) -> bool:
             try:
                 op, start, stop = _mcap_record(window.read(pos, min(9, size - pos)), 0, size - pos)
                 start, stop = pos + start, pos + stop
+                if data_end and op in (Opcode.CHUNK, Opcode.MESSAGE):
+                    raise _Damage("a data record in the summary section")
+                if op == Opcode.FOOTER:
+                    if not data_end:
+                        raise _Damage("a footer before the data-end record")
+                    state.bytes_read += size - pos
+                    break
                 if op == Opcode.CHUNK:
                     what = f"{path.name}: chunk {state.chunks_read + 1} at byte {pos:,}"
                     chunk = Chunk.read(_mcap_body(window.read(start, stop - start)))
@@ -705,18 +717,17 @@ def _scan_mcap(path: Path, file_no: int, state: _ScanState) -> bool:
                 elif op == Opcode.CHANNEL:
                     ch = Channel.read(_mcap_body(window.read(start, stop - start)))
                     channels.setdefault(ch.id, (ch.topic, ch.schema_id))
-                elif op == Opcode.DATA_END:  # the data section is whole; only the summary follows
-                    data_end = True
+                elif op == Opcode.DATA_END:  # the data section is whole; the summary follows (its
+                    data_end = True  # schemas and channels name the topics that have no message)
             except (_Damage, McapError, ValueError, OSError, EOFError, struct.error, UnicodeDecodeError) as err:
-                state.damage.append(f"{what}: {err or type(err).__name__}")
+                state.damage.append(f"{what}{' (summary section)' if data_end else ''}: {err or type(err).__name__}")
                 break
             state.bytes_read += stop - pos
             pos = stop
-            if data_end:
-                break
         else:
-            state.damage.append(f"{path.name}: the file ends without its data-end record (the writer never "
-                                "closed it)")
+            if not data_end:
+                state.damage.append(f"{path.name}: the file ends without its data-end record (the writer never "
+                                    "closed it)")
     for cid, (topic, schema_id) in channels.items():
         state.conn_topic[(file_no << 16) | cid] = (topic, normalize_msgtype(schemas.get(schema_id, "?")))
     for conns in state.pending_conns[first_block:]:
