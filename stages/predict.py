@@ -21,7 +21,7 @@ from pipeline.records import PredictedFlight, PredictSummary
 from pipeline.schema import PLOTS_DIR, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
 from stages.estimators import Trained, classifier_params, load_variants, training_prior, trajectory_methods
-from stages.formats.atomic import write_bytes_atomic
+from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic
 from stages.formats.predictions import read_query_stamps, write_submission_rows
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import trajectory_file, write_trajectory
@@ -29,6 +29,13 @@ from stages.formats.trajectories import trajectory_file, write_trajectory
 
 def run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *,
         stamps_file: Path | None = None) -> PredictSummary:
+    """Holds `out_dir` for the whole run: a second run into it is a BusyError."""
+    with output_lock(out_dir, "predict"), disk_full_as_error(out_dir):
+        return _run(params, estimators, shards_dir, models_dir, out_dir, stamps_file)
+
+
+def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
+         stamps_file: Path | None) -> PredictSummary:
     variants = load_variants(models_dir)
     batch = load_split(shards_dir, params.split) if params.split else load_all(shards_dir)
     sequences = sequences_of(batch)

@@ -29,7 +29,7 @@ from stages.estimators import (
     training_prior,
     trajectory_methods,
 )
-from stages.formats.atomic import write_bytes_atomic, write_json
+from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
 from stages.formats.predictions import write_predictions, write_submission
 from stages.formats.shards import load_all, load_split
 from stages.report import render_report
@@ -37,6 +37,14 @@ from stages.report import render_report
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
         report_path: Path | None = None, plots_dir: Path | None = None) -> ScoreSummary:
+    """Holds `out_dir` for the whole run: a second run into it is a BusyError."""
+    with output_lock(out_dir, "score"), disk_full_as_error(out_dir):
+        return _run(params, shards_dir, models_dir, out_dir, metrics_path=metrics_path, report_path=report_path,
+                    plots_dir=plots_dir)
+
+
+def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None,
+         report_path: Path | None, plots_dir: Path | None) -> ScoreSummary:
     variants = load_variants(models_dir)
     if params.main not in [v.name for v in variants]:
         raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "

@@ -15,7 +15,7 @@ from pipeline.schema import SHARD_MANIFEST
 from pipeline.temporal import TrainedTemporal, train_temporal
 from pipeline.train import Trained, train
 from stages import plots
-from stages.formats.atomic import sha256_file
+from stages.formats.atomic import disk_full_as_error, output_lock, sha256_file
 from stages.formats.models import save_model
 from stages.formats.shards import load_all, load_split, read_manifest
 from stages.progress import make_progress
@@ -38,6 +38,12 @@ def _train_classifier(shards_dir: Path, prior_m: np.ndarray, params: ClassifierP
 
 
 def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = False) -> TrainSummary:
+    """Holds `model_dir` for the whole run: a second run into it is a BusyError."""
+    with output_lock(model_dir, "train"), disk_full_as_error(model_dir):
+        return _run(variant, shards_dir, model_dir, quiet=quiet)
+
+
+def _run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool) -> TrainSummary:
     manifest = read_manifest(shards_dir)
     manifest_sha256 = sha256_file(shards_dir / SHARD_MANIFEST)
     batch = load_split(shards_dir, "train")

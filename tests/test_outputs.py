@@ -231,3 +231,26 @@ def test_temporaries_of_dead_writers_are_removed_by_the_next_write(tmp_path):
     time.sleep(0.01)
     atomic.write_bytes_atomic(path, b"{}\n")
     assert not stale.exists() and live.exists() and path.read_bytes() == b"{}\n"
+
+
+def test_train_score_and_predict_hold_their_outputs_too(small_shards, tmp_path):
+    from pipeline.config import PredictParams, ScoreParams, train_variant
+    from stages import predict, score
+    from stages import train as train_stage
+
+    variant = train_variant({"epochs": 1, "width": 16, "head_hidden": 8, "variants": {"fusion_paper": {}}},
+                            "fusion_paper")
+    calls = {"train": lambda out: train_stage.run(variant, small_shards, out, quiet=True),
+             "score": lambda out: score.run(ScoreParams(), small_shards, tmp_path / "models", out),
+             "predict": lambda out: predict.run(PredictParams(method="constant", classifier=None), ScoreParams(),
+                                                small_shards, tmp_path / "models", out)}
+    for stage, call in calls.items():
+        out = tmp_path / stage
+        holder = _holder(out, stage)
+        try:
+            with pytest.raises(BusyError, match="another run is writing here"):
+                call(out)
+            assert not out.exists()
+        finally:
+            holder.send_signal(signal.SIGKILL)
+            holder.wait()
