@@ -86,11 +86,19 @@ def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) 
                                 params.bootstrap)
 
 
+def _best(summary: ScoreSummary, kind: str, causal: bool) -> str:
+    """The method of that kind and family with the lowest pooled position RMSE."""
+    pool = {n: r for n, r in summary.methods.items() if r.kind == kind and r.causal == causal}
+    return min(pool, key=lambda n: pool[n].position_rmse_m) if pool else summary.verdict.best_sanity_position
+
+
 def _plots(batch, sequences: dict[str, np.ndarray], methods: dict[str, Method], summary: ScoreSummary,
            plot_dir: Path) -> None:
-    """Per flight: trajectories of the truth and a few methods, and their errors over time."""
-    shown = [summary.verdict.best_sanity_position, "kalman:rts", f"{summary.main}:{Post.both.value}",
-             f"{summary.main}:causal"]
+    """Per flight: the truth and the best sanity row, the paper's fusion, the best offline
+    baseline, the best offline and causal learned methods; their errors over time."""
+    shown = [summary.verdict.best_sanity_position, f"{summary.main}:{Post.both.value}",
+             *(_best(summary, kind, causal) for kind, causal in (("baseline", False), ("learned", False),
+                                                                 ("learned", True)))]
     truth = batch.target.numpy().astype(np.float64)
     valid = batch.gt_valid.numpy()
     for name, idx in sequences.items():
