@@ -26,6 +26,7 @@ from pipeline.errors import InputError
 from pipeline.evidence import candidate_track
 from pipeline.model import PointEncoder
 from pipeline.records import EpochRecord
+from pipeline.train import BestEpoch, yaw_turns
 
 FRAME_FEATURES = 3 + 2 + 4  # track velocity, log horizontal / vertical track std, [has lidar, has radar, dt, start]
 
@@ -117,16 +118,8 @@ def _tensors(batch: SampleBatch, flights: list[FlightInputs], spans: list[tuple[
 def _turned(inputs: list[torch.Tensor], target: torch.Tensor, target_velocity: torch.Tensor,
             generator: torch.Generator) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
     """Each window turned about the vertical axis through the rig by one random angle: points,
-    track, velocities and truth together (Doppler and ages do not change)."""
-    theta = torch.rand(len(target), generator=generator) * (2 * np.pi)
-    c, s = torch.cos(theta), torch.sin(theta)
-    rot = torch.zeros(len(target), 3, 3)
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-
-    def turn(x: torch.Tensor) -> torch.Tensor:  # (B, ..., 3)
-        shape = x.shape
-        return torch.einsum("bij,bnj->bni", rot, x.reshape(shape[0], -1, 3)).reshape(shape)
-
+    track, velocities and truth together."""
+    turn = yaw_turns(len(target), generator)
     lidar, lidar_mask, radar, radar_mask, radar_features, track, frame_features = inputs
     track = torch.cat([turn(track[..., :3]), turn(track[..., 3:])], dim=-1)
     frame_features = torch.cat([turn(frame_features[..., :3]), frame_features[..., 3:]], dim=-1)
@@ -201,9 +194,8 @@ def train_temporal(batch: SampleBatch, validation: SampleBatch | None, frame: Fu
     model = TemporalNet(frame, config)
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
     generator = torch.Generator().manual_seed(params.seed)
-    curve: list[EpochRecord] = []
-    best_epoch, best_rmse, best_state = 0, float("inf"), None
-    for epoch in range(params.epochs):
+    keeper = BestEpoch(model, validation is not None, on_epoch)
+    for _ in range(params.epochs):
         model.train()
         order = torch.randperm(len(spans), generator=generator).tolist()
         total, count = 0.0, 0
@@ -219,16 +211,9 @@ def train_temporal(batch: SampleBatch, validation: SampleBatch | None, frame: Fu
             optimiser.step()
             total += float(loss.detach()) * len(chosen)
             count += len(chosen)
-        val_rmse = _rmse(model, validation, val_flights) if validation is not None else float("nan")
-        curve.append(EpochRecord(epoch=epoch + 1, train_loss=round(total / count, 6), val_rmse_m=round(val_rmse, 6)))
-        if on_epoch:
-            on_epoch(epoch + 1, total / count, val_rmse)
-        if validation is None or val_rmse < best_rmse:
-            best_epoch, best_rmse = epoch + 1, val_rmse
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    model.eval()
-    return TrainedTemporal(model, curve, best_epoch)
+        keeper.end_epoch(total / count, _rmse(model, validation, val_flights) if validation is not None
+                         else float("nan"))
+    best_epoch = keeper.finish()
+    return TrainedTemporal(model, keeper.curve, best_epoch)
 
 

@@ -66,17 +66,47 @@ def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.n
     return predict_distribution(model, batch, batch_size)[0]
 
 
-def _rotated(args: tuple[torch.Tensor, ...], target: torch.Tensor, generator: torch.Generator
-             ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
-    """Points and targets of each sample turned about the vertical axis through the rig by one
-    random angle (padding stays zero; Doppler and ages do not change under a rotation)."""
-    theta = torch.rand(len(target), generator=generator) * (2 * np.pi)
+def yaw_turns(count: int, generator: torch.Generator) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A function turning (B, ..., 3) vectors about the vertical axis through the rig, each
+    of the B samples by its own random angle (zero padding stays zero; Doppler and repeat
+    ages do not change under such a turn)."""
+    theta = torch.rand(count, generator=generator) * (2 * np.pi)
     c, s = torch.cos(theta), torch.sin(theta)
-    rot = torch.zeros(len(target), 3, 3)
+    rot = torch.zeros(count, 3, 3)
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    lidar, lidar_mask, radar, radar_mask, *rest = args
-    turn = lambda x: torch.einsum("bij,bnj->bni", rot, x)  # noqa: E731
-    return (turn(lidar), lidar_mask, turn(radar), radar_mask, *rest), torch.einsum("bij,bj->bi", rot, target)
+
+    def turn(x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bij,bnj->bni", rot, x.reshape(count, -1, 3)).reshape(x.shape)
+
+    return turn
+
+
+class BestEpoch:
+    """The training curve and the weights of the epoch with the lowest validation RMSE (the
+    last epoch's when there is no validation): early stopping without stopping."""
+
+    def __init__(self, model: torch.nn.Module, validated: bool,
+                 on_epoch: Callable[[int, float, float], None] | None) -> None:
+        self.model, self.validated, self.on_epoch = model, validated, on_epoch
+        self.curve: list[EpochRecord] = []
+        self.best_epoch, self.best_rmse = 0, float("inf")
+        self.best_state: dict[str, torch.Tensor] | None = None
+
+    def end_epoch(self, train_loss: float, val_rmse: float) -> None:
+        epoch = len(self.curve) + 1
+        self.curve.append(EpochRecord(epoch=epoch, train_loss=round(train_loss, 6), val_rmse_m=round(val_rmse, 6)))
+        if self.on_epoch:
+            self.on_epoch(epoch, train_loss, val_rmse)
+        if not self.validated or val_rmse < self.best_rmse:
+            self.best_epoch, self.best_rmse = epoch, val_rmse
+            self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+
+    def finish(self) -> int:
+        """Load the kept weights (eval mode); the kept epoch."""
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+        self.model.eval()
+        return self.best_epoch
 
 
 @dataclass(frozen=True)
@@ -111,9 +141,8 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
     generator = torch.Generator().manual_seed(params.seed)
     data = batch.select(train_idx)
-    curve: list[EpochRecord] = []
-    best_epoch, best_rmse, best_state = 0, float("inf"), None
-    for epoch in range(params.epochs):
+    keeper = BestEpoch(model, val is not None, on_epoch)
+    for _ in range(params.epochs):
         model.train()
         order = torch.randperm(len(train_idx), generator=generator)
         total, count = 0.0, 0
@@ -122,7 +151,9 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
             args = network_inputs(data, idx)
             target = data.target[idx]
             if params.augment_yaw:
-                args, target = _rotated(args, target, generator)
+                turn = yaw_turns(len(target), generator)
+                lidar, lidar_mask, radar, radar_mask, *rest = args
+                args, target = (turn(lidar), lidar_mask, turn(radar), radar_mask, *rest), turn(target)
             pred, std = model.distribution(*(a.to(device) for a in args))
             target = target.to(device)
             loss = loss_fn(pred, target, params)
@@ -133,14 +164,6 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
             optimiser.step()
             total += float(loss.detach()) * len(idx)
             count += len(idx)
-        val_rmse = _rmse(model, val) if val is not None else float("nan")
-        curve.append(EpochRecord(epoch=epoch + 1, train_loss=round(total / count, 6), val_rmse_m=round(val_rmse, 6)))
-        if on_epoch:
-            on_epoch(epoch + 1, total / count, val_rmse)
-        if val is None or val_rmse < best_rmse:
-            best_epoch, best_rmse = epoch + 1, val_rmse
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    model.eval()
-    return Trained(model, curve, best_epoch)
+        keeper.end_epoch(total / count, _rmse(model, val) if val is not None else float("nan"))
+    best_epoch = keeper.finish()
+    return Trained(model, keeper.curve, best_epoch)
