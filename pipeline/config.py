@@ -214,9 +214,10 @@ class SmootherParams:
 
     motion_order: int = 2  # 2: constant velocity (white acceleration); 3: constant acceleration (white jerk)
     process_noise: float = 8.0  # std of the white noise: m/s^2 (order 2) or m/s^3 (order 3)
+    init_position_std_m: float = 10.0  # diffuse start: the first measurement counts once
     init_velocity_std_mps: float = 3.0
     init_accel_std_mps2: float = 5.0
-    restart_after_s: float = 2.0  # causal: a track without gated evidence this long restarts
+    restart_after_s: float = 2.0  # causal: a track without gated evidence this long re-seeds
     student_t_dof: float = 4.0  # robust weights: heavy tails for outliers
     robust_iterations: int = 3  # reweighting passes per round
     refine_rounds: int = 2  # rounds of adding the raw candidates inside the gate of the track
@@ -364,7 +365,7 @@ class KalmanParams:
 
 @dataclass(frozen=True)
 class BootstrapParams:
-    """Moving-block bootstrap of every RMSE (blocks resampled within flights)."""
+    """Circular block bootstrap of every RMSE (blocks resampled within flights)."""
 
     block_s: float = 2.0
     replicates: int = 1000

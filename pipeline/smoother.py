@@ -3,18 +3,21 @@
 State [p, v] (constant velocity, white acceleration) or [p, v, a] (constant acceleration,
 white jerk: drones manoeuvre) in x, y, z. Measurements per frame, each with its own
 variance: positions (a network's estimate with the variance it predicts, LiDAR cluster
-centroids, radar points; a repeated radar point of known age shows p(t - age)) and radar
-Doppler (the radial velocity u . v, u the unit vector to the radar point). Updates are
-sequential scalar ones (diagonal measurement noise), so a frame may carry any number of
-measurements and no matrix is inverted in the forward pass.
+centroids, radar points; a repeated radar point of known age shows p(t - age), with the
+motion model's noise over that age added to its variance) and radar Doppler (the radial
+velocity u . v, u the unit vector to its radar point). A frame's measurements are applied in
+one joint update (diagonal measurement noise: the same as one scalar update at a time), so a
+frame may carry any number of them.
 
 Offline (`smooth`): a Kalman filter and an RTS pass, repeated with Student-t weights
 (iteratively reweighted: a measurement's variance is multiplied by (nu + r^2) / (nu + d) for
 its normalised residual r^2 with d degrees of freedom, so outliers fade instead of pulling
 the track); then the raw candidates inside the gate of the smoothed track are used and the
-whole is smoothed again. Causal (`filter_causal`): the same filter, each measurement
-weighted by its innovation against the prediction and gated, no backward pass, no future.
-Frames with no evidence are bridged by the motion model.
+whole is smoothed again. Causal (`filter_causal`): the same filter, the candidates gated
+against the prediction, a primary estimate (a network's) weighted by its innovation; it
+seeds on one candidate and re-seeds when it has had no evidence for a while; no backward
+pass, no future. Frames with no
+evidence are bridged by the motion model.
 """
 
 from __future__ import annotations
@@ -37,10 +40,13 @@ class FrameEvidence:
     doppler_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (d,) radial velocities
     doppler_dir: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (d, 3) unit vectors
     doppler_var: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (d,)
+    doppler_of: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (d,) its position's row
 
     def __post_init__(self) -> None:
         if len(self.position_age_s) != len(self.positions_m):  # not given: fresh points
             self.position_age_s = np.zeros(len(self.positions_m))
+        if len(self.doppler_of) != len(self.doppler_mps):  # not given: the first positions, in order
+            self.doppler_of = np.arange(len(self.doppler_mps), dtype=np.int64)
 
     def extended(self, other: FrameEvidence) -> FrameEvidence:
         return FrameEvidence(np.concatenate([self.positions_m, other.positions_m]),
@@ -48,7 +54,16 @@ class FrameEvidence:
                              np.concatenate([self.position_age_s, other.position_age_s]),
                              np.concatenate([self.doppler_mps, other.doppler_mps]),
                              np.concatenate([self.doppler_dir, other.doppler_dir]),
-                             np.concatenate([self.doppler_var, other.doppler_var]))
+                             np.concatenate([self.doppler_var, other.doppler_var]),
+                             np.concatenate([self.doppler_of, other.doppler_of + len(self.positions_m)]))
+
+    def only(self, keep: np.ndarray) -> FrameEvidence:
+        """The positions where `keep` is True, with their Doppler readings."""
+        dop = keep[self.doppler_of]
+        new_row = np.cumsum(keep) - 1
+        return FrameEvidence(self.positions_m[keep], self.position_var[keep], self.position_age_s[keep],
+                             self.doppler_mps[dop], self.doppler_dir[dop], self.doppler_var[dop],
+                             new_row[self.doppler_of[dop]])
 
     def __bool__(self) -> bool:
         return bool(len(self.positions_m) or len(self.doppler_mps))
@@ -90,70 +105,83 @@ class _Model:
         qs = np.array([self.process_noise(dt) for dt in dts])
         return fs, qs
 
-    def predicted_position(self, x: np.ndarray, age_s: np.ndarray) -> np.ndarray:
-        """(k, 3) where points of the given ages would show the state x."""
-        out = np.repeat(x[None, :3], len(age_s), axis=0)
-        for k in range(1, self.order):
-            out = out + ((-age_s) ** k / factorial(k))[:, None] * x[3 * k : 3 * k + 3]
-        return out
+    def rows(self, ev: FrameEvidence) -> np.ndarray:
+        """(m, dim) measurement rows of a frame: 3 per position (a point seen `age` ago shows
+        p - age v (+ age^2 / 2 a)), then one per Doppler reading (u . v at that age)."""
+        k, d = len(ev.positions_m), len(ev.doppler_mps)
+        h = np.zeros((k, 3, self.dim))
+        axes = np.arange(3)
+        for order in range(self.order):
+            h[:, axes, 3 * order + axes] = ((-ev.position_age_s) ** order / factorial(order))[:, None]
+        h_dop = np.zeros((d, self.dim))
+        h_dop[:, 3:6] = ev.doppler_dir
+        if self.order > 2:  # v(t - age) = v - age a
+            h_dop[:, 6:9] = -ev.position_age_s[ev.doppler_of][:, None] * ev.doppler_dir
+        return np.concatenate([h.reshape(3 * k, self.dim), h_dop])
 
-    def initial(self, evidence: list[FrameEvidence], prior_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """At the first frame's inverse-variance mean position (the prior if none), at rest."""
-        stds = [self.params.init_velocity_std_mps, self.params.init_accel_std_mps2][: self.order - 1]
-        rest = np.concatenate([np.full(3, s**2) for s in stds])
-        for ev in evidence:
-            if len(ev.positions_m):
-                w = 1.0 / ev.position_var
-                z = (ev.positions_m * w).sum(0) / w.sum(0)
-                return np.concatenate([z, np.zeros(self.dim - 3)]), np.diag(np.concatenate([1.0 / w.sum(0), rest]))
-        return np.concatenate([prior_m, np.zeros(self.dim - 3)]), np.diag(np.concatenate([np.full(3, 100.0), rest]))
+    def age_variance(self, age_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Variance the motion model adds to a position / a velocity seen `age_s` ago."""
+        q2 = self.noise**2
+        if self.order == 2:  # white acceleration: velocity random walk
+            return q2 * age_s**3 / 3, q2 * age_s
+        return q2 * age_s**5 / 20, q2 * age_s**3 / 3
+
+    def initial(self, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """At rest at z, diffuse: the first measurement then counts once, in its update."""
+        stds = [self.params.init_position_std_m, self.params.init_velocity_std_mps,
+                self.params.init_accel_std_mps2][: self.order]
+        return np.concatenate([z_m, np.zeros(self.dim - 3)]), np.diag(np.repeat(np.square(stds), 3))
+
+
+def _noise(model: _Model, ev: FrameEvidence, pos_scale: np.ndarray, dop_scale: np.ndarray) -> np.ndarray:
+    """(m,) measurement variances: the sensor's (times the robust scale) plus the motion
+    model's over each reading's age."""
+    pos_age, dop_age = model.age_variance(ev.position_age_s)
+    pos = (ev.position_var + pos_age[:, None]) * pos_scale[:, None]
+    dop = (ev.doppler_var + dop_age[ev.doppler_of]) * dop_scale
+    return np.concatenate([pos.reshape(-1), dop])
 
 
 def _update_frame(model: _Model, x: np.ndarray, p: np.ndarray, ev: FrameEvidence, pos_scale: np.ndarray,
                   dop_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All of a frame's measurements in one update (diagonal noise, so the same as updating
-    them one scalar at a time), variances multiplied by the robust scales."""
-    k, d = len(ev.positions_m), len(ev.doppler_mps)
-    if k + d == 0:
+    """All of a frame's measurements in one update, variances multiplied by the robust scales."""
+    if not ev:
         return x, p
-    h = np.zeros((k, 3, model.dim))
-    axes = np.arange(3)
-    for order in range(model.order):  # p(t - age) = p - age v + age^2 / 2 a
-        h[:, axes, 3 * order + axes] = ((-ev.position_age_s) ** order / factorial(order))[:, None]
-    h_dop = np.zeros((d, model.dim))
-    h_dop[:, 3:6] = ev.doppler_dir
-    hh = np.concatenate([h.reshape(3 * k, model.dim), h_dop])
+    h = model.rows(ev)
     z = np.concatenate([ev.positions_m.reshape(-1), ev.doppler_mps])
-    r = np.concatenate([(ev.position_var * pos_scale[:, None]).reshape(-1), ev.doppler_var * dop_scale])
-    hp = hh @ p  # (m, dim)
-    s = hp @ hh.T + np.diag(r)
+    hp = h @ p  # (m, dim)
+    s = hp @ h.T + np.diag(_noise(model, ev, pos_scale, dop_scale))
     gain = np.linalg.solve(s, hp).T  # (dim, m) = P H^T S^-1 (S symmetric)
-    x = x + gain @ (z - hh @ x)
+    x = x + gain @ (z - h @ x)
     p = p - gain @ hp
     return x, 0.5 * (p + p.T)
+
+
+def _normalised_residuals(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per position (3 dof) and per Doppler reading (1 dof): residual^2 / (H P H^T + R)."""
+    k = len(ev.positions_m)
+    h = model.rows(ev)
+    var = np.einsum("md,de,me->m", h, p, h) + _noise(model, ev, np.ones(k), np.ones(len(ev.doppler_mps)))
+    res = np.concatenate([ev.positions_m.reshape(-1), ev.doppler_mps]) - h @ x
+    r2 = res**2 / var
+    return r2[: 3 * k].reshape(k, 3).sum(axis=1), r2[3 * k :]
 
 
 def _robust_scales(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Student-t variance multipliers (>= 1) of a frame's measurements against state (x, p)."""
     nu = model.params.student_t_dof
-    res = ev.positions_m - model.predicted_position(x, ev.position_age_s)
-    r2 = (res**2 / (ev.position_var + np.diag(p)[:3])).sum(axis=1)
-    d_res = ev.doppler_mps - ev.doppler_dir @ x[3:6]
-    d_s = ev.doppler_var + np.einsum("ka,ab,kb->k", ev.doppler_dir, p[3:6, 3:6], ev.doppler_dir)
-    return np.maximum((nu + r2) / (nu + 3), 1.0), np.maximum((nu + d_res**2 / d_s) / (nu + 1), 1.0)
+    r2_pos, r2_dop = _normalised_residuals(model, ev, x, p)
+    return np.maximum((nu + r2_pos) / (nu + 3), 1.0), np.maximum((nu + r2_dop) / (nu + 1), 1.0)
 
 
 def _gated(model: _Model, candidates: FrameEvidence, x: np.ndarray, p: np.ndarray) -> FrameEvidence:
     """The candidate positions (and their Doppler) inside the gate of state (x, p)."""
     if not len(candidates.positions_m):
         return FrameEvidence()
-    res = candidates.positions_m - model.predicted_position(x, candidates.position_age_s)
-    r2 = (res**2 / (candidates.position_var + np.diag(p)[:3])).sum(axis=1)
-    keep = r2 <= model.params.gate_chi2
-    dop = keep[: len(candidates.doppler_mps)]
-    return FrameEvidence(candidates.positions_m[keep], candidates.position_var[keep], candidates.position_age_s[keep],
-                         candidates.doppler_mps[dop], candidates.doppler_dir[dop], candidates.doppler_var[dop])
+    r2_pos, _ = _normalised_residuals(model, candidates, x, p)
+    return candidates.only(r2_pos <= model.params.gate_chi2)
 
 
 def _forward(model: _Model, steps: tuple[np.ndarray, np.ndarray], evidence: list[FrameEvidence],
@@ -161,7 +189,8 @@ def _forward(model: _Model, steps: tuple[np.ndarray, np.ndarray], evidence: list
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     fs, qs = steps
     n, d = len(fs), model.dim
-    x, p = model.initial(evidence, prior_m)
+    first = next((ev for ev in evidence if len(ev.positions_m)), None)
+    x, p = model.initial(first.positions_m[np.argmin(first.position_var.sum(1))] if first is not None else prior_m)
     xs_pred, ps_pred, xs, ps = np.zeros((n, d)), np.zeros((n, d, d)), np.zeros((n, d)), np.zeros((n, d, d))
     for i in range(n):
         if i:
@@ -196,52 +225,64 @@ def smooth(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list
     of that track (plus the primary evidence, unless `keep_primary` is False: then the
     primary only finds the track).
 
-    `candidates[i]` holds raw points of frame i; a candidate's Doppler entries, when present,
-    belong to its first positions in the same order (radar points first)."""
+    `candidates[i]` holds raw points of frame i (Doppler readings tied to their positions)."""
     model = _Model(params)
     steps = model.steps(stamps_ns)
-    evidence = primary
-    scales = [(np.ones(len(ev.positions_m)), np.ones(len(ev.doppler_mps))) for ev in evidence]
-    for round_ in range(params.refine_rounds + 1):
-        for _ in range(params.robust_iterations):
+
+    def robust(evidence: list[FrameEvidence], scales: list[tuple[np.ndarray, np.ndarray]]
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Filter + RTS, reweighted `robust_iterations` times."""
+        xs_pred, ps_pred, xs, ps = _forward(model, steps, evidence, scales, prior_m)
+        xs, ps = _backward(steps, xs_pred, ps_pred, xs, ps)
+        for _ in range(params.robust_iterations - 1):
+            scales = [_robust_scales(model, ev, xs[i], ps[i]) for i, ev in enumerate(evidence)]
             xs_pred, ps_pred, xs, ps = _forward(model, steps, evidence, scales, prior_m)
             xs, ps = _backward(steps, xs_pred, ps_pred, xs, ps)
-            scales = [_robust_scales(model, ev, xs[i], ps[i]) for i, ev in enumerate(evidence)]
-        if round_ == params.refine_rounds:
-            break
+        return xs, ps
+
+    evidence = primary
+    xs, ps = robust(evidence, [(np.ones(len(ev.positions_m)), np.ones(len(ev.doppler_mps))) for ev in evidence])
+    for _ in range(params.refine_rounds):  # the candidates inside the gate of the last track
         evidence = [(p if keep_primary else FrameEvidence()).extended(_gated(model, c, xs[i], ps[i]))
                     for i, (p, c) in enumerate(zip(primary, candidates, strict=True))]
-        scales = [_robust_scales(model, ev, xs[i], ps[i]) for i, ev in enumerate(evidence)]
+        xs, ps = robust(evidence, [_robust_scales(model, ev, xs[i], ps[i]) for i, ev in enumerate(evidence)])
     return _result(xs, ps, evidence)
+
+
+def _seed(ev: FrameEvidence) -> FrameEvidence:
+    """One measurement to start a track on: the frame's most precise position (a kept cluster
+    before the Avia median before a radar point; the first of equals: the most drone-like)."""
+    j = int(np.argmin(ev.position_var.sum(axis=1)))
+    return ev.only(np.arange(len(ev.positions_m)) == j)
 
 
 def filter_causal(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list[FrameEvidence],
                   prior_m: np.ndarray, params: SmootherParams, keep_primary: bool = True) -> Smoothed:
-    """Causal: one forward pass. The track starts at the first frame with primary evidence
-    and restarts there again after `restart_after_s` without gated evidence; in between each
-    frame uses its candidates inside the gate of the prediction (and its primary evidence,
-    weighted by its innovation, when `keep_primary`). Uses nothing after the frame it
-    estimates."""
+    """Causal: one forward pass. The track seeds on one measurement of the first frame with
+    primary evidence; it re-seeds the same way after `restart_after_s` without evidence. (A
+    re-seed on a high mean normalised innovation was tried on the training flights and made the
+    learned causal track worse, 1.7 -> 4.1 m; it is not here.) In between, each frame uses its
+    candidates inside the gate of the prediction, and its primary evidence (weighted by its
+    innovation) when `keep_primary`. Uses nothing after the frame it estimates."""
     model = _Model(params)
     fs, qs = model.steps(stamps_ns)
     n = len(stamps_ns)
-    x, p = model.initial([], prior_m)
+    x, p = model.initial(prior_m)
     started, last_evidence_ns = False, 0
     xs, ps = np.zeros((n, model.dim)), np.zeros((n, model.dim, model.dim))
     used: list[FrameEvidence] = []
     for i in range(n):
         t_ns = int(stamps_ns[i])
-        lost = started and (t_ns - last_evidence_ns) / 1e9 > params.restart_after_s
-        if (not started or lost) and len(primary[i].positions_m):
-            x, p = model.initial([primary[i]], x[:3] if started else prior_m)
-            started, last_evidence_ns = True, t_ns
-            ev = primary[i] if keep_primary else FrameEvidence()
-        else:
-            if i:
-                x, p = fs[i] @ x, fs[i] @ p @ fs[i].T + qs[i]
-            ev = FrameEvidence()
-            if started:
-                ev = (primary[i] if keep_primary else FrameEvidence()).extended(_gated(model, candidates[i], x, p))
+        if i:
+            x, p = fs[i] @ x, fs[i] @ p @ fs[i].T + qs[i]
+        stale = started and (t_ns - last_evidence_ns) / 1e9 > params.restart_after_s
+        ev = FrameEvidence()
+        if (not started or stale) and len(primary[i].positions_m):
+            ev = _seed(primary[i])
+            x, p = model.initial(ev.positions_m[0])
+            started = True
+        elif started:
+            ev = (primary[i] if keep_primary else FrameEvidence()).extended(_gated(model, candidates[i], x, p))
         if ev:
             x, p = _update_frame(model, x, p, ev, *_robust_scales(model, ev, x, p))
             if len(ev.positions_m):

@@ -144,3 +144,16 @@ def test_the_causal_temporal_model_never_reads_a_future_frame(small_shards, k):
     for b, m in zip(base, moved, strict=True):
         np.testing.assert_array_equal(m[:k], b[:k])
     assert not np.array_equal(moved[0][k:], base[0][k:])
+
+
+def test_doppler_readings_stay_with_their_radar_points_through_pooling_and_gating():
+    """A network's estimate put before the radar points must not shift which point a Doppler
+    reading belongs to; gating keeps or drops each reading with its own point."""
+    radar = FrameEvidence(np.array([[10.0, 0, 5], [40.0, 40, 5]]), np.full((2, 3), 0.25), np.zeros(2),
+                          np.array([3.0, 0.0]), np.array([[1.0, 0, 0], [0.7, 0.7, 0]]), np.full(2, 0.01))
+    network = FrameEvidence(np.array([[10.2, 0.1, 5.0]]), np.full((1, 3), 0.5))
+    pooled = network.extended(radar)
+    assert pooled.doppler_of.tolist() == [1, 2]
+    near_drone = pooled.only(np.array([True, True, False]))  # the far (clutter) point gated out
+    assert near_drone.doppler_mps.tolist() == [3.0] and near_drone.doppler_of.tolist() == [1]
+    np.testing.assert_array_equal(near_drone.positions_m[near_drone.doppler_of[0]], [10.0, 0, 5])
