@@ -58,6 +58,7 @@ class _Track:
     trace: kalman.FilterTrace
     last_update_ns: int
     last_cluster_ns: int
+    last_update_frame: int  # offline, the track ends here: its coasting tail is not evidence
     hits: deque[bool] = field(default_factory=deque)
     nis: deque[float] = field(default_factory=deque)
     confirmed: bool = False
@@ -97,7 +98,7 @@ def track(stamps_ns: np.ndarray, candidates: list[FrameCandidates], prior_m: np.
                     best, best_d2 = j, d2
             if best is not None:
                 x, p = kalman.update(x_pred, p_pred, c.positions_m[best], np.full(3, c.noise_m[best] ** 2))
-                current.last_update_ns = t_ns
+                current.last_update_ns, current.last_update_frame = t_ns, i
                 if c.from_cluster[best]:
                     current.last_cluster_ns = t_ns
                 current.nis.append(best_d2 / 3)
@@ -124,26 +125,27 @@ def track(stamps_ns: np.ndarray, candidates: list[FrameCandidates], prior_m: np.
             pos[i] = held
         if drop and current is not None:
             if current.confirmed:
-                finished.append(current.trace)
+                finished.append(current.trace.until(current.last_update_frame))
             current = None
         if current is None:
             pick = _seed_choice(c)
             if pick is not None and (c.from_cluster[pick] or not drop):
                 x, p = kalman.initial_state(c.positions_m[pick], np.full(3, c.noise_m[pick] ** 2),
                                             params.init_velocity_std_mps)
-                current = _Track(x, p, kalman.FilterTrace.start(i, x, p), t_ns,
-                                 t_ns if c.from_cluster[pick] else -(2**62), deque([True]))
+                # an Avia-seeded track gets avia_only_max_s from its seeding to meet a kept cluster
+                current = _Track(x, p, kalman.FilterTrace.start(i, x, p), t_ns, t_ns, i, deque([True]))
                 seeds += 1
     if current is not None and current.confirmed:
-        finished.append(current.trace)
+        finished.append(current.trace.until(current.last_update_frame))
     causal = TrackEstimate(pos, vel, confirmed_at, seeds)
     return causal, _offline(stamps_ns, finished, causal, seeds)
 
 
 def _offline(stamps_ns: np.ndarray, traces: list[kalman.FilterTrace], causal: TrackEstimate,
              seeds: int) -> TrackEstimate:
-    """RTS over every confirmed track; frames no confirmed track covers are interpolated
-    between the smoothed tracks (velocities there by central differences)."""
+    """RTS over every confirmed track, from its seed to its last update; frames no track covers
+    (between tracks, and their coasting tails) are interpolated between the smoothed tracks
+    (velocities there by central differences)."""
     n = len(stamps_ns)
     pos, vel = np.zeros((n, 3)), np.full((n, 3), np.nan)
     covered = np.zeros(n, bool)

@@ -3,14 +3,14 @@
 The state of each axis is [position, velocity] with white-acceleration process noise;
 the three axes are independent (diagonal measurement noise), so every step works on
 (3, 2) states and (3, 2, 2) covariances at once. Used by the LiDAR-only baseline
-(`pipeline.baseline`) and the learned-measurement smoother (`pipeline.smoother`).
+(`pipeline.baseline`); the smoother over richer evidence (Doppler couples the axes) has its
+own full-state form (`pipeline.smoother`).
 
 Why hand-written rather than filterpy or Stone Soup: filterpy's `KalmanFilter` is one dense
 6-D filter stepped by Python calls, and is no longer maintained; Stone Soup has gating,
 initiators and deleters as components but builds Python objects per state and detection.
-What is needed here (per-frame measurement noise, robust weights, gating, M-of-N track
-management, re-seeding, RTS over track segments) is a few lines each on top of these
-primitives, and stays within the 2 ms per frame budget of the smoother.
+What is needed here (per-frame measurement noise, gating, M-of-N track management,
+re-seeding, RTS over track segments) is a few lines each on top of these primitives.
 """
 
 from __future__ import annotations
@@ -85,6 +85,12 @@ class FilterTrace:
 
     def __len__(self) -> int:
         return len(self.x_filt)
+
+    def until(self, frame: int) -> FilterTrace:
+        """The run cut after `frame` (a sequence frame index)."""
+        k = frame - self.first + 1
+        return FilterTrace(self.first, self.x_pred[:k], self.p_pred[:k], self.x_filt[:k], self.p_filt[:k],
+                           self.dt_s[:k])
 
 
 def rts_smooth(trace: FilterTrace) -> tuple[np.ndarray, np.ndarray]:
