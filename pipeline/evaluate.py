@@ -24,12 +24,11 @@ from pipeline import typed
 from pipeline.baseline import FrameCandidates, track
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
-from pipeline.evidence import candidate_evidence, kept_clusters, network_evidence
+from pipeline.evidence import candidate_track, kept_clusters, network_evidence
 from pipeline.metrics import Resampler, errors, figures, track_velocity
 from pipeline.model import has_evidence, masked_median, reference_point
 from pipeline.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average
 from pipeline.records import Coverage, Figures, MethodResult, Verdict
-from pipeline.smoother import FrameEvidence, filter_causal, smooth
 
 
 class Kind(StrEnum):
@@ -61,11 +60,15 @@ CAUSAL = "causal"  # the name suffix of a per-frame estimator's causal form
 class Method:
     name: str
     kind: Kind
-    causal: bool
+    causal: bool  # the estimator uses no frame after the one it estimates
     velocity_source: VelocitySource
     description: str
     position_m: np.ndarray  # (N, 3) in batch order
     velocity_mps: np.ndarray  # (N, 3)
+    # It reads the kept Mid-360 clusters (in its LiDAR points or candidates): the shards'
+    # static-background map is built from the whole flight and the LSTM keeps a cluster for
+    # its whole track (blocks of up to 2 s), so those inputs look ahead: not causal end to end.
+    reads_clusters: bool = True
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,7 @@ class PerFrame:
     description: str
     position_m: np.ndarray  # (N, 3)
     known: np.ndarray  # (N,) bool
+    reads_clusters: bool = True  # False for a radar-only estimator
 
 
 def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
@@ -107,7 +111,8 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
 
     pos, vel = _per_sequence(batch, sequences, causal)
     methods = [Method(f"{est.name}:{CAUSAL}", est.kind, True, VelocitySource.backward_difference,
-                      f"{est.description}; frames without evidence hold the last estimate", pos, vel)]
+                      f"{est.description}; frames without evidence hold the last estimate", pos, vel,
+                      est.reads_clusters)]
     for post in Post:
         def offline(idx: np.ndarray, post: Post = post) -> tuple[np.ndarray, np.ndarray]:
             filled = fill_gaps(stamps[idx], est.position_m[idx], est.known[idx])
@@ -117,7 +122,8 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
 
         pos, vel = _per_sequence(batch, sequences, offline)
         methods.append(Method(f"{est.name}:{post.value}", est.kind, False, VelocitySource.central_difference,
-                              f"{est.description}; gaps interpolated, post-processing: {post.value}", pos, vel))
+                              f"{est.description}; gaps interpolated, post-processing: {post.value}", pos, vel,
+                              est.reads_clusters))
     return methods
 
 
@@ -129,7 +135,8 @@ def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
     anchor = reference_point(batch.lidar, batch.lidar_mask, batch.radar, batch.radar_mask, modalities)
     known = has_evidence(batch.lidar_mask, batch.radar_mask, modalities)
     return PerFrame("reference_only", Kind.sanity, f"the {modalities.value} network's anchor (median of its points), "
-                    "no network", anchor.numpy().astype(np.float64), known.numpy())
+                    "no network", anchor.numpy().astype(np.float64), known.numpy(),
+                    reads_clusters=modalities != Modalities.radar)
 
 
 def radar_median(batch: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +164,7 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
     stamps = batch.stamp_ns
     constant = Method("constant", Kind.sanity, True, VelocitySource.zero,
                       "the training flights' mean ground-truth position, velocity 0",
-                      np.tile(prior_m, (n, 1)), np.zeros((n, 3)))
+                      np.tile(prior_m, (n, 1)), np.zeros((n, 3)), reads_clusters=False)
 
     def cluster(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos = hold_last_cluster(batch, idx, prior_m)
@@ -175,7 +182,7 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
                           "nearest-to-previous kept Mid-360 cluster, held through misses", pos, vel))
     pos, vel = _per_sequence(batch, sequences, radar)
     methods.append(Method("hold_last_radar", Kind.sanity, True, VelocitySource.backward_difference,
-                          "median of the radar points, held through empty frames", pos, vel))
+                          "median of the radar points, held through empty frames", pos, vel, reads_clusters=False))
     anchor = reference_only(batch, main_modalities)
     methods += [m for m in per_frame_forms(anchor, batch, sequences, prior_m, params)
                 if m.name.endswith((f":{CAUSAL}", f":{Post.both.value}"))]
@@ -238,14 +245,10 @@ def smoother_methods(name: str, kind: Kind, description: str, batch: SampleBatch
     n = len(batch)
     out = {form: (np.zeros((n, 3)), np.zeros((n, 3))) for form in ("smoother", "filter")}
     for idx in sequences.values():
-        cands = [candidate_evidence(batch, int(i), sp) for i in idx]
-        own = [network_evidence(est.position_m, est.known, std_m, int(i), sp) if est is not None else FrameEvidence()
-               for i in idx]
-        pooled = [o.extended(c) for o, c in zip(own, cands, strict=True)]
-        offline = smooth(batch.stamp_ns[idx], pooled, pooled, prior_m, sp, keep_primary=False)
-        causal = (filter_causal(batch.stamp_ns[idx], own, cands, prior_m, sp) if est is not None
-                  else filter_causal(batch.stamp_ns[idx], cands, cands, prior_m, sp, keep_primary=False))
-        for form, result in (("smoother", offline), ("filter", causal)):
+        own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
+               else None)
+        for form, causal in (("smoother", False), ("filter", True)):
+            result = candidate_track(batch, idx, prior_m, sp, causal, own)
             out[form][0][idx], out[form][1][idx] = result.position_m, result.velocity_mps
     return [Method(f"{name}:smoother", kind, False, VelocitySource.state,
                    f"{description}; robust RTS smoother, Student-t weights, gated refinement", *out["smoother"]),
@@ -271,7 +274,7 @@ def _block_frames(stamps_ns: np.ndarray, block_s: float) -> int:
 
 def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams
           ) -> Scores:
-    """Figures of every method, per flight and pooled, with the moving-block intervals."""
+    """Figures of every method, per flight and pooled, with the block-bootstrap intervals."""
     truth = batch.target.numpy().astype(np.float64)
     truth[~batch.gt_valid.numpy()] = np.nan
     truth_vel = batch.target_velocity.numpy().astype(np.float64)
@@ -293,7 +296,8 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
         pos_err = [errors(m.position_m[sequences[s]], seq_truth[s]) for s in names]
         vel_err = [errors(m.velocity_mps[sequences[s]], seq_truth_vel[s]) for s in names]
         pooled = figures(pos_err, vel_err, pooled_pos, pooled_vel, params.track_loss_m)
-        results[m.name] = MethodResult(**typed.plain(pooled), kind=m.kind.value, causal=m.causal,
+        results[m.name] = MethodResult(**typed.plain(pooled), kind=m.kind.value,
+                                       causal=m.causal and not m.reads_clusters, estimator_causal=m.causal,
                                        velocity_source=m.velocity_source.value, description=m.description)
         per_sequence[m.name] = {s: figures([pos_err[k]], [vel_err[k]], *single[s], params.track_loss_m)
                                 for k, s in enumerate(names)}

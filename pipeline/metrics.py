@@ -57,7 +57,7 @@ def block_indices(length: int, block: int, replicates: int, rng: np.random.Gener
 
 
 class Resampler:
-    """Moving-block resamples of several flights' series, drawn once and shared by every
+    """Circular block resamples of several flights' series, drawn once and shared by every
     method scored on the same frames (their intervals are then paired)."""
 
     def __init__(self, lengths: list[int], blocks: list[int], replicates: int, seed: int) -> None:

@@ -373,7 +373,7 @@ class Figures(Record):
     """One method's figures over one flight or pooled over the test flights."""
 
     position_rmse_m: float
-    position_rmse_ci95_lo_m: float  # 95 % moving-block bootstrap interval
+    position_rmse_ci95_lo_m: float  # 95 % circular block bootstrap interval
     position_rmse_ci95_hi_m: float
     velocity_rmse_mps: float
     velocity_rmse_ci95_lo_mps: float
@@ -392,7 +392,8 @@ class MethodResult(Figures):
     """`metrics/score.json` methods.<name>: pooled figures and what the method is."""
 
     kind: str = ""  # sanity, baseline or learned
-    causal: bool = False  # could run live: uses no future frame
+    causal: bool = False  # could run live: neither it nor its inputs use a future frame
+    estimator_causal: bool = False  # the estimator uses no future frame of the shards (which may look ahead)
     velocity_source: str = ""  # state, central_difference, backward_difference or zero
     description: str = ""
 
@@ -431,7 +432,7 @@ class ClassificationScores(Record):
     flight_accuracy: float
     flight_accuracy_ci95: list[float]  # Wilson interval over the flights
     frame_accuracy: float
-    frame_accuracy_ci95: list[float]  # block bootstrap over each flight's frames
+    frame_accuracy_ci95: list[float]  # bootstrap over whole flights
     frames: int
     chance_accuracy: float  # 1 / number of classes
     majority_frame_share: float  # the frames of the test flights' most common type

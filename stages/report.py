@@ -17,8 +17,12 @@ def _vel(f: Figures) -> str:
     return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
 
 
+def _causal(r: MethodResult) -> str:
+    return "yes" if r.causal else ("estimator" if r.estimator_causal else "no")
+
+
 def _method_row(name: str, r: MethodResult) -> str:
-    return (f"| {name} | {r.kind} | {'yes' if r.causal else 'no'} | {_pos(r)} | {r.position_median_m:.2f} | "
+    return (f"| {name} | {r.kind} | {_causal(r)} | {_pos(r)} | {r.position_median_m:.2f} | "
             f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} |")
 
 
@@ -51,12 +55,21 @@ def _verdict(summary: ScoreSummary) -> list[str]:
     lost_base = [n for n in baseline if n in v.not_beating_sanity_position]
     if lost_base:
         lines.append(f"- Baseline forms that do not beat it on position: {_listing(lost_base)}.")
-    if m["constant"].position_rmse_m <= min(m[n].position_rmse_m for n in baseline):
+    kalman = [n for n in baseline if n.startswith("kalman:")] or baseline
+    beaten = [n for n in kalman if m[n].position_rmse_ci95_hi_m < m["constant"].position_rmse_ci95_lo_m]
+    if not beaten:
         lines.append("- **The classical baseline does not beat the constant predictor: it is broken, not beaten.**")
     else:
-        best = min(baseline, key=lambda n: m[n].position_rmse_m)
-        lines.append(f"- The classical baseline beats the constant predictor (best form `{best}`, {_pos(m[best])} m vs "
-                     f"{_pos(m['constant'])} m).")
+        best = min(beaten, key=lambda n: m[n].position_rmse_m)
+        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: {_listing(beaten)} (best "
+                     f"`{best}`, {_pos(m[best])} m vs {_pos(m['constant'])} m).")
+    for label, pick in (("causal end to end", lambda r: r.causal), ("causal estimator", lambda r: r.estimator_causal),
+                        ("offline", lambda r: not r.estimator_causal)):
+        for kind in ("baseline", "learned"):
+            pool = [n for n, r in m.items() if r.kind == kind and pick(r)]
+            if pool:
+                best = min(pool, key=lambda n: m[n].position_rmse_m)
+                lines.append(f"- Best {kind} method, {label}: `{best}`, {_pos(m[best])} m, {_vel(m[best])} m/s.")
     return lines
 
 
@@ -83,7 +96,9 @@ def render_report(summary: ScoreSummary) -> str:
         f"flights, {int(boot['replicates'])} replicates, seed {int(boot['seed'])}); one method beats another only "
         "when its whole interval lies below the other's. Velocities are each method's own estimate where it has "
         "one (`state`), else differences of its track (central offline, backward causal); see "
-        "docs/EVALUATION.md. Causal methods use no future frame; offline ones may use the whole flight.",
+        "docs/EVALUATION.md. causal `yes`: neither the method nor its inputs use a future frame; `estimator`: the "
+        "method uses no future frame of the shards, but reads the kept Mid-360 clusters, whose background map and "
+        "LSTM filter look ahead (the whole flight, 2 s blocks); `no`: offline, may use the whole flight.",
         "", "## Verdict", "", *_verdict(summary), "",
         "## Every method, pooled over the test flights", "",
         *_table(summary, sorted(m, key=lambda n: ({"sanity": 0, "baseline": 1, "learned": 2}[m[n].kind], n))), "",

@@ -153,10 +153,14 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
         assert r["position_rmse_ci95_lo_m"] <= r["position_rmse_m"] <= r["position_rmse_ci95_hi_m"], name
         assert r["velocity_rmse_ci95_lo_mps"] <= r["velocity_rmse_mps"] <= r["velocity_rmse_ci95_hi_mps"], name
         assert isinstance(r["causal"], bool)
-    assert contract["methods"]["kalman:causal"]["causal"] and not contract["methods"]["kalman:rts"]["causal"]
-    assert contract["methods"]["kalman:rts"]["velocity_source"] == "state"
-    assert contract["methods"]["temporal_causal:gru"]["causal"] and contract["methods"]["fusion_nll:filter"]["causal"]
-    assert not contract["methods"]["fusion_nll:smoother"]["causal"]
+    methods = contract["methods"]
+    # causal end to end: neither the method nor its inputs look ahead; the kept Mid-360 clusters do
+    assert all(methods[n]["causal"] for n in ("constant", "hold_last_radar", "radar_only:causal"))
+    for name in ("kalman:causal", "fusion_nll:filter", "temporal_causal:gru", "hold_last_cluster"):
+        assert methods[name]["estimator_causal"] and not methods[name]["causal"], name
+    for name in ("kalman:rts", "fusion_nll:smoother", "radar_only:both"):
+        assert not methods[name]["estimator_causal"] and not methods[name]["causal"], name
+    assert methods["kalman:rts"]["velocity_source"] == "state"
     assert contract["methods"]["candidates:smoother"]["kind"] == "baseline"
     assert contract["methods"]["constant"]["velocity_source"] == "zero"
     assert set(contract["per_sequence"]["constant"]) == set(contract["test_sequences"])
