@@ -9,8 +9,8 @@ window of +-`window_frames` (so a frame with no hit borrows its neighbours'):
 - radar points near the track (radar cross-section);
 - speed and acceleration of the track (an M300 tops out near 5 m/s, a Mavic near 10 m/s).
 A small MLP (standardised features -> classes) is trained on the training flights' frames;
-a flight's class is the one with the largest summed log-probability over its frames, its
-confidence that class's share of the softmax over those sums.
+a flight's class is the one with the largest mean log-probability over its frames, its
+confidence that class's share of the softmax over those means.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pipeline.config import BootstrapParams, ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evidence import candidate_track
-from pipeline.metrics import Resampler, wilson_interval
+from pipeline.metrics import wilson_interval
 from pipeline.records import ClassificationScores
 
 FEATURE_NAMES = ("log_avia_hits_r2", "log_mid360_hits_r2", "lidar_extent_m", "log_radar_hits_r2", "speed_mps",
@@ -128,7 +128,7 @@ class FlightClass:
 
 
 def flight_class(probabilities: np.ndarray) -> FlightClass:
-    """The class with the largest summed log-probability over the flight's frames."""
+    """The class with the largest mean log-probability over the flight's frames."""
     score = np.log(np.maximum(probabilities, 1e-6)).mean(axis=0)
     share = np.exp(score - score.max())
     share /= share.sum()
@@ -192,6 +192,18 @@ def flight_drones(batch: SampleBatch) -> dict[str, str | None]:
     return {name: batch.drone[rows[0]] for name, rows in sequences_of(batch).items()}
 
 
+def _flight_bootstrap(correct: list[np.ndarray], bootstrap: BootstrapParams) -> tuple[float, float]:
+    """95 % interval of the pooled frame accuracy, resampling whole flights (the frames of a
+    flight share its range, speed and look: they are not independent, the flights are)."""
+    rng = np.random.default_rng(bootstrap.seed)
+    hits = np.array([c.sum() for c in correct])
+    frames = np.array([len(c) for c in correct])
+    draws = rng.integers(0, len(correct), size=(bootstrap.replicates, len(correct)))
+    accuracy = hits[draws].sum(axis=1) / np.maximum(frames[draws].sum(axis=1), 1)
+    lo, hi = np.percentile(accuracy, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def score_classification(model: TypeClassifier, batch: SampleBatch, prior_m: np.ndarray, params: ClassifierParams,
                          bootstrap: BootstrapParams) -> ClassificationScores:
     """Accuracy per flight and per frame on the test flights, intervals, chance and confusion."""
@@ -212,7 +224,6 @@ def score_classification(model: TypeClassifier, batch: SampleBatch, prior_m: np.
         np.add.at(confusion_frames[truth], frame_pred, 1)
         correct_frames.append((frame_pred == truth).astype(np.float64))
     lengths = [len(c) for c in correct_frames]
-    resampler = Resampler(lengths, [20] * len(lengths), bootstrap.replicates, bootstrap.seed)
     frames_total = int(sum(lengths))
     flight_hits = int(np.trace(confusion_flights))
     true_counts = confusion_frames.sum(axis=1)
@@ -224,7 +235,7 @@ def score_classification(model: TypeClassifier, batch: SampleBatch, prior_m: np.
         flight_accuracy=round(flight_hits / len(results), 4),
         flight_accuracy_ci95=[round(v, 4) for v in wilson_interval(flight_hits, len(results))],
         frame_accuracy=round(float(np.concatenate(correct_frames).mean()), 4),
-        frame_accuracy_ci95=[round(v, 4) for v in resampler.mean_interval(correct_frames)],
+        frame_accuracy_ci95=[round(v, 4) for v in _flight_bootstrap(correct_frames, bootstrap)],
         frames=frames_total, chance_accuracy=round(1.0 / k, 4),
         majority_frame_share=round(float(true_counts.max() / max(frames_total, 1)), 4),
         confusion_flights=confusion_flights.tolist(), confusion_frames=confusion_frames.tolist())

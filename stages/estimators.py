@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import typed
-from pipeline.classify import TypeClassifier, classify_flights
+from pipeline.classify import FlightTypes, TypeClassifier, classify_flights
 from pipeline.config import ClassifierParams, Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, FormatError, InputError
@@ -70,7 +70,8 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
         known = has_evidence(batch.lidar_mask, batch.radar_mask, config.modalities).numpy()
         what = f"fusion network {v.name} ({config.modalities.value}, {v.record.train['loss']}), per frame"
         mean, std = predict_distribution(v.model, batch)
-        est = PerFrame(v.name, Kind.learned, what, mean.astype(np.float64), known)
+        est = PerFrame(v.name, Kind.learned, what, mean.astype(np.float64), known,
+                       reads_clusters=config.modalities != Modalities.radar)
         methods += per_frame_forms(est, batch, sequences, prior_m, params)
         if v.name == params.main or std is not None:  # the smoothers: for the main variant and uncertainty heads
             methods += smoother_methods(v.name, Kind.learned, what + (" with its predicted std" if std is not None
@@ -109,14 +110,36 @@ def classifier_params(record: ModelRecord) -> ClassifierParams:
     return typed.build(ClassifierParams, record.classifier, f"variant {record.variant}: classifier", FormatError)
 
 
-def flight_class_ids(classifier: Trained, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> dict[str, int]:
-    """Each flight's predicted drone type, as the class id the recordings use (-1: not in the map)."""
+@dataclass(frozen=True)
+class TypedFlight:
+    """A flight's predicted drone type."""
+
+    classes: list[str]
+    result: FlightTypes
+    class_id: int  # the predicted type as the class id the recordings use (-1: not in the map)
+
+    @property
+    def drone_type(self) -> str:
+        return self.classes[self.result.flight.index]
+
+    def frame_types(self) -> list[str]:
+        return [self.classes[k] for k in self.result.frame_probabilities.argmax(axis=1)]
+
+
+def classify(classifier: Trained, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> dict[str, TypedFlight]:
+    """Each flight's predicted drone type by a trained classifier variant."""
     assert isinstance(classifier.model, TypeClassifier)
     params = classifier_params(classifier.record)
     prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
-    results = classify_flights(classifier.model, batch, sequences, prior, params)
     ids = classifier.record.class_ids or {}
-    return {name: int(ids.get(params.classes[r.flight.index], -1)) for name, r in results.items()}
+    results = classify_flights(classifier.model, batch, sequences, prior, params)
+    return {name: TypedFlight(params.classes, r, int(ids.get(params.classes[r.flight.index], -1)))
+            for name, r in results.items()}
+
+
+def flight_class_ids(classifier: Trained, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> dict[str, int]:
+    """Each flight's predicted drone type, as the class id the recordings use (-1: not in the map)."""
+    return {name: t.class_id for name, t in classify(classifier, batch, sequences).items()}
 
 
 def _temporal_method(name: str, model: TemporalNet, record: ModelRecord, batch: SampleBatch,

@@ -1,26 +1,27 @@
 """predict stage: trained estimators on new recordings (with or without ground truth).
 
 Per flight a trajectory Parquet (position, velocity, evidence flags, predicted drone type),
-the UG2+ submission CSV (positions at the frame stamps, or at the stamps a query file lists)
-and trajectory plots. The estimator is built by the same code `score` uses, so a flight gets
-the same trajectory here as there.
+the UG2+ submission CSV (positions at the frame stamps, or at the stamps a query file lists:
+linear between the frames around each stamp, so a causal method's answer there looks ahead
+by at most one frame; outside a flight its end estimate is held) and trajectory plots. The
+estimator is built by the same code `score` uses, so a flight gets the same trajectory here
+as there.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.classify import FlightTypes, TypeClassifier, classify_flights
+from pipeline.classify import TypeClassifier
 from pipeline.config import PredictParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import ConfigError, InputError
 from pipeline.records import PredictedFlight, PredictSummary
 from pipeline.schema import PLOTS_DIR, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
-from stages.estimators import Trained, classifier_params, load_variants, training_prior, trajectory_methods
+from stages.estimators import Trained, TypedFlight, classify, load_variants, training_prior, trajectory_methods
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic
 from stages.formats.predictions import read_query_stamps, write_submission_rows
 from stages.formats.shards import load_all, load_split
@@ -71,22 +72,8 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
     return PredictSummary(method=method.name, classifier=params.classifier, flights=flights)
 
 
-@dataclass(frozen=True)
-class _TypedFlight:
-    classes: list[str]
-    result: FlightTypes
-    class_id: int  # the predicted type as the class id the recordings use (-1: not in the map)
-
-    @property
-    def drone_type(self) -> str:
-        return self.classes[self.result.flight.index]
-
-    def frame_types(self) -> list[str]:
-        return [self.classes[k] for k in self.result.frame_probabilities.argmax(axis=1)]
-
-
 def _types(params: PredictParams, variants: list[Trained], batch: SampleBatch, sequences: dict[str, np.ndarray]
-           ) -> dict[str, _TypedFlight]:
+           ) -> dict[str, TypedFlight]:
     """Each flight's predicted drone type (none without a classifier)."""
     if params.classifier is None:
         return {}
@@ -95,11 +82,4 @@ def _types(params: PredictParams, variants: list[Trained], batch: SampleBatch, s
         raise ConfigError(f"params predict.classifier: no trained classifier {params.classifier!r} among "
                           f"{[v.name for v in variants]}; train it (`mmaud-pipe train --variant drone_type`) or "
                           "set predict.classifier: null")
-    classifier = found[0]
-    assert isinstance(classifier.model, TypeClassifier)
-    cparams = classifier_params(classifier.record)
-    prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
-    ids = classifier.record.class_ids or {}
-    results = classify_flights(classifier.model, batch, sequences, prior, cparams)
-    return {name: _TypedFlight(cparams.classes, r, int(ids.get(cparams.classes[r.flight.index], -1)))
-            for name, r in results.items()}
+    return classify(found[0], batch, sequences)
