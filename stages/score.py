@@ -87,8 +87,9 @@ def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) 
 
 
 def _best(summary: ScoreSummary, kind: str, causal: bool) -> str:
-    """The method of that kind and family with the lowest pooled position RMSE."""
-    pool = {n: r for n, r in summary.methods.items() if r.kind == kind and r.causal == causal}
+    """The method of that kind and family (causal: the estimator uses no future frame) with the
+    lowest pooled position RMSE."""
+    pool = {n: r for n, r in summary.methods.items() if r.kind == kind and r.estimator_causal == causal}
     return min(pool, key=lambda n: pool[n].position_rmse_m) if pool else summary.verdict.best_sanity_position
 
 
