@@ -141,6 +141,16 @@ def test_mid360_frames_are_mostly_zero_rows_with_a_few_thousand_returns(demo_sim
     assert abs(np.median(ground) - demo_sim.world.scene.ground_z_m) < 0.05
 
 
+def test_lidar_points_are_integer_millimetres_and_reflectivity_integer_like_a_livox_driver(demo_sim,
+                                                                                        mid360_frames):
+    avia = [next(demo_sim.frames("avia")) for _ in range(1)]
+    for frame in [*mid360_frames[:5], *avia]:
+        mm = frame.xyz.astype(np.float64) * 1000
+        assert np.abs(mm - np.round(mm)).max() < 0.05  # float32 of k / 1000, k an integer
+        assert np.array_equal(frame.intensity, np.round(frame.intensity))
+    assert len(np.unique(mid360_frames[0].xyz)) > 100  # quantized, not collapsed
+
+
 def test_drone_is_often_missed_and_hits_follow_density_over_range_squared(demo_sim, mid360_frames):
     hits = np.array([(f.source == Source.drone).sum() for f in mid360_frames])
     ranges = np.array([f.drone_range_m for f in mid360_frames])

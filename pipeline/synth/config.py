@@ -79,6 +79,9 @@ class LidarConfig:
     avia_half_angle_deg: float = 38.6
     avia_max_range_m: float = 190.0
     range_noise_m: float = 0.02
+    # The Livox SDK reports points as integer millimetres and reflectivity as an integer
+    # 0-255; the ROS drivers turn them into floats, so real frames hold these quanta (MMAUD.md).
+    point_resolution_m: float = 0.001  # 0: full precision
 
 
 @dataclass(frozen=True)

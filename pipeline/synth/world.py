@@ -96,6 +96,13 @@ def make_trajectory(flight: FlightConfig, drone: DroneType, ground_z_m: float,
     return traj
 
 
+def _as_driver_floats(xyz_m: np.ndarray, resolution_m: float) -> np.ndarray:
+    """float32 metres as a Livox ROS driver writes them: integer quanta times the resolution."""
+    if resolution_m <= 0:
+        return xyz_m.astype(np.float32)
+    return (np.round(xyz_m / resolution_m) * resolution_m).astype(np.float32)
+
+
 class FlightSim:
     """A flight in the world: its scene, trajectory, birds and the four sensor streams."""
 
@@ -238,7 +245,8 @@ class FlightSim:
             source[slots] = Source.sky_noise
         xyz[source == Source.none] = 0.0
         intensity[source == Source.none] = 0.0
-        return Frame(modality, k, stamp_ns, receive_ns, xyz.astype(np.float32), intensity.astype(np.float32),
+        return Frame(modality, k, stamp_ns, receive_ns, _as_driver_floats(xyz, lid.point_resolution_m),
+                     np.round(intensity).astype(np.float32),
                      np.zeros(rows, np.float32), source, float(np.linalg.norm(drone_pos)))
 
     def _mid360(self, k: int, t_s: float, stamp_ns: int, receive_ns: int, rng: np.random.Generator) -> Frame:
