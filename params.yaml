@@ -33,8 +33,10 @@ cluster:
   lidar_pad: 64
   radar_pad: 32
   radar_max_range_m: 80.0
-  # split -> drone types or sequence-name globs, first match wins; val = held-out training flight(s)
-  splits: {val: [2023-08-24-13-26-37_mavic3], train: [mavic2, mavic3, phantom4], test: [m300]}
+  # split -> drone types or sequence-name globs, first match wins; val = held-out training flight(s);
+  # types = the short second-day flights, for the drone-type classifier only
+  splits: {types: ['2023-08-25-*'], val: [2023-08-24-13-26-37_mavic3], train: [mavic2, mavic3, phantom4],
+           test: [m300]}
   workers: 2
   executor: local
   ray_address: null
@@ -72,13 +74,18 @@ train:
                        augment_yaw: true, temporal: {bidirectional: true, hidden_size: 32}}
     temporal_causal: {modalities: fusion, radar_motion: true, width: 64, learning_rate: 0.002, dropout: 0.3,
                       augment_yaw: true, temporal: {bidirectional: false, hidden_size: 32}}
-    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split)
+    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split);
+    # trained on one long flight and the near and far short flights of each type, tested on the
+    # other long flights and the mid-range short ones (a range it was not trained at)
     drone_type:
       classifier:
         train_flights: [2023-08-24-11-14-40_mavic2, 2023-08-24-11-31-05_mavic3, 2023-08-24-11-52-17_phantom4,
-                        2023-08-24-12-20-44_m300]
+                        2023-08-24-12-20-44_m300, 2023-08-25-09-00-00_mavic2, 2023-08-25-09-20-00_mavic2,
+                        2023-08-25-09-30-00_mavic3, 2023-08-25-09-50-00_mavic3, 2023-08-25-10-00-00_phantom4,
+                        2023-08-25-10-20-00_phantom4, 2023-08-25-10-30-00_m300, 2023-08-25-10-50-00_m300]
         test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
-                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300]
+                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, 2023-08-25-09-10-00_mavic2,
+                       2023-08-25-09-40-00_mavic3, 2023-08-25-10-10-00_phantom4, 2023-08-25-10-40-00_m300]
 
 score:
   main: fusion_paper

@@ -221,8 +221,8 @@ def test_m300_is_larger_and_slower_in_flight():
     speeds = {}
     for i, flight in enumerate(world.flights):
         sim = FlightSim(world, i)
-        v = np.linalg.norm(sim.trajectory.velocity(np.linspace(0, 60, 600)), axis=1)
-        speeds[flight.drone] = v.max()
+        v = np.linalg.norm(sim.trajectory.velocity(np.linspace(0, flight.duration_s, 600)), axis=1)
+        speeds[flight.drone] = max(speeds.get(flight.drone, 0.0), v.max())
         assert v.max() <= DRONE_TYPES[flight.drone].max_speed_mps + 1e-6
     assert speeds["m300"] < min(speeds["mavic2"], speeds["mavic3"])
 

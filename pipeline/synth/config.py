@@ -181,9 +181,29 @@ def demo_flights(duration_s: float) -> tuple[FlightConfig, ...]:
     )
 
 
+# Short sequences as the UG2+ challenge release has them (MMAUD.md: 102 training sequences of
+# about 20 s over four drone types, validation ones of 5-9 s): every type flown near, mid and
+# far on a second day, so that a drone-type classifier meets each type at every range. They
+# sit in a split of their own (`types`), outside the trajectories' held-out-type split.
+SHORT_FLIGHT_S = 12.0
+SHORT_PLAN = tuple((drone, band) for drone in ("mavic2", "mavic3", "phantom4", "m300") for band in (NEAR, MID, FAR))
+_DAY1_NS = _DAY0_NS + 86_400 * 1_000_000_000
+
+
+def short_flights(duration_s: float) -> tuple[FlightConfig, ...]:
+    """`SHORT_PLAN` as 2023-08-25 flights ten minutes apart from 09:00, each `duration_s` long."""
+    return tuple(
+        FlightConfig(name=f"2023-08-25-{9 + i // 6:02d}-{i % 6 * 10:02d}-00_{drone}", drone=drone, split="types",
+                     duration_s=duration_s, start_ns=_DAY1_NS + i * 600_000_000_000, distance_m=distance,
+                     height_m=height)
+        for i, (drone, (distance, height)) in enumerate(SHORT_PLAN)
+    )
+
+
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
-    """`demo`: nine 40 s flights (`DEMO_PLAN`) at half Mid-360 / quarter Avia row density, so
-    the whole demo pipeline runs in minutes. `full`: real density (19,968 / 24,000 rows), four
+    """`demo`: nine 40 s flights (`DEMO_PLAN`), then twelve 12 s ones (`SHORT_PLAN`, no longer
+    than `duration_s`), at half Mid-360 / quarter Avia row density, so the whole demo pipeline
+    runs in minutes. `full`: real density (19,968 / 24,000 rows), four
     180 s flights, for benchmarks.
 
     At half density the Mid-360 forms a drone cluster only in the near part (hits ~ density x
@@ -192,5 +212,7 @@ def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None
     """
     if preset == Preset.demo:
         lidar = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
-        return WorldConfig(flights=demo_flights(duration_s or 40.0), seed=seed, lidar=lidar)
+        long_s = duration_s or 40.0
+        flights = demo_flights(long_s) + short_flights(min(SHORT_FLIGHT_S, long_s))
+        return WorldConfig(flights=flights, seed=seed, lidar=lidar)
     return WorldConfig(flights=_flights(duration_s or 180.0, (4.0, 24.0), (3.0, 14.0)), seed=seed)
