@@ -1,15 +1,26 @@
 """Drone-type classification from what the sensors show, per frame and per flight.
 
-Features of a frame, from its points near the estimated track and the track itself, over a
-window of +-`window_frames` (so a frame with no hit borrows its neighbours'):
-- LiDAR hits near the track times range^2, Avia and Mid-360 apart: hits ~ beam density x
-  cross-section / range^2, so this is a cross-section proxy (an M300 is ~0.45 m^2, a Mavic
-  ~0.1 m^2);
-- the extent of those hits (the body is 0.2-0.8 m across);
-- radar points near the track (radar cross-section);
-- speed and acceleration of the track (an M300 tops out near 5 m/s, a Mavic near 10 m/s).
-A small MLP (standardised features -> classes) is trained on the training flights' frames;
-a flight's class is the one with the largest mean log-probability over its frames, its
+Features of a frame, from the points near the estimated track (no ground truth) and the
+track itself, pooled over +-`window_frames` frames (so a frame with no hit borrows its
+neighbours'):
+- per LiDAR (Avia, Mid-360) the rate c of the hit model hits ~ Poisson(c / range^2), c =
+  beam density x cross-section (MMAUD.md): a maximum-likelihood estimate over the window's
+  frames that saw the drone, truncated below at the fewest hits that reach the shards (one
+  Avia point, a Mid-360 cluster) and censored above where the shard's point padding filled.
+  Conditioning on detection takes the field of view out (a frame outside it has no hit and
+  says nothing) and the truncation takes the range out (far frames that did see the drone saw
+  the few points their range allows), so the feature is the type's, not where it flew;
+- the spread of those points, vertical and horizontal (pooled within-frame std, per sensor:
+  the two LiDARs sample at different instants); a uniform body of size a gives a / sqrt(12)
+  whatever the number of hits;
+- radar points near the track per frame, and speed / acceleration of the track (an M300
+  tops out near 5 m/s, a Mavic near 10 m/s).
+Windows without the evidence a feature needs give NaN, which the model reads as the training
+mean, beside an indicator per LiDAR of whether it saw the drone in the window at all (a large
+drone is seen farther out: that much is the type's).
+
+A small MLP (standardised features -> classes) is trained on the training flights' frames; a
+flight's class is the one with the largest mean log-probability over its frames, its
 confidence that class's share of the softmax over those means.
 """
 
@@ -29,62 +40,164 @@ from pipeline.evidence import candidate_track
 from pipeline.metrics import wilson_interval
 from pipeline.records import ClassificationScores
 
-FEATURE_NAMES = ("log_avia_hits_r2", "log_mid360_hits_r2", "lidar_extent_m", "log_radar_hits_r2", "speed_mps",
-                 "speed_p90_mps", "accel_mps2")  # no range: the type is not where it flies
+FEATURE_NAMES = ("log_avia_rate", "log_mid360_rate", "vertical_spread_m", "horizontal_spread_m",
+                 "avia_unseen", "mid360_unseen", "radar_hits_per_frame", "speed_mps", "speed_p90_mps",
+                 "accel_mps2")  # no range: not the type's
 NEAR_M = 1.5  # points within this of the track belong to the drone
+RATE_GRID = np.linspace(np.log(1.0), np.log(1e5), 241)  # log c, steps of 4.9 %
+
+
+@dataclass(frozen=True)
+class SensorHits:
+    """One LiDAR's hits near the track, per frame."""
+
+    hits: np.ndarray  # (T,) int
+    censored: np.ndarray  # (T,) bool: the padding filled, the true count is at least `hits`
+    min_hits: int  # fewer hits than this never reach the shards
+
+
+def _window_sum(x: np.ndarray, w: int) -> np.ndarray:
+    """Sums over rows k-w..k+w (clipped at the ends) of a (T, ...) array."""
+    c = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
+    k = np.arange(len(x))
+    return c[np.minimum(k + w + 1, len(x))] - c[np.maximum(k - w, 0)]
+
+
+def _log_at_least(k: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """log P(Poisson(lam) >= k) (k >= 1): the regularised lower incomplete gamma function."""
+    p = torch.special.gammainc(torch.as_tensor(k, dtype=torch.float64), torch.as_tensor(lam, dtype=torch.float64))
+    return torch.log(p.clamp(min=1e-300)).numpy()
+
+
+def log_rate(sensor: SensorHits, range_m: np.ndarray, window_frames: int) -> np.ndarray:
+    """(T,) maximum-likelihood log c of hits ~ Poisson(c / range^2) over each frame's window,
+    given that the frame saw the drone (>= min_hits); NaN where no frame of the window did."""
+    seen = sensor.hits >= max(sensor.min_hits, 1)
+    lam = np.exp(RATE_GRID)[None, :] / np.maximum(range_m, 1.0)[:, None] ** 2  # (T, G)
+    h = np.maximum(sensor.hits, 1)[:, None].astype(np.float64)
+    floor = _log_at_least(np.full_like(lam, max(sensor.min_hits, 1)), lam)
+    exact = h * np.log(lam) - lam - torch.lgamma(torch.as_tensor(h + 1.0)).numpy()
+    at_least = _log_at_least(h + np.zeros_like(lam), lam)
+    ll = np.where(sensor.censored[:, None], at_least, exact) - floor
+    ll = np.where(seen[:, None], ll, 0.0)
+    total = _window_sum(ll, window_frames)
+    best = np.argmax(total, axis=1)
+    # a parabola through the best grid point and its neighbours: resolution finer than the grid
+    inner = np.clip(best, 1, len(RATE_GRID) - 2)
+    rows = np.arange(len(total))
+    y0, y1, y2 = total[rows, inner - 1], total[rows, inner], total[rows, inner + 1]
+    curvature = y0 - 2 * y1 + y2
+    shift = np.where((best == inner) & (curvature < 0), 0.5 * (y0 - y2) / np.where(curvature < 0, curvature, -1.0),
+                     0.0)
+    step = RATE_GRID[1] - RATE_GRID[0]
+    estimate = RATE_GRID[best] + np.clip(shift, -0.5, 0.5) * step
+    return np.where(_window_sum(seen.astype(np.float64), window_frames) > 0, estimate, np.nan)
+
+
+def _spread(sum_sq: np.ndarray, dof: np.ndarray, window_frames: int) -> np.ndarray:
+    ss, n = _window_sum(sum_sq, window_frames), _window_sum(dof, window_frames)
+    return np.where(n > 0, np.sqrt(ss / np.maximum(n, 1)), np.nan)
 
 
 def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray, velocity_mps: np.ndarray,
-                   stamps_ns: np.ndarray, window_frames: int) -> np.ndarray:
+                   stamps_ns: np.ndarray, params: ClassifierParams) -> np.ndarray:
     """(T, len(FEATURE_NAMES)) features of one flight's frames (rows in time order)."""
-    n = len(rows)
-    avia, mid, extent, radar = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-    rng = np.linalg.norm(position_m, axis=1)
+    n, w = len(rows), params.window_frames
+    pad = batch.lidar.shape[1]
+    hits = {"avia": np.zeros(n, np.int64), "mid360": np.zeros(n, np.int64)}
+    censored = np.zeros(n, bool)
+    sum_sq_z, sum_sq_h, dof, radar = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     for k, i in enumerate(rows):
         count = int(batch.lidar_mask[i].sum())
         n_avia = int(batch.lidar_avia_count[i])
+        censored[k] = count >= pad
         pts = batch.lidar[i, :count].numpy().astype(np.float64)
         near = np.linalg.norm(pts - position_m[k], axis=1) <= NEAR_M
-        avia[k], mid[k] = near[:n_avia].sum(), near[n_avia:].sum()
-        if near.sum() >= 2:
-            extent[k] = float(np.linalg.norm(pts[near].max(0) - pts[near].min(0)))
+        for name, own in (("avia", pts[:n_avia][near[:n_avia]]), ("mid360", pts[n_avia:][near[n_avia:]])):
+            hits[name][k] = len(own)
+            if len(own) >= 2:
+                dev = own - own.mean(axis=0)
+                sum_sq_z[k] += float((dev[:, 2] ** 2).sum())
+                sum_sq_h[k] += float((dev[:, :2] ** 2).sum()) / 2
+                dof[k] += len(own) - 1
         r_count = int(batch.radar_mask[i].sum())
         rp = batch.radar[i, :r_count].numpy().astype(np.float64)
         radar[k] = (np.linalg.norm(rp - position_m[k], axis=1) <= NEAR_M).sum()
+    range_m = np.linalg.norm(position_m, axis=1)
+    rates = [log_rate(SensorHits(hits["avia"], censored, 1), range_m, w),
+             log_rate(SensorHits(hits["mid360"], censored, params.mid360_min_hits), range_m, w)]
     speed = np.linalg.norm(velocity_mps, axis=1)
     dt = np.maximum(np.diff(stamps_ns) / 1e9, 1e-3)
     accel = np.concatenate([[0.0], np.linalg.norm(np.diff(velocity_mps, axis=0), axis=1) / dt])
-    r2 = np.maximum(rng, 1.0) ** 2
 
     def windowed(x: np.ndarray, fn) -> np.ndarray:
-        return np.array([fn(x[max(0, k - window_frames): k + window_frames + 1]) for k in range(n)])
+        return np.array([fn(x[max(0, k - w): k + w + 1]) for k in range(n)])
 
     return np.stack([
-        np.log1p(windowed(avia * r2, np.mean)), np.log1p(windowed(mid * r2, np.mean)), windowed(extent, np.max),
-        np.log1p(windowed(radar * r2, np.mean)), windowed(speed, np.median),
-        windowed(speed, lambda x: np.percentile(x, 90)), windowed(accel, np.median),
+        *rates, _spread(sum_sq_z, dof, w), _spread(sum_sq_h, dof, w), *(np.isnan(r).astype(np.float64) for r in rates),
+        _window_sum(radar, w) / _window_sum(np.ones(n), w),
+        windowed(speed, np.median), windowed(speed, lambda x: np.percentile(x, 90)), windowed(accel, np.median),
     ], axis=1)
 
 
 class TypeClassifier(nn.Module):
-    """Standardised frame features -> drone-type logits."""
+    """Standardised frame features -> drone-type logits, divided by a temperature fitted on
+    held-out flights (dividing never changes a frame's or a flight's argmax)."""
 
     feature_mean: torch.Tensor
     feature_std: torch.Tensor
+    temperature: torch.Tensor
 
     def __init__(self, classes: int, hidden: int) -> None:
         super().__init__()
         self.net = nn.Sequential(nn.Linear(len(FEATURE_NAMES), hidden), nn.ReLU(), nn.Linear(hidden, classes))
         self.register_buffer("feature_mean", torch.zeros(len(FEATURE_NAMES)))
         self.register_buffer("feature_std", torch.ones(len(FEATURE_NAMES)))
+        self.register_buffer("temperature", torch.ones(()))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net((features - self.feature_mean) / self.feature_std)
+        standard = (features - self.feature_mean) / self.feature_std
+        return self.net(torch.nan_to_num(standard, nan=0.0)) / self.temperature  # NaN: the training mean
 
 
-def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams
-                     ) -> tuple[TypeClassifier, list[float]]:
-    """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU)."""
+TEMPERATURES = np.exp(np.linspace(np.log(0.5), np.log(200.0), 121))
+
+
+def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
+    """The temperature (of `TEMPERATURES`) with the lowest cross-entropy of held-out logits."""
+    z = torch.as_tensor(logits, dtype=torch.float64)
+    y = torch.as_tensor(labels, dtype=torch.int64)
+    losses = [float(F.cross_entropy(z / t, y)) for t in TEMPERATURES]
+    return float(TEMPERATURES[int(np.argmin(losses))])
+
+
+def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
+                     flight_index: np.ndarray | None = None) -> tuple[TypeClassifier, list[float]]:
+    """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU).
+
+    With `flight_index` (each frame's flight) and three flights or more, the frames of each
+    flight are scored by a model trained without it, and the temperature that makes those
+    held-out probabilities honest is kept: frames of one flight share its range and look, so
+    a model fitted on them is sure of itself far beyond what it knows about a new flight."""
+    model, losses = _fit(features, labels, classes, params)
+    flights = np.unique(flight_index) if flight_index is not None else np.empty(0)
+    if flight_index is not None and len(flights) >= 3:
+        held_logits, scored = np.zeros((len(labels), classes)), np.zeros(len(labels), bool)
+        for f in flights:
+            out = flight_index == f
+            if len(set(labels[~out].tolist())) < 2:
+                continue  # the others hold one type only: nothing to score this flight with
+            fold, _ = _fit(features[~out], labels[~out], classes, params)
+            with torch.no_grad():
+                held_logits[out] = fold(torch.as_tensor(features[out], dtype=torch.float32)).numpy()
+            scored |= out
+        if scored.any():
+            model.temperature.fill_(fit_temperature(held_logits[scored], labels[scored]))
+    return model, losses
+
+
+def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams
+         ) -> tuple[TypeClassifier, list[float]]:
     if len(set(labels.tolist())) < 2:
         raise InputError("the classifier's training flights hold fewer than two drone types; list flights of "
                          "every type under params train.variants.<name>.classifier.train_flights")
@@ -92,8 +205,10 @@ def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, par
     model = TypeClassifier(classes, params.hidden_size)
     x = torch.as_tensor(features, dtype=torch.float32)
     y = torch.as_tensor(labels, dtype=torch.int64)
-    model.feature_mean.copy_(x.mean(0))
-    model.feature_std.copy_(x.std(0) + 1e-3)
+    mean = x.nanmean(0)
+    model.feature_mean.copy_(torch.nan_to_num(mean, nan=0.0))
+    std = torch.nan_to_num(torch.sqrt(((x - mean) ** 2).nanmean(0)), nan=0.0)
+    model.feature_std.copy_(torch.where(std > 1e-6, std, 1.0))  # constant in training: no scale to learn
     counts = torch.bincount(y, minlength=classes).float().clamp(min=1)
     weight = counts.sum() / (classes * counts)
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate, weight_decay=params.weight_decay)
@@ -148,8 +263,7 @@ def flight_features(batch: SampleBatch, rows: np.ndarray, prior_m: np.ndarray, p
                     ) -> np.ndarray:
     """Features of one flight's frames, along its classical track (no ground truth used)."""
     track = candidate_track(batch, rows, prior_m, params.track, causal=False)
-    return frame_features(batch, rows, track.position_m, track.velocity_mps, batch.stamp_ns[rows],
-                          params.window_frames)
+    return frame_features(batch, rows, track.position_m, track.velocity_mps, batch.stamp_ns[rows], params)
 
 
 def classify_flights(model: TypeClassifier, batch: SampleBatch, flights: dict[str, np.ndarray], prior_m: np.ndarray,
@@ -170,9 +284,16 @@ def matching_flights(sequences: dict[str, np.ndarray], drones: dict[str, str | N
             if any(fnmatch.fnmatch(name, p) or drones.get(name) == p for p in patterns)}
 
 
-def training_set(batch: SampleBatch, prior_m: np.ndarray, params: ClassifierParams
-                 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Frame features and labels of the training flights (those of a listed class), and their names."""
+@dataclass(frozen=True)
+class TrainingSet:
+    features: np.ndarray  # (N, len(FEATURE_NAMES))
+    labels: np.ndarray  # (N,) index into the classes
+    flight_index: np.ndarray  # (N,) index into `flights`
+    flights: list[str]
+
+
+def training_set(batch: SampleBatch, prior_m: np.ndarray, params: ClassifierParams) -> TrainingSet:
+    """Frame features and labels of the training flights (those of a listed class)."""
     flights = matching_flights(sequences_of(batch), flight_drones(batch), params.train_flights)
     xs, ys, used = [], [], []
     for name, rows in flights.items():
@@ -185,7 +306,8 @@ def training_set(batch: SampleBatch, prior_m: np.ndarray, params: ClassifierPara
     if not xs:
         raise InputError(f"no training flight for the classifier matches {params.train_flights}; check params "
                          "train.variants.<name>.classifier.train_flights")
-    return np.concatenate(xs), np.concatenate(ys), used
+    index = np.concatenate([np.full(len(x), k) for k, x in enumerate(xs)])
+    return TrainingSet(np.concatenate(xs), np.concatenate(ys), index, used)
 
 
 def flight_drones(batch: SampleBatch) -> dict[str, str | None]:

@@ -299,7 +299,10 @@ class ClassifierParams:
     train_flights: list[str] = field(default_factory=list)  # sequence names or globs
     test_flights: list[str] = field(default_factory=list)  # scored by `score`
     classes: list[str] = field(default_factory=lambda: ["mavic2", "mavic3", "phantom4", "m300"])
-    window_frames: int = 10  # features over +- this many frames
+    # features over +- this many frames (10 s at 10 Hz; of 20 / 50 / 100, the best in
+    # leave-one-flight-out on the demo's training flights: 9 / 9 / 10 of 12 flights)
+    window_frames: int = 100
+    mid360_min_hits: int = 3  # fewer Mid-360 hits never reach the shards; `train` sets it from theirs
     hidden_size: int = 32
     epochs: int = 60
     batch_size: int = 128

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +32,17 @@ class _TrainedClassifier:
     best_epoch: int
 
 
+def shard_facts(params: ClassifierParams, shards_dir: Path) -> ClassifierParams:
+    """The classifier's view of how the shards were cut: no Mid-360 cluster smaller than the
+    clustering's HDBSCAN min_cluster_size reaches them (the hit model's truncation)."""
+    size = read_manifest(shards_dir).params.get("hdbscan", {}).get("min_cluster_size")
+    return replace(params, mid360_min_hits=int(size)) if size else params
+
+
 def _train_classifier(shards_dir: Path, prior_m: np.ndarray, params: ClassifierParams) -> _TrainedClassifier:
     """The drone-type classifier on its training flights, from any split."""
-    features, labels, _ = training_set(load_all(shards_dir), prior_m, params)
-    model, losses = train_classifier(features, labels, len(params.classes), params)
+    data = training_set(load_all(shards_dir), prior_m, params)
+    model, losses = train_classifier(data.features, data.labels, len(params.classes), params, data.flight_index)
     curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
              for k, loss in enumerate(losses)]
     return _TrainedClassifier(model, curve, len(curve))
@@ -79,8 +86,9 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, wo
         prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
         class_ids = None
         if variant.classifier is not None:
-            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(shards_dir, prior,
-                                                                                       variant.classifier)
+            classifier = shard_facts(variant.classifier, shards_dir)
+            variant = replace(variant, classifier=classifier)  # saved with the model
+            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(shards_dir, prior, classifier)
             everything = load_all(shards_dir)
             class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
                          if d is not None}
