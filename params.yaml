@@ -97,6 +97,7 @@ score:
            init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
+  classifier_flights: null  # null: the classifier's own test flights (scripts/replicate.sh scores '*')
 
 predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
   method: fusion_nll:smoother

@@ -395,6 +395,9 @@ class ScoreParams:
     kalman: KalmanParams = field(default_factory=KalmanParams)
     smoother: SmootherParams = field(default_factory=SmootherParams)
     bootstrap: BootstrapParams = field(default_factory=BootstrapParams)
+    # the flights (names or globs) the drone-type classifier is scored on; null: its own test
+    # flights. ['*'] on shards of recordings it never saw, e.g. another seed of the world
+    classifier_flights: list[str] | None = None
 
 
 @dataclass(frozen=True)

@@ -233,6 +233,9 @@ def score(
     metrics: Annotated[Path | None, typer.Option(help="metrics JSON (e.g. metrics/score.json).")] = None,
     report: Annotated[Path | None, typer.Option(help="Markdown tables (e.g. metrics/score.md).")] = None,
     plots_dir: Annotated[Path | None, typer.Option(help="PNG plots (default OUT_DIR/plots).")] = None,
+    classifier_flights: Annotated[list[str] | None, typer.Option(
+        help="Score the drone-type classifier on these flights (names or globs, repeatable; default: params "
+             "score.classifier_flights, else its own test flights), e.g. '*' on recordings it never saw.")] = None,
     params: ParamsOption = None,
 ) -> None:
     """Score every variant and the Kalman baseline on the test split; tables, plots, CSV."""
@@ -240,8 +243,9 @@ def score(
     from stages.params import load_section
     from stages.report import render_report
 
-    summary = _run(lambda: stage.run(load_section(params, "score"), shards_dir, models_dir, out_dir,
-                                     metrics_path=metrics, report_path=report, plots_dir=plots_dir))
+    summary = _run(lambda: stage.run(load_section(params, "score", classifier_flights=classifier_flights or None),
+                                     shards_dir, models_dir, out_dir, metrics_path=metrics, report_path=report,
+                                     plots_dir=plots_dir))
     OUT.print(render_report(summary))
 
 

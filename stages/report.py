@@ -138,7 +138,7 @@ def _classification(summary: ScoreSummary) -> list[str]:
     f_lo, f_hi = c.frame_accuracy_ci95
     above = f_lo > max(c.chance_accuracy, c.majority_frame_share)
     lines = ["## Drone-type classification (held-out flights, every type on both sides)", "",
-             f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} other "
+             f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} "
              f"flights. Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson); frame accuracy "
              f"{c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
              f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
@@ -146,9 +146,9 @@ def _classification(summary: ScoreSummary) -> list[str]:
                 "**The frame accuracy is not above both chance levels.**"), "",
              "| flight | type | predicted | confidence |", "|---|---|---|---|"]
     lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} |" for f, t in c.test_flights.items()]
-    lines += ["", "Frames (rows: true type, columns: predicted):", "",
-              "| | " + " | ".join(c.classes) + " |", "|---|" + "---|" * len(c.classes)]
-    lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c.classes,
-                                                                                       c.confusion_frames,
-                                                                                       strict=True)]
+    for what, confusion in (("Flights", c.confusion_flights), ("Frames", c.confusion_frames)):
+        lines += ["", f"{what} (rows: true type, columns: predicted):", "",
+                  "| | " + " | ".join(c.classes) + " |", "|---|" + "---|" * len(c.classes)]
+        lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |"
+                  for name, row in zip(c.classes, confusion, strict=True)]
     return lines

@@ -8,6 +8,7 @@ the UG2+ submission CSV.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -79,11 +80,12 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
 
 
 def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) -> ClassificationScores:
-    """The classifier on its held-out flights, which may sit in any split."""
+    """The classifier on its held-out flights (or `params.classifier_flights`), in any split."""
     assert isinstance(classifier.model, TypeClassifier)
     prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
-    return score_classification(classifier.model, load_all(shards_dir), prior, classifier_params(classifier.record),
-                                params.bootstrap)
+    own = classifier_params(classifier.record)
+    flights = own if params.classifier_flights is None else replace(own, test_flights=params.classifier_flights)
+    return score_classification(classifier.model, load_all(shards_dir), prior, flights, params.bootstrap)
 
 
 def _best(summary: ScoreSummary, kind: str, causal: bool) -> str:

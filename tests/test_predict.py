@@ -17,6 +17,7 @@ from pipeline.config import (
     Compression,
     ExtractParams,
     FilterParams,
+    HdbscanParams,
     PredictParams,
     Preset,
     ScoreParams,
@@ -25,6 +26,7 @@ from pipeline.config import (
 from pipeline.dataset import sequences_of
 from pipeline.synth.config import NEAR, preset_config
 from stages import cluster, extract, predict, synth
+from stages import score as score_stage
 from stages import train as train_stage
 from stages.estimators import classifier_params, load_variants, training_prior, trajectory_methods
 from stages.formats.shards import load_all, load_split
@@ -133,3 +135,7 @@ def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights
           f"{scores.frame_accuracy_ci95}")
     assert scores.frame_accuracy_ci95[0] > scores.chance_accuracy
     assert scores.predicted == scores.test_flights
+    # score can take it to other flights (recordings it never saw): here all four
+    everything = score_stage._classification(classifier, two_types, ScoreParams(classifier_flights=["*"]))
+    assert sorted(everything.test_flights) == sorted(set(load_all(two_types).sequence.tolist()))
+    assert classifier_params(classifier.record).mid360_min_hits == HdbscanParams().min_cluster_size
