@@ -227,6 +227,23 @@ def test_m300_is_larger_and_slower_in_flight():
     assert speeds["m300"] < min(speeds["mavic2"], speeds["mavic3"])
 
 
+def test_the_short_flights_leave_the_long_ones_as_they_were_and_cover_every_range_per_type():
+    """Appending flights must not move the earlier ones (their seeds go by flight index), so the
+    trajectory figures stay comparable across world versions; each type is flown near, mid, far."""
+    world = preset_config(Preset.demo, seed=0)
+    long_only = replace(world, flights=world.flights[:9])
+    for i in (0, 8):
+        a, b = FlightSim(world, i), FlightSim(long_only, i)
+        first_a, first_b = next(a.frames("avia")), next(b.frames("avia"))
+        assert np.array_equal(first_a.xyz, first_b.xyz)
+        t_s = np.linspace(0, 40, 50)
+        assert np.array_equal(a.trajectory.position(t_s), b.trajectory.position(t_s))
+    short = [f for f in world.flights if f.split == "types"]
+    assert {f.duration_s for f in short} == {12.0}
+    for drone in ("mavic2", "mavic3", "phantom4", "m300"):
+        assert len({f.distance_m for f in short if f.drone == drone}) == 3
+
+
 def test_full_preset_has_real_density():
     world = preset_config(Preset.full)
     assert world.lidar.mid360_rows == 19968 and world.lidar.avia_rows == 24000
