@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import argparse
 import bz2
+import functools
 import shutil
 import subprocess
 import tempfile
 import textwrap
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +81,7 @@ def raw_chunk_bound(bag: Path) -> float:
     return time.perf_counter() - start
 
 
+@functools.cache  # parts c and e read the same bag
 def raw_chunks(bag: Path) -> list[bytes]:
     return [data for _, data in chunk_records(bag)]
 
@@ -143,13 +144,9 @@ def main() -> None:
                                                         lambda: bz2_in_processes(compressed, 2))
         results["c_bz2_workers"] = interleaved(lambda: run_extract(bags["bz2"], 1), lambda: run_extract(bags["bz2"], 2))
     # (d) memory: 4x longer bag, same code, fresh processes
-    code = ("from pathlib import Path; import tempfile; from pipeline.config import ExtractParams; "
-            "from stages import extract; "
-            "extract.run(ExtractParams(workers=1), [Path({!r})], Path(tempfile.mkdtemp(dir={!r})), quiet=True)")
     if "d" in parts:
         short, long = full_density_bag(s / 2, "none"), full_density_bag(2 * s, "none")
-        rss_short = child_peak_rss_mb(code.format(str(short), str(OUT)))
-        rss_long = child_peak_rss_mb(code.format(str(long), str(OUT)))
+        rss_short, rss_long = extract_peak_rss_mb(short), extract_peak_rss_mb(long)
         results["d_peak_rss"] = {"short_s": s / 2, "long_s": 2 * s, "short_mb": round(rss_short, 1),
                                  "long_mb": round(rss_long, 1), "ratio": round(rss_long / rss_short, 3)}
     # (e) bz2 against the stdlib bound
@@ -157,13 +154,9 @@ def main() -> None:
         bag = sensor_bag(bags["bz2"])
         raw_bytes = sensor_bag(bags["none"]).stat().st_size
         # interleaved, best of three each: the noise here only ever adds time
-        runs: dict[str, list[float]] = {"bound": [], "ours": [], "ours_stdlib": []}
-        for _ in range(3):
-            runs["bound"].append(raw_chunk_bound(bag))
-            runs["ours"].append(run_extract(bags["bz2"], 1))
-            with stdlib_bz2_only():
-                runs["ours_stdlib"].append(run_extract(bags["bz2"], 1))
-        bound, ours, ours_stdlib = (min(runs[k]) for k in ("bound", "ours", "ours_stdlib"))
+        runs = [(raw_chunk_bound(bag), run_extract(bags["bz2"], 1), run_extract_stdlib_bz2(bags["bz2"]))
+                for _ in range(3)]
+        bound, ours, ours_stdlib = map(min, zip(*runs, strict=True))
         results["e_bz2"] = {"bag_mb": round(bag.stat().st_size / 1e6, 1), "uncompressed_mb": round(raw_bytes / 1e6, 1),
                             "bz2_ratio": round(raw_bytes / bag.stat().st_size, 2), **bz2_rates(bag),
                             "stdlib_bound_s": round(bound, 2), "extract_s": round(ours, 2),
@@ -189,21 +182,32 @@ def main() -> None:
             for p in sorted(bags["bz2"].glob("*.bag")):
                 for copy in range(4):
                     shutil.copy(p, many / p.name.replace("mavic3", f"mavic3-{copy}"))
-        one = child_peak_rss_mb(code.format(str(bags["bz2"]), str(OUT)))
-        four = child_peak_rss_mb(code.format(str(many), str(OUT)))
+        one, four = extract_peak_rss_mb(bags["bz2"]), extract_peak_rss_mb(many)
         results["g_peak_rss_bags"] = {"one_bag_mb": round(one, 1), "four_bags_mb": round(four, 1),
                                       "ratio": round(four / one, 3)}
     report(results, OUT / "bench_extract.json")
 
 
-@contextmanager
-def stdlib_bz2_only():
-    """Extract as it runs where indexed_bzip2 is not installed (workers=1 decodes in this process)."""
+def run_extract_stdlib_bz2(bag_dir: Path) -> float:
+    """`run_extract` with one worker as it runs where indexed_bzip2 is not installed (workers=1
+    decodes in this process)."""
     saved, chunk_codec.indexed_bzip2 = chunk_codec.indexed_bzip2, None
     try:
-        yield
+        return run_extract(bag_dir, 1)
     finally:
         chunk_codec.indexed_bzip2 = saved
+
+
+def extract_peak_rss_mb(bag_dir: Path) -> float:
+    """Peak RSS of a fresh process extracting `bag_dir` with one worker (its output removed after)."""
+    out = Path(tempfile.mkdtemp(dir=OUT))
+    try:
+        return child_peak_rss_mb("from pathlib import Path; from pipeline.config import ExtractParams; "
+                                 "from stages import extract; "
+                                 f"extract.run(ExtractParams(workers=1), [Path({str(bag_dir)!r})], Path({str(out)!r}), "
+                                 "quiet=True)")
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
 
 
 def interleaved(baseline, candidate, pairs: int = 3) -> dict:

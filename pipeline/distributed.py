@@ -56,7 +56,7 @@ def world_from_env(env: Mapping[str, str] = os.environ) -> World:
     """The world torchrun (or `spawn`) describes in the environment; a world of one without it."""
     present = [name for name in RANK_VARIABLES if name in env]
     if not present:
-        return World()
+        return ONE_PROCESS
     where = "environment " + ", ".join(f"{name}={env[name]!r}" for name in present)
     if len(present) < len(RANK_VARIABLES):
         raise ConfigError(f"{where}: {', '.join(RANK_VARIABLES)} must be set together; launch with torchrun "
@@ -138,15 +138,6 @@ def sum_floats(values: tuple[float, ...], world: World) -> tuple[float, ...]:
     summed = torch.tensor(values, dtype=torch.float64, device=_collective_device())
     dist.all_reduce(summed)
     return tuple(summed.tolist())
-
-
-def broadcast_float(value: float, world: World) -> float:
-    """Rank 0's `value` on every rank (float64: exact), so that decisions made from it agree."""
-    if not world.distributed:
-        return value
-    sent = torch.tensor([value], dtype=torch.float64, device=_collective_device())
-    dist.broadcast(sent, src=0)
-    return float(sent.item())
 
 
 def broadcast_object(value: T, world: World) -> T:

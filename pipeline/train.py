@@ -134,7 +134,7 @@ def _validation_rmse(model: FusionNet, validation: SampleBatch | None, world: Wo
     """RMSE over the whole validation set, scored by rank 0 and sent to every rank, so that all
     ranks keep the same epoch (NaN without validation)."""
     rmse = _rmse(model, validation) if validation is not None and world.is_main else float("nan")
-    return distributed.broadcast_float(rmse, world)
+    return distributed.broadcast_object(rmse, world)
 
 
 class _Distribution(torch.nn.Module):

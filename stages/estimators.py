@@ -126,13 +126,17 @@ class TypedFlight:
         return [self.classes[k] for k in self.result.frame_probabilities.argmax(axis=1)]
 
 
+def classifier_prior(record: ModelRecord) -> np.ndarray:
+    """Where the classifier's tracks start: its training flights' mean position (else the origin)."""
+    return np.asarray(record.prior_m or np.zeros(3), np.float64)
+
+
 def classify(classifier: Trained, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> dict[str, TypedFlight]:
     """Each flight's predicted drone type by a trained classifier variant."""
     assert isinstance(classifier.model, TypeClassifier)
     params = classifier_params(classifier.record)
-    prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
     ids = classifier.record.class_ids or {}
-    results = classify_flights(classifier.model, batch, sequences, prior, params)
+    results = classify_flights(classifier.model, batch, sequences, classifier_prior(classifier.record), params)
     return {name: TypedFlight(params.classes, r, int(ids.get(params.classes[r.flight.index], -1)))
             for name, r in results.items()}
 

@@ -25,7 +25,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
 from pipeline.config import Executor
-from pipeline.errors import ConfigError, PipelineError
+from pipeline.errors import ConfigError
 from stages.progress import LocalTicker, Task, Ticker, drain, make_progress, set_channel, ticked_call
 
 T = TypeVar("T")
@@ -161,8 +161,6 @@ def _ray_result(ray: Any, ref: Any, key: str) -> Any:
         return ray.get(ref)
     except ray.exceptions.RayTaskError as err:
         cause = getattr(err, "cause", None)
-        if isinstance(cause, PipelineError):
-            raise cause from None
         if isinstance(cause, ModuleNotFoundError):
             raise ConfigError(f"{key}: a Ray node cannot import {cause.name!r}: {RAY_HINT}, and mmaud-pipe "
                               "installed there") from None

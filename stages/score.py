@@ -25,6 +25,7 @@ from stages import plots
 from stages.estimators import (
     Trained,
     classifier_params,
+    classifier_prior,
     flight_class_ids,
     load_variants,
     training_prior,
@@ -82,10 +83,10 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
 def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) -> ClassificationScores:
     """The classifier on its held-out flights (or `params.classifier_flights`), in any split."""
     assert isinstance(classifier.model, TypeClassifier)
-    prior = np.asarray(classifier.record.prior_m or np.zeros(3), np.float64)
     own = classifier_params(classifier.record)
     flights = own if params.classifier_flights is None else replace(own, test_flights=params.classifier_flights)
-    return score_classification(classifier.model, load_all(shards_dir), prior, flights, params.bootstrap)
+    return score_classification(classifier.model, load_all(shards_dir), classifier_prior(classifier.record), flights,
+                                params.bootstrap)
 
 
 def _best(summary: ScoreSummary, kind: str, causal: bool) -> str:

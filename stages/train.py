@@ -11,10 +11,10 @@ import numpy as np
 from pipeline import distributed
 from pipeline.classify import TypeClassifier, train_classifier, training_set
 from pipeline.config import ClassifierParams, Variant
-from pipeline.dataset import truth_mean
+from pipeline.dataset import SampleBatch, truth_mean
 from pipeline.distributed import World
 from pipeline.errors import ConfigError
-from pipeline.records import EpochRecord, TrainSummary
+from pipeline.records import EpochRecord, ShardManifest, TrainSummary
 from pipeline.schema import SHARD_MANIFEST
 from pipeline.temporal import TrainedTemporal, train_temporal
 from pipeline.train import Trained, train
@@ -32,16 +32,16 @@ class _TrainedClassifier:
     best_epoch: int
 
 
-def shard_facts(params: ClassifierParams, shards_dir: Path) -> ClassifierParams:
+def shard_facts(params: ClassifierParams, manifest: ShardManifest) -> ClassifierParams:
     """The classifier's view of how the shards were cut: no Mid-360 cluster smaller than the
     clustering's HDBSCAN min_cluster_size reaches them (the hit model's truncation)."""
-    size = read_manifest(shards_dir).params.get("hdbscan", {}).get("min_cluster_size")
+    size = manifest.params.get("hdbscan", {}).get("min_cluster_size")
     return replace(params, mid360_min_hits=int(size)) if size else params
 
 
-def _train_classifier(shards_dir: Path, prior_m: np.ndarray, params: ClassifierParams) -> _TrainedClassifier:
+def _train_classifier(everything: SampleBatch, prior_m: np.ndarray, params: ClassifierParams) -> _TrainedClassifier:
     """The drone-type classifier on its training flights, from any split."""
-    data = training_set(load_all(shards_dir), prior_m, params)
+    data = training_set(everything, prior_m, params)
     model, losses = train_classifier(data.features, data.labels, len(params.classes), params, data.flight_index)
     curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
              for k, loss in enumerate(losses)]
@@ -86,10 +86,10 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, wo
         prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
         class_ids = None
         if variant.classifier is not None:
-            classifier = shard_facts(variant.classifier, shards_dir)
+            classifier = shard_facts(variant.classifier, manifest)
             variant = replace(variant, classifier=classifier)  # saved with the model
-            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(shards_dir, prior, classifier)
             everything = load_all(shards_dir)
+            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(everything, prior, classifier)
             class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
                          if d is not None}
         elif variant.temporal is not None:

@@ -75,7 +75,9 @@ def test_an_unreachable_cluster_is_a_one_line_config_error_in_seconds():
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     with pytest.raises(ConfigError, match=rf"cannot reach the Ray cluster at '127.0.0.1:{port}'.*ray start --head"):
-        executors.check_reachable(f"ray://127.0.0.1:{port}".removeprefix("ray://"))
+        executors.check_reachable(f"127.0.0.1:{port}")
+    with pytest.raises(ConfigError, match=rf"cannot reach the Ray cluster at 'ray://127.0.0.1:{port}'"):
+        executors.check_reachable(f"ray://127.0.0.1:{port}")
     with pytest.raises(ConfigError, match="expected HOST:PORT"):
         executors.check_reachable("headnode")
 

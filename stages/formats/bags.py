@@ -13,7 +13,6 @@ intact part lives in `stages.formats.salvage` and is read through `open_bag(path
 from __future__ import annotations
 
 import heapq
-from collections import Counter
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from rosbags.rosbag2 import Writer as Ros2Writer
 from pipeline.config import BagFormat, Compression
 from pipeline.errors import ConfigError, DamagedError, InputError
 from pipeline.rosmsg import Serialization, normalize_msgtype, typestore
-from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, ros1_record
+from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
 if TYPE_CHECKING:
     from stages.formats.salvage import BagScan
@@ -214,7 +213,6 @@ def _iter_ros1(path: Path, wanted: set[str], start_ns: int | None, stop_ns: int 
         conns = {c.id: c for c in reader.connections if c.topic in wanted}
         entries = [e for e in heapq.merge(*(reader.indexes[i] for i in conns))
                    if (start_ns is None or e.time >= start_ns) and (stop_ns is None or e.time < stop_ns)]
-    left = Counter(e.chunk_pos for e in entries)
     with path.open("rb") as fh:
         window = FileWindow(fh, path.stat().st_size)
 
@@ -225,15 +223,8 @@ def _iter_ros1(path: Path, wanted: set[str], start_ns: int | None, stop_ns: int 
             return decompress_chunk(window.read(data_pos, data_end - data_pos), header.get_string("compression"),
                                     header.get_uint32("size"))
 
-        cache: dict[int, bytes] = {}
-        for entry in entries:
-            raw = cache.get(entry.chunk_pos)
-            if raw is None:
-                raw = cache[entry.chunk_pos] = load(entry.chunk_pos)
+        for entry, raw in zip(entries, load_once([e.chunk_pos for e in entries], load), strict=True):
             yield _ros1_message(raw, entry, conns)
-            left[entry.chunk_pos] -= 1
-            if not left[entry.chunk_pos]:
-                del cache[entry.chunk_pos]
 
 
 def _ros1_message(raw: bytes, entry: IndexData, conns: dict[int, Connection]) -> tuple[str, int, bytes]:

@@ -15,8 +15,10 @@ from __future__ import annotations
 import bz2
 import struct
 import zlib
+from collections import Counter
+from collections.abc import Callable, Iterator
 from io import BytesIO
-from typing import BinaryIO
+from typing import BinaryIO, TypeVar
 
 from rosbags.rosbag1.reader import Header, RecordType
 
@@ -25,9 +27,12 @@ try:  # optional: the faster bz2 decoder (pip install 'mmaud-pipe[fast]')
 except ImportError:  # pragma: no cover - exercised where it is not installed
     indexed_bzip2 = None
 
-ROS1_RECORD_NAMES: dict[int, str] = {RecordType.MSGDATA: "message", RecordType.BAGHEADER: "bag header",
+_ROS1_RECORD_NAMES: dict[int, str] = {RecordType.MSGDATA: "message", RecordType.BAGHEADER: "bag header",
                                      RecordType.IDXDATA: "index data", RecordType.CHUNK: "chunk",
                                      RecordType.CHUNK_INFO: "chunk info", RecordType.CONNECTION: "connection"}
+
+
+K = TypeVar("K")
 
 
 class ChunkDamage(Exception):
@@ -38,7 +43,7 @@ def fast_bz2_available() -> bool:
     return indexed_bzip2 is not None
 
 
-def u32(data: bytes | memoryview, pos: int) -> int:
+def _u32(data: bytes | memoryview, pos: int) -> int:
     return int(struct.unpack_from("<I", data, pos)[0])
 
 
@@ -47,12 +52,12 @@ def ros1_record(buf: bytes | memoryview, pos: int, end: int) -> tuple[Header, in
     against `end`: its header, data start and data end."""
     if pos + 4 > end:
         raise ChunkDamage("a record header length is cut off")
-    header_len = u32(buf, pos)
+    header_len = _u32(buf, pos)
     data_len_at = pos + 4 + header_len
     if data_len_at + 4 > end:
         raise ChunkDamage(f"a record header of {header_len} bytes runs past the end")
     header = Header.read(BytesIO(bytes(buf[pos:data_len_at])))
-    data_len = u32(buf, data_len_at)
+    data_len = _u32(buf, data_len_at)
     data_pos = data_len_at + 4
     if data_pos + data_len > end:
         raise ChunkDamage(f"a record's data of {data_len} bytes runs past the end (truncated)")
@@ -70,16 +75,16 @@ class FileWindow:
         head = self.read(pos, 4) if pos + 4 <= self.size else b""
         if not head:
             raise ChunkDamage("a record header length is cut off")
-        header_len = u32(head, 0)
+        header_len = _u32(head, 0)
         if pos + 8 + header_len > self.size:
             raise ChunkDamage(f"a record header of {header_len:,} bytes runs past the end of the file")
         rest = self.read(pos + 4, header_len + 4)
         header = Header.read(BytesIO(head + rest[:header_len]))
-        data_len = u32(rest, header_len)
+        data_len = _u32(rest, header_len)
         data_pos = pos + 8 + header_len
         if data_pos + data_len > self.size:
             op = header.get("op", b"")
-            name = ROS1_RECORD_NAMES.get(op[0] if len(op) == 1 else -1, "record")
+            name = _ROS1_RECORD_NAMES.get(op[0] if len(op) == 1 else -1, "record")
             raise ChunkDamage(f"a {name} record's data of {data_len:,} bytes runs past the end of the file "
                               "(truncated)")
         return header, data_pos, data_pos + data_len
@@ -149,3 +154,18 @@ def _inflate(data: bytes, compression: str, size: int) -> bytes:
             raise ChunkDamage(f"its zstd frame declares {declared} bytes, the chunk {size}")
         return bytes(zstandard.ZstdDecompressor().stream_reader(BytesIO(data)).read(size + 1))
     raise ChunkDamage(f"unknown chunk compression {compression!r}")
+
+
+def load_once(keys: list[K], load: Callable[[K], bytes]) -> Iterator[bytes]:
+    """`load(key)` for each key in turn, each loaded at its first use and dropped after its last
+    (a chunk decompressed once, however many messages it holds, and not kept longer)."""
+    left = Counter(keys)
+    cache: dict[K, bytes] = {}
+    for key in keys:
+        raw = cache.get(key)
+        if raw is None:
+            raw = cache[key] = load(key)
+        yield raw
+        left[key] -= 1
+        if not left[key]:
+            del cache[key]

@@ -26,7 +26,7 @@ from pipeline.errors import InputError
 from pipeline.records import SalvageReport, TopicSalvage
 from pipeline.rosmsg import Serialization, normalize_msgtype
 from stages.formats.bags import BagSource, TopicInfo, detect_kind
-from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, ros1_record
+from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
 if TYPE_CHECKING:
     from mcap.data_stream import ReadDataStream
@@ -408,7 +408,8 @@ def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_n
                   ) -> Iterator[tuple[str, int, bytes]]:
     """Messages of `topics` from a scan, in the strict readers' order (bag time, then connection
     for ROS1, then file order); each block is decompressed once and dropped after its last message."""
-    wanted = np.array([i for i, t in enumerate(scan.topics) if t in set(topics)], np.int32)
+    wanted_topics = set(topics)
+    wanted = np.array([i for i, t in enumerate(scan.topics) if t in wanted_topics], np.int32)
     keep = np.isin(scan.topic, wanted)
     if start_ns is not None:
         keep &= scan.time_ns >= start_ns
@@ -416,24 +417,14 @@ def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_n
         keep &= scan.time_ns < stop_ns
     idx = np.nonzero(keep)[0]
     order = idx[np.lexsort((idx, scan.conn[idx], scan.time_ns[idx]))]
-    left = np.bincount(scan.block[order], minlength=len(scan.blocks))
     with ExitStack() as stack:
-        handles = [stack.enter_context(f.open("rb")) for f in scan.files]
+        windows = [FileWindow(stack.enter_context(f.open("rb")), f.stat().st_size) for f in scan.files]
 
         def load(b: int) -> bytes:
             block = scan.blocks[b]
-            window = FileWindow(handles[block.file], block.data_pos + block.data_size)
-            return decompress_chunk(window.read(block.data_pos, block.data_size), block.compression, block.size,
-                                    block.crc)
+            return decompress_chunk(windows[block.file].read(block.data_pos, block.data_size), block.compression,
+                                    block.size, block.crc)
 
-        cache: dict[int, bytes] = {}
-        for i in order:
-            b = int(scan.block[i])
-            raw = cache.get(b)
-            if raw is None:
-                raw = cache[b] = load(b)
+        for i, raw in zip(order, load_once([int(b) for b in scan.block[order]], load), strict=True):
             at = int(scan.offset[i])
             yield scan.topics[scan.topic[i]], int(scan.time_ns[i]), raw[at : at + int(scan.length[i])]
-            left[b] -= 1
-            if not left[b]:
-                del cache[b]
