@@ -10,7 +10,6 @@ The main process holds one sequence's points at a time, however many sequences t
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -48,6 +47,7 @@ from stages.formats.atomic import (
     disk_full_as_error,
     output_lock,
     remove,
+    scratch_beside,
     sha256_file,
     write_json,
 )
@@ -146,8 +146,7 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
     torch.set_num_threads(1)
     shards_dir.mkdir(parents=True, exist_ok=True)
     clean_stale_temporaries(shards_dir)
-    with tempfile.TemporaryDirectory(prefix=f"{TMP_PREFIX}spill-", dir=shards_dir) as spill_name:
-        spill_dir = Path(spill_name)
+    with scratch_beside(shards_dir) as spill_dir:
         staged = spill_dir / "staged"  # the new shards and filter, moved into place only once all are written
         tasks = [Task(path.stem, pq.ParquetFile(path).metadata.num_rows, ClusterJob(path, spill_dir, params))
                  for path in files]

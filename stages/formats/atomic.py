@@ -56,6 +56,22 @@ def atomic_path(path: Path, before_replace: Callable[[], None] | None = None) ->
         raise
 
 
+@contextmanager
+def scratch_beside(path: Path) -> Iterator[Path]:
+    """A scratch directory next to `path`, removed afterwards: on the same file system (its files
+    can be renamed into `path`) but not inside it, so a run killed midway leaves an earlier
+    `path` exactly as it was. A killed run's scratch goes with the next run's."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_dead_temporaries(path)
+    scratch = tmp_sibling(path)
+    remove(scratch)
+    scratch.mkdir()
+    try:
+        yield scratch
+    finally:
+        remove(scratch)
+
+
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
