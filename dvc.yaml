@@ -5,21 +5,20 @@ stages:
     deps:
       - pipeline/config.py
       - pipeline/errors.py
+      - pipeline/mapping.py
       - pipeline/records.py
       - pipeline/schema.py
-      - pipeline/typed.py
       - pipeline/synth
-      - pipeline/codec.py
-      - pipeline/rosmsg.py
+      - pipeline/recording/codec.py
+      - pipeline/recording/rosmsg.py
       - stages/cli.py
-      - stages/params.py
-      - stages/progress.py
       - stages/executors.py
       - stages/formats/atomic.py
-      - stages/synth.py
       - stages/formats/bags.py
       - stages/formats/chunks.py
-      - stages/formats/salvage.py
+      - stages/params.py
+      - stages/progress.py
+      - stages/synth.py
     params:
       - synth
     outs:
@@ -31,28 +30,24 @@ stages:
       - data/raw/demo
       - pipeline/config.py
       - pipeline/errors.py
+      - pipeline/mapping.py
+      - pipeline/recording
       - pipeline/records.py
       - pipeline/schema.py
-      - pipeline/typed.py
-      - pipeline/align.py
-      - pipeline/radar.py
-      - pipeline/codec.py
-      - pipeline/rosmsg.py
-      - pipeline/topics.py
       - stages/cli.py
-      - stages/params.py
-      - stages/progress.py
-      - stages/executors.py
-      - stages/formats/atomic.py
-      - stages/extract.py
-      - stages/discover.py
       - stages/decode.py
+      - stages/discover.py
+      - stages/executors.py
+      - stages/extract.py
+      - stages/formats/atomic.py
       - stages/formats/bags.py
-      - stages/formats/chunks.py
-      - stages/formats/salvage.py
       - stages/formats/challenge.py
+      - stages/formats/chunks.py
       - stages/formats/decoded.py
       - stages/formats/extracted.py
+      - stages/formats/salvage.py
+      - stages/params.py
+      - stages/progress.py
     params:
       - extract.topics
       - extract.required
@@ -72,28 +67,28 @@ stages:
     cmd: mmaud-pipe cluster data/extracted data/shards --metrics metrics/cluster.json --quiet
     deps:
       - data/extracted
+      - pipeline/cluster
       - pipeline/config.py
+      - pipeline/dataset.py
       - pipeline/errors.py
+      - pipeline/mapping.py
+      - pipeline/padding.py
       - pipeline/records.py
       - pipeline/schema.py
-      - pipeline/typed.py
-      - pipeline/cluster
-      - pipeline/dataset.py
-      - pipeline/padding.py
-      - pipeline/align.py
-      - pipeline/codec.py
-      - pipeline/rosmsg.py
+      - pipeline/recording/align.py
+      - pipeline/recording/codec.py
+      - pipeline/recording/rosmsg.py
       - stages/cli.py
-      - stages/params.py
-      - stages/progress.py
+      - stages/cluster.py
       - stages/executors.py
       - stages/formats/atomic.py
-      - stages/cluster.py
+      - stages/formats/cluster_filter.py
       - stages/formats/decoded.py
       - stages/formats/extracted.py
-      - stages/formats/filter.py
       - stages/formats/foreground.py
       - stages/formats/shards.py
+      - stages/params.py
+      - stages/progress.py
     params:
       - cluster.lidar_pad
       - cluster.radar_pad
@@ -116,28 +111,23 @@ stages:
       deps:
         - data/shards
         - pipeline/config.py
+        - pipeline/dataset.py
         - pipeline/errors.py
+        - pipeline/learning
+        - pipeline/mapping.py
+        - pipeline/padding.py
         - pipeline/records.py
         - pipeline/schema.py
-        - pipeline/typed.py
-        - pipeline/dataset.py
-        - pipeline/padding.py
-        - pipeline/model.py
-        - pipeline/train.py
-        - pipeline/distributed.py
-        - pipeline/temporal.py
-        - pipeline/evidence.py
-        - pipeline/smoother.py
-        - pipeline/classify.py
-        - pipeline/metrics.py
+        - pipeline/tracking/evidence.py
+        - pipeline/tracking/smoother.py
         - stages/cli.py
-        - stages/params.py
-        - stages/progress.py
         - stages/formats/atomic.py
-        - stages/train.py
-        - stages/plots.py
         - stages/formats/models.py
         - stages/formats/shards.py
+        - stages/params.py
+        - stages/plots.py
+        - stages/progress.py
+        - stages/train.py
       params:
         - train.epochs
         - train.batch_size
@@ -167,34 +157,24 @@ stages:
       - data/models/temporal_causal
       - data/models/drone_type
       - pipeline/config.py
+      - pipeline/dataset.py
       - pipeline/errors.py
+      - pipeline/evaluation
+      - pipeline/learning
+      - pipeline/mapping.py
+      - pipeline/padding.py
       - pipeline/records.py
       - pipeline/schema.py
-      - pipeline/typed.py
-      - pipeline/dataset.py
-      - pipeline/padding.py
-      - pipeline/model.py
-      - pipeline/train.py
-      - pipeline/distributed.py
-      - pipeline/evaluate.py
-      - pipeline/metrics.py
-      - pipeline/postprocess.py
-      - pipeline/baseline.py
-      - pipeline/kalman.py
-      - pipeline/smoother.py
-      - pipeline/evidence.py
-      - pipeline/temporal.py
+      - pipeline/tracking
       - stages/cli.py
-      - stages/params.py
       - stages/formats/atomic.py
-      - stages/score.py
-      - stages/estimators.py
-      - pipeline/classify.py
-      - stages/report.py
-      - stages/plots.py
       - stages/formats/models.py
       - stages/formats/predictions.py
       - stages/formats/shards.py
+      - stages/params.py
+      - stages/plots.py
+      - stages/report.py
+      - stages/score.py
     params:
       - score
     outs:

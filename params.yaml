@@ -88,7 +88,9 @@ train:
                        2023-08-25-09-40-00_mavic3, 2023-08-25-10-10-00_phantom4, 2023-08-25-10-40-00_m300]
 
 score:
-  main: fusion_paper
+  main: fusion_paper  # the paper's fusion (Table 2)
+  loss_ablation: fusion_rmse  # trained with the RMSE loss (Table 3)
+  ablations: [fusion_paper, fusion_token, lidar_only, radar_only]  # the report's attention / modality table
   split: test
   outlier_jump_m: 2.0
   smoothing_window: 5

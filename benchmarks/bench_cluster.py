@@ -20,10 +20,10 @@ from benchmarks.common import OUT, report
 from pipeline.cluster.background import foreground_mask, static_voxels
 from pipeline.cluster.clusters import cluster_frame
 from pipeline.config import BackgroundParams, FusionConfig, HdbscanParams, Preset, TrainParams
-from pipeline.dataset import batch_from_table
+from pipeline.learning.train import train, trainable
 from pipeline.synth.config import preset_config
 from pipeline.synth.world import FlightSim, Source
-from pipeline.train import train, trainable
+from stages.formats.shards import batch_from_table
 
 
 def frames_full_density(n: int) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -39,9 +39,9 @@ def extracted_sequences(count: int, seconds: float) -> Path:
 
 def cluster_peak_rss_mb(extracted: Path) -> float:
     shards = Path(tempfile.mkdtemp(dir=OUT)) / "shards"
-    code = ("from pathlib import Path; from pipeline.config import ClusterParams, FilterParams; "
+    code = ("from pathlib import Path; from pipeline.config import ClusterParams, ClusterFilterParams; "
             "from stages import cluster; "
-            f"cluster.run(ClusterParams(workers=1, filter=FilterParams(epochs=5)), Path({str(extracted)!r}), "
+            f"cluster.run(ClusterParams(workers=1, filter=ClusterFilterParams(epochs=5)), Path({str(extracted)!r}), "
             f"Path({str(shards)!r}), quiet=True)")
     return child_peak_rss_mb(code)
 

@@ -12,8 +12,8 @@ import torch
 
 from benchmarks.common import OUT, report
 from pipeline.config import FusionConfig
-from pipeline.model import FusionNet
-from pipeline.train import trim
+from pipeline.learning.model import FusionNet
+from pipeline.learning.train import trim
 
 
 def batch(b: int, lidar_pad: int = 64, radar_pad: int = 32, seed: int = 0):

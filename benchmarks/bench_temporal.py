@@ -1,4 +1,4 @@
-"""Temporal estimation speed on one CPU core: the robust smoother, the causal filter and the
+"""Temporal estimation speed on one CPU core: the robust smoother, the causal tracker and the
 learned temporal model, in ms per frame over the demo test flights, beside the LiDAR-only
 Kalman baseline timed in the same run.
 
@@ -23,13 +23,13 @@ import torch
 from benchmarks.common import OUT, report
 from pipeline.config import ScoreParams
 from pipeline.dataset import sequences_of
-from pipeline.evaluate import baseline_methods
-from pipeline.evidence import candidate_evidence, candidate_track, network_evidence
-from pipeline.model import has_evidence
-from pipeline.smoother import filter_causal, smooth
-from pipeline.temporal import TemporalNet, flight_inputs, predict_flight
-from pipeline.train import predict_distribution
-from stages.estimators import load_variants, training_prior
+from pipeline.evaluation.evaluate import baseline_methods
+from pipeline.evaluation.methods import load_variants, training_prior
+from pipeline.learning.model import has_evidence
+from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
+from pipeline.learning.train import predict_distribution
+from pipeline.tracking.evidence import candidate_evidence, candidate_track, network_evidence
+from pipeline.tracking.smoother import smooth, track_causal
 from stages.formats.models import load_model
 from stages.formats.shards import load_split
 
@@ -73,7 +73,7 @@ def main() -> None:
 
     def run_filter():
         for s, idx in sequences.items():
-            filter_causal(batch.stamp_ns[idx], prepared[s][0], prepared[s][1], prior, sp)
+            track_causal(batch.stamp_ns[idx], prepared[s][0], prepared[s][1], prior, sp)
 
     results = {"frames": frames,
                "kalman_baseline_ms_per_frame": _best_ms_per_frame(

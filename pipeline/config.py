@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from pipeline import typed
+from pipeline import mapping
 from pipeline.errors import ConfigError
 from pipeline.schema import MODALITIES
 
@@ -104,8 +104,8 @@ class SynthParams:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        for name, mapping in (("topics", self.topics), ("types", self.types)):
-            if bad := sorted(set(mapping) - set(MODALITIES)):
+        for name, by_modality in (("topics", self.topics), ("types", self.types)):
+            if bad := sorted(set(by_modality) - set(MODALITIES)):
                 raise ConfigError(f"{name}: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
         if self.format != BagFormat.ros1 and self.compression != Compression.none:
             raise ConfigError(f"compression {self.compression} applies to ROS1 bags only; use compression none "
@@ -182,7 +182,7 @@ class TrackParams:
 
 
 @dataclass(frozen=True)
-class FilterParams:
+class ClusterFilterParams:
     hidden_size: int = 32
     num_layers: int = 1
     epochs: int = 40
@@ -197,7 +197,7 @@ class ClusterParams:
     background: BackgroundParams = field(default_factory=BackgroundParams)
     hdbscan: HdbscanParams = field(default_factory=HdbscanParams)
     tracks: TrackParams = field(default_factory=TrackParams)
-    filter: FilterParams = field(default_factory=FilterParams)
+    filter: ClusterFilterParams = field(default_factory=ClusterFilterParams)
     lidar_pad: int = 64
     radar_pad: int = 32
     radar_max_range_m: float = 80.0  # range gate: the radar's far ghosts (100-400 m) never reach a shard
@@ -218,9 +218,9 @@ class ClusterParams:
 
 @dataclass(frozen=True)
 class SmootherParams:
-    """The robust smoother over per-frame evidence (`pipeline.smoother`). Measurement noise
-    figures are the sensors' (MMAUD.md, DESIGN.md); the process noise was chosen on the
-    training flights (the synthetic drones manoeuvre hard near the rig), never on a test flight."""
+    """The robust smoother and causal tracker over per-frame evidence (`pipeline.tracking.smoother`).
+    Measurement noise figures are the sensors' (MMAUD.md, DESIGN.md); the process noise trades
+    lag against noise and belongs to the drones' dynamics."""
 
     motion_order: int = 2  # 2: constant velocity (white acceleration); 3: constant acceleration (white jerk)
     process_noise: float = 8.0  # std of the white noise: m/s^2 (order 2) or m/s^3 (order 3)
@@ -276,11 +276,11 @@ class TrainParams:
 
 @dataclass(frozen=True)
 class TemporalConfig:
-    """A sequence model over the frames of a flight (`pipeline.temporal`): per-frame point
+    """A sequence model over the frames of a flight (`pipeline.learning.temporal`): per-frame point
     encoders centred on a classical reference track, a GRU over time, corrections of the
     track's position and velocity per frame."""
 
-    bidirectional: bool = True  # offline; False: causal (a forward GRU over the causal filter's track)
+    bidirectional: bool = True  # offline; False: causal (a forward GRU over the causal tracker's track)
     hidden_size: int = 64
     num_layers: int = 1
     window_frames: int = 48  # training windows (inference runs over whole flights)
@@ -293,14 +293,13 @@ class TemporalConfig:
 
 @dataclass(frozen=True)
 class ClassifierParams:
-    """The drone-type classifier (`pipeline.classify`): trained on held-out-flight splits where
+    """The drone-type classifier (`pipeline.learning.classify`): trained on held-out-flight splits where
     every type appears on both sides (not the trajectories' held-out-type split)."""
 
     train_flights: list[str] = field(default_factory=list)  # sequence names or globs
     test_flights: list[str] = field(default_factory=list)  # scored by `score`
     classes: list[str] = field(default_factory=lambda: ["mavic2", "mavic3", "phantom4", "m300"])
-    # features over +- this many frames (10 s at 10 Hz; of 20 / 50 / 100, the best in
-    # leave-one-flight-out on the demo's training flights: 9 / 9 / 10 of 12 flights)
+    # features over +- this many frames (10 s at 10 Hz; how it was chosen: docs/EVALUATION.md)
     window_frames: int = 100
     mid360_min_hits: int = 3  # fewer Mid-360 hits never reach the shards; `train` sets it from theirs
     hidden_size: int = 32
@@ -334,25 +333,25 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
         raise ConfigError(f"params train.variants: expected a mapping, got {variants!r}")
     if name not in variants:
         raise ConfigError(f"params train.variants: no variant {name!r} (variants: {', '.join(sorted(variants))})")
-    model_keys, train_keys = typed.field_names(FusionConfig), typed.field_names(TrainParams)
+    model_keys, train_keys = mapping.field_names(FusionConfig), mapping.field_names(TrainParams)
     known = (*model_keys, *train_keys, "temporal", "classifier")
     merged: dict[str, tuple[Any, str]] = {}
-    for where, mapping in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
-        if not isinstance(mapping, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {mapping!r}")
-        for key, value in mapping.items():
+    for where, given in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
+        if not isinstance(given, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {given!r}")
+        for key, value in given.items():
             if key not in known:
                 raise ConfigError(f"{where}.{key}: unknown key; known keys: {', '.join(known)}")
             merged[key] = (value, f"{where}.{key}")
-    model = typed.with_changes(FusionConfig(), "params train", ConfigError,
+    model = mapping.with_changes(FusionConfig(), "params train", ConfigError,
                                **{k: v for k, (v, _) in merged.items() if k in model_keys})
-    train = typed.with_changes(TrainParams(), "params train", ConfigError,
+    train = mapping.with_changes(TrainParams(), "params train", ConfigError,
                                **{k: v for k, (v, _) in merged.items() if k in train_keys})
     nested: dict[str, Any] = {}
     for key, cls in (("temporal", TemporalConfig), ("classifier", ClassifierParams)):
         if key in merged:
             value, where = merged[key]
-            nested[key] = typed.build(cls, value, where, ConfigError)
+            nested[key] = mapping.build(cls, value, where, ConfigError)
     return Variant(name, model, train, **nested)
 
 
@@ -361,7 +360,7 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
 
 @dataclass(frozen=True)
 class KalmanParams:
-    """The LiDAR-only baseline tracker (`pipeline.baseline`)."""
+    """The LiDAR-only baseline tracker (`pipeline.tracking.baseline`)."""
 
     accel_noise_mps2: float = 2.0  # white-acceleration process noise
     cluster_noise_m: float = 0.3  # std of a kept Mid-360 cluster centroid
@@ -388,6 +387,9 @@ class BootstrapParams:
 @dataclass(frozen=True)
 class ScoreParams:
     main: str = "fusion_paper"  # the variant of the paper's Table 2
+    loss_ablation: str = "fusion_rmse"  # the variant trained with the RMSE loss (Table 3)
+    # variants compared in the report's ablation table (attention form, modalities)
+    ablations: list[str] = field(default_factory=lambda: ["fusion_paper", "fusion_token", "lidar_only", "radar_only"])
     split: str = "test"
     outlier_jump_m: float = 2.0
     smoothing_window: int = 5
@@ -422,7 +424,7 @@ def section(name: str, values: Any, **overrides: Any) -> Any:
     if values is not None and not isinstance(values, dict):
         raise ConfigError(f"params {name}: expected a mapping, got {values!r}")
     merged = {**(values or {}), **{k: v for k, v in overrides.items() if v is not None}}
-    return typed.build(SECTIONS[name], merged, f"params {name}", ConfigError)
+    return mapping.build(SECTIONS[name], merged, f"params {name}", ConfigError)
 
 
 # Where and how widely work runs: never part of an output.
@@ -432,5 +434,5 @@ RUNTIME_ONLY: tuple[str, ...] = ("workers", "executor", "ray_address")
 def fingerprint(params: Any, ignore: tuple[str, ...] = (*RUNTIME_ONLY, "on_damaged_bag")) -> str:
     """16 hex digits over every value that can change an output (`RUNTIME_ONLY` never does;
     `extract.on_damaged_bag` does not for an intact bag, and salvaged sequences say so)."""
-    content = {k: v for k, v in typed.plain(params).items() if k not in ignore}
+    content = {k: v for k, v in mapping.plain(params).items() if k not in ignore}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,5 +1,5 @@
 """The samples of the shards: padded numpy inputs (what cluster writes) and writable torch
-tensors with padding masks (what train and score read)."""
+tensors with padding masks (what train and score read); `stages.formats.shards` is their codec."""
 
 from __future__ import annotations
 
@@ -8,12 +8,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import torch
 
-from pipeline import typed
-from pipeline.padding import mask
-from pipeline.schema import MAX_CLUSTERS
+from pipeline import mapping
 
 
 @dataclass(frozen=True)
@@ -65,7 +62,7 @@ class SampleBatch:
         return SampleBatch(**picked)
 
 
-TENSOR_FIELDS = frozenset(name for name, hint in typed.hints(SampleBatch).items() if hint is torch.Tensor)
+TENSOR_FIELDS = frozenset(name for name, hint in mapping.hints(SampleBatch).items() if hint is torch.Tensor)
 
 
 def sequences_of(batch: SampleBatch) -> dict[str, np.ndarray]:
@@ -82,40 +79,6 @@ def truth_mean(truth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """The mean ground-truth position of the frames with truth (the constant predictor's
     position, and where a temporal model starts)."""
     return np.asarray(truth_m, np.float64)[np.asarray(valid, bool)].mean(axis=0)
-
-
-def _fixed_binary(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
-    """fixed_size_binary column -> writable float32 array (copy: Arrow buffers are read-only)."""
-    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    width = array.type.byte_width
-    data = np.frombuffer(array.buffers()[1], np.uint8)[array.offset * width : (array.offset + len(array)) * width]
-    return data.view("<f4").reshape(len(array), *shape).copy()
-
-
-def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleBatch:
-    lidar_count = table.column("lidar_count").to_numpy().astype(np.int64)
-    radar_count = table.column("radar_count").to_numpy().astype(np.int64)
-    gt = np.stack([table.column(f"gt_{a}_m").to_numpy() for a in "xyz"], axis=1).astype(np.float32)
-    return SampleBatch(
-        lidar=torch.from_numpy(_fixed_binary(table.column("lidar_points"), (lidar_pad, 3))),
-        lidar_mask=torch.from_numpy(mask(lidar_count, lidar_pad)),
-        lidar_avia_count=torch.from_numpy(table.column("lidar_avia_count").to_numpy().astype(np.int64)),
-        radar=torch.from_numpy(_fixed_binary(table.column("radar_points"), (radar_pad, 3))),
-        radar_mask=torch.from_numpy(mask(radar_count, radar_pad)),
-        radar_doppler=torch.from_numpy(_fixed_binary(table.column("radar_doppler"), (radar_pad,))),
-        radar_age_s=torch.from_numpy(_fixed_binary(table.column("radar_age_s"), (radar_pad,))),
-        target=torch.from_numpy(gt),
-        gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
-        target_velocity=torch.from_numpy(np.stack([table.column(f"gt_v{a}_mps").to_numpy() for a in "xyz"], axis=1)
-                                         .astype(np.float32)),
-        clusters=torch.from_numpy(_fixed_binary(table.column("clusters"), (MAX_CLUSTERS, 4))),
-        cluster_count=torch.from_numpy(table.column("cluster_count").to_numpy().astype(np.int64)),
-        stamp_ns=table.column("stamp_ns").to_numpy().copy(),
-        gt_stamp_ns=table.column("gt_stamp_ns").to_numpy().copy(),
-        sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
-        drone=np.asarray(table.column("drone").to_pylist(), dtype=object),
-        class_id=table.column("class_id").to_numpy().copy(),
-    )
 
 
 def concat(batches: list[SampleBatch]) -> SampleBatch:

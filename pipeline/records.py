@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, TypeVar
 
-from pipeline import typed
+from pipeline import mapping
 from pipeline.errors import FormatError
 
 R = TypeVar("R", bound="Record")
@@ -19,7 +20,7 @@ R = TypeVar("R", bound="Record")
 
 class Record:
     def to_json(self) -> str:
-        return json.dumps(typed.plain(self), indent=2, sort_keys=True) + "\n"
+        return json.dumps(mapping.plain(self), indent=2, sort_keys=True) + "\n"
 
     @classmethod
     def from_json(cls: type[R], text: str, where: str) -> R:
@@ -27,7 +28,7 @@ class Record:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise FormatError(f"{where}: not valid JSON ({err})") from err
-        return typed.build(cls, data, where, FormatError)
+        return mapping.build(cls, data, where, FormatError)
 
 
 # --- synth ------------------------------------------------------------------------------------
@@ -91,7 +92,7 @@ class DecodeCounts(Record):
         counter[modality] = counter.get(modality, 0) + n
 
     def merge(self, other: DecodeCounts) -> None:
-        for name in typed.field_names(DecodeCounts):
+        for name in mapping.field_names(DecodeCounts):
             for modality, n in getattr(other, name).items():
                 self.add(name, modality, n)
 
@@ -322,7 +323,7 @@ class ClusterSummary(Record):
         test = self.filter.get("test")
         quality = (f"precision {test.precision}, recall {test.recall}, F1 {test.f1}" if test else "no test tracks")
         return [f"{self.samples} samples in {self.shards} shards; filter on test: {quality}; "
-                f"overflow {typed.plain(self.overflow)}"]
+                f"overflow {mapping.plain(self.overflow)}"]
 
 
 # --- train ------------------------------------------------------------------------------------
@@ -362,7 +363,7 @@ class TrainSummary(Record):
     world_size: int = 1  # training processes (data parallel)
 
     def lines(self) -> list[str]:
-        final = typed.plain(self.final) if self.final else {}
+        final = mapping.plain(self.final) if self.final else {}
         processes = f" in {self.world_size} processes" if self.world_size > 1 else ""
         return [f"{self.variant}: {self.samples} training samples{processes}, {self.validation_samples} validation "
                 f"samples; kept epoch {self.best_epoch}; last epoch {final}"]
@@ -371,8 +372,22 @@ class TrainSummary(Record):
 # --- score ------------------------------------------------------------------------------------
 
 
+class MethodKind(StrEnum):
+    sanity = "sanity"  # a simple predictor every method must beat
+    baseline = "baseline"  # a classical estimator (no learning)
+    learned = "learned"
+
+
+class Causality(StrEnum):
+    """How much of the future a method sees, as the report labels it."""
+
+    live = "yes"  # neither the method nor its inputs use a future frame: it could run live
+    estimator = "estimator"  # the estimator uses no future frame, but its inputs (the shards) look ahead
+    offline = "no"  # the method itself uses future frames
+
+
 @dataclass(frozen=True)
-class Figures(Record):
+class TrajectoryFigures(Record):
     """One method's figures over one flight or pooled over the test flights."""
 
     position_rmse_m: float
@@ -391,14 +406,25 @@ class Figures(Record):
 
 
 @dataclass(frozen=True)
-class MethodResult(Figures):
+class MethodResult(TrajectoryFigures):
     """`metrics/score.json` methods.<name>: pooled figures and what the method is."""
 
-    kind: str = ""  # sanity, baseline or learned
-    causal: bool = False  # could run live: neither it nor its inputs use a future frame
-    estimator_causal: bool = False  # the estimator uses no future frame of the shards (which may look ahead)
-    velocity_source: str = ""  # state, central_difference, backward_difference or zero
-    description: str = ""
+    kind: MethodKind
+    causal: bool  # could run live: neither it nor its inputs use a future frame
+    estimator_causal: bool  # the estimator uses no future frame of the shards (which may look ahead)
+    velocity_source: str  # state, central_difference, backward_difference or zero
+    description: str
+
+    @property
+    def causality(self) -> Causality:
+        return Causality.live if self.causal else Causality.estimator if self.estimator_causal else Causality.offline
+
+    def in_family(self, family: Causality) -> bool:
+        """live: could run live; estimator: uses no future frame of the shards (live methods
+        included); offline: uses future frames."""
+        if family == Causality.live:
+            return self.causal
+        return self.estimator_causal if family == Causality.estimator else not self.estimator_causal
 
 
 @dataclass(frozen=True)
@@ -453,7 +479,7 @@ class ScoreSummary(Record):
     bootstrap: dict[str, float]
     coverage: Coverage
     methods: dict[str, MethodResult]
-    per_sequence: dict[str, dict[str, Figures]]  # method -> sequence -> figures
+    per_sequence: dict[str, dict[str, TrajectoryFigures]]  # method -> sequence -> figures
     verdict: Verdict
     variants: dict[str, VariantInfo]
     classification: ClassificationScores | None = None

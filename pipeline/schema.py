@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pyarrow as pa
 
 from pipeline.errors import FormatError
@@ -138,8 +140,20 @@ TRAJECTORY_PLOT = "{sequence}-trajectory.png"
 ERROR_PLOT = "{sequence}-error.png"
 
 
+def shard_fixed_columns(lidar_pad: int, radar_pad: int) -> dict[str, tuple[int, ...]]:
+    """The fixed_size_binary columns of a shard: little-endian float32 values of this shape per row."""
+    return {"lidar_points": (lidar_pad, 3), "radar_points": (radar_pad, 3), "radar_doppler": (radar_pad,),
+            "radar_age_s": (radar_pad,),  # seconds since the point first appeared
+            "clusters": (MAX_CLUSTERS, 4)}  # kept centroid xyz + LSTM drone probability
+
+
 def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
     """Points as little-endian float32 in fixed_size_binary: the fastest Parquet read path."""
+    fixed = shard_fixed_columns(lidar_pad, radar_pad)
+
+    def points(name: str) -> pa.Field:
+        return pa.field(name, pa.binary(4 * math.prod(fixed[name])))
+
     return pa.schema([
         pa.field("sequence", pa.string()),
         pa.field("frame_index", pa.int32()),
@@ -149,7 +163,7 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("class_id", pa.int16()),
         pa.field("gt_valid", pa.bool_()),
         pa.field("gt_stamp_ns", pa.int64()),  # the ground truth's own stamp (0 when invalid)
-        pa.field("gt_x_m", pa.float64()),
+        pa.field("gt_x_m", pa.float64()),  # zeros when invalid
         pa.field("gt_y_m", pa.float64()),
         pa.field("gt_z_m", pa.float64()),
         pa.field("gt_vx_mps", pa.float64()),  # truth velocity, NaN where unknown
@@ -157,11 +171,11 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("gt_vz_mps", pa.float64()),
         pa.field("lidar_count", pa.int16()),
         pa.field("lidar_avia_count", pa.int16()),
-        pa.field("lidar_points", pa.binary(lidar_pad * 12)),
+        points("lidar_points"),
         pa.field("radar_count", pa.int16()),
-        pa.field("radar_points", pa.binary(radar_pad * 12)),
-        pa.field("radar_doppler", pa.binary(radar_pad * 4)),
-        pa.field("radar_age_s", pa.binary(radar_pad * 4)),  # float32 seconds since the point first appeared
+        points("radar_points"),
+        points("radar_doppler"),
+        points("radar_age_s"),
         pa.field("cluster_count", pa.int8()),
-        pa.field("clusters", pa.binary(MAX_CLUSTERS * 16)),
+        points("clusters"),
     ])

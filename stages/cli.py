@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from pipeline import typed
+from pipeline import mapping
 from pipeline.config import BagFormat, Compression, Preset
 from pipeline.errors import FormatError, PipelineError
 
@@ -79,7 +79,7 @@ def synth(
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
-    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag."""
+    """Write the synthetic MMAUD process: per flight a sensor bag and a ground-truth bag."""
     from stages import synth as stage
     from stages.params import load_section
 
@@ -102,7 +102,7 @@ def info(
 
     reports = _run(lambda: stage.run(bags, dict(parse_topic_overrides(topic or [])), salvage=salvage))
     if as_json:
-        sys.stdout.write(json.dumps([typed.plain(r) for r in reports], indent=2) + "\n")
+        sys.stdout.write(json.dumps([mapping.plain(r) for r in reports], indent=2) + "\n")
         return
     for r in reports:
         OUT.print(f"[bold]{r.path}[/bold]  {r.format}, compression {r.compression}, "
@@ -210,7 +210,7 @@ def train(
 ) -> None:
     """Train one fusion-model variant on the training split of the shards."""
     from pipeline.config import train_variant
-    from pipeline.distributed import world_from_env
+    from pipeline.learning.distributed import rank_from_env
     from pipeline.records import TrainSummary
     from stages import train as stage
     from stages.params import section_values
@@ -221,7 +221,7 @@ def train(
         return stage.run(chosen, shards_dir, model_dir, quiet=quiet, nproc=nproc)
 
     summary = _run(call)
-    if world_from_env().is_main:  # under torchrun one summary, not one per rank
+    if rank_from_env().is_main:  # under torchrun one summary, not one per rank
         _print(summary)
 
 
@@ -241,12 +241,11 @@ def score(
     """Score every variant and the Kalman baseline on the test split; tables, plots, CSV."""
     from stages import score as stage
     from stages.params import load_section
-    from stages.report import render_report
 
-    summary = _run(lambda: stage.run(load_section(params, "score", classifier_flights=classifier_flights or None),
-                                     shards_dir, models_dir, out_dir, metrics_path=metrics, report_path=report,
-                                     plots_dir=plots_dir))
-    OUT.print(render_report(summary))
+    section = _run(lambda: load_section(params, "score", classifier_flights=classifier_flights or None))
+    summary = _run(lambda: stage.run(section, shards_dir, models_dir, out_dir, metrics_path=metrics,
+                                     report_path=report, plots_dir=plots_dir))
+    OUT.print(stage.report_text(summary, section))
 
 
 @app.command()

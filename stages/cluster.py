@@ -16,19 +16,19 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import typed
+from pipeline import mapping
 from pipeline.cluster.sequence import (
-    FilterResult,
+    ClusterFilterResult,
     SequenceTracks,
-    apply_filter,
+    apply_cluster_filter,
     foreground_clusters,
     label_tracks,
     model_inputs,
     split_of,
     static_background,
-    train_and_score_filter,
+    train_and_score_cluster_filter,
 )
-from pipeline.config import RUNTIME_ONLY, ClusterParams, FilterParams, fingerprint
+from pipeline.config import RUNTIME_ONLY, ClusterFilterParams, ClusterParams, fingerprint
 from pipeline.errors import InputError
 from pipeline.records import (
     ClusterSummary,
@@ -51,8 +51,8 @@ from stages.formats.atomic import (
     sha256_file,
     write_json,
 )
+from stages.formats.cluster_filter import load_cluster_filter, save_cluster_filter
 from stages.formats.extracted import finished_extraction, list_column_frames, read_extracted
-from stages.formats.filter import load_filter, save_filter
 from stages.formats.foreground import CARRIED, Foreground, foreground_file, write_foreground
 from stages.formats.shards import shard_rows, write_manifest, write_shards
 from stages.progress import Task, Ticker
@@ -129,13 +129,13 @@ def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics
 
 
 def _filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams, filter_dir: Path | None
-            ) -> tuple[FilterResult, FilterParams, bool]:
+            ) -> tuple[ClusterFilterResult, ClusterFilterParams, bool]:
     """(result, the filter's params, whether it was trained here)."""
     if filter_dir is None:
-        return train_and_score_filter(sequences, splits, params), params.filter, True
-    model, given = load_filter(filter_dir)
+        return train_and_score_cluster_filter(sequences, splits, params), params.filter, True
+    model, given = load_cluster_filter(filter_dir)
     given = replace(given, keep_threshold=params.filter.keep_threshold)
-    return apply_filter(model, sequences, splits, replace(params, filter=given)), given, False
+    return apply_cluster_filter(model, sequences, splits, replace(params, filter=given)), given, False
 
 
 def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None,
@@ -159,12 +159,12 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
         for s in sequences:
             entries += _write_sequence_shards(s, splits[s.name], result.keep_probability[s.name], spill_dir,
                                               staged, params, overflow)
-        filter_files = save_filter(result.model, staged / FILTER_DIR, filter_params, result.metrics.get("test"))
+        filter_files = save_cluster_filter(result.model, staged / FILTER_DIR, filter_params, result.metrics.get("test"))
         manifest = ShardManifest(
             format=SHARD_FORMAT, format_version=SHARD_VERSION,
             schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
             lidar_pad=params.lidar_pad, radar_pad=params.radar_pad, max_clusters=MAX_CLUSTERS,
-            params=typed.plain(params) | dict.fromkeys(RUNTIME_ONLY), params_hash=fingerprint(params),
+            params=mapping.plain(params) | dict.fromkeys(RUNTIME_ONLY), params_hash=fingerprint(params),
             inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
             shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
             filter=FilterRecord(files=filter_files, metrics=result.metrics, trained=trained))
@@ -175,7 +175,7 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
         write_manifest(shards_dir, manifest, before_replace=lambda: _move_into_place(staged, shards_dir, entries))
     summary = ClusterSummary(
         filter=result.metrics, overflow=overflow,
-        sequences={s.name: SplitSequenceStats(**typed.plain(s.stats), split=splits[s.name]) for s in sequences},
+        sequences={s.name: SplitSequenceStats(**mapping.plain(s.stats), split=splits[s.name]) for s in sequences},
         shards=len(entries), samples=sum(e.rows for e in entries))
     if metrics_path is not None:
         write_json(metrics_path, summary)

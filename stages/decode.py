@@ -2,7 +2,7 @@
 
 A sequence becomes a list of typed jobs (one per bag, or per chunk-aligned time slice of a
 ROS1 bag, or one per challenge folder); each job decodes its messages with
-`pipeline.codec` and spills them (`stages.formats.decoded`). Parts are named in time order,
+`pipeline.recording.codec` and spills them (`stages.formats.decoded`). Parts are named in time order,
 so the aligned output does not depend on how many processes decoded them. A damaged bag that
 salvage mode scanned is read from its scan (`BagScan`), sliced and decoded the same way.
 """
@@ -12,15 +12,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.codec import Cloud, GroundTruthPoint, decode_message
 from pipeline.config import ExtractParams, OnBadMessage
 from pipeline.errors import DecodeError, InputError
+from pipeline.recording.codec import Cloud, GroundTruthPoint, decode_message
+from pipeline.recording.topics import resolve_topics
 from pipeline.records import DecodeCounts
 from pipeline.schema import MODALITIES
-from pipeline.topics import resolve_topics
 from stages.discover import SequenceInput
 from stages.formats import challenge
-from stages.formats.bags import BagSource, open_bag, time_slices
+from stages.formats.bags import BagKind, BagSource, open_bag, time_slices
 from stages.formats.decoded import DecodedWriter
 from stages.formats.salvage import BagScan
 from stages.progress import Task, Ticker
@@ -129,7 +129,7 @@ def bag_tasks(seq: SequenceInput, params: ExtractParams, spill_dir: Path, scans:
     tasks = []
     for b, (path, topic_modality) in enumerate(plan.items()):
         source = sources[path]
-        sliced = source.kind == "ros1" or source.scan is not None
+        sliced = source.kind == BagKind.ros1 or source.scan is not None
         slices = time_slices(source, params.workers) if sliced else [(None, None)]
         total = sum(source.topics[t].count for t in topic_modality)
         for s, (start, stop) in enumerate(slices):

@@ -2,7 +2,7 @@
 
 Per sequence: decode every mapped topic into spill files (ROS1 slices decompress in
 parallel processes), align every reference frame with the nearest frame of each other
-modality (`pipeline.align`), and write `<sequence>.parquet` row group by row group from the
+modality (`pipeline.recording.align`), and write `<sequence>.parquet` row group by row group from the
 memory-mapped spills: memory stays bounded by a row group, not by the bag.
 """
 
@@ -14,17 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.align import (
-    SequenceAlignment,
-    TruthAtStamps,
-    align_sequence,
-    alignment_stats,
-    order_stream,
-    truth_at_stamps,
-)
 from pipeline.config import ExtractParams, OnDamagedBag, fingerprint
 from pipeline.errors import DamagedError, InputError
-from pipeline.radar import repeat_ages_ns
+from pipeline.recording.align import align_sequence, alignment_stats, truth_of_stream
+from pipeline.recording.radar import stream_repeat_ages_ns
 from pipeline.records import (
     DecodeCounts,
     ExtractRunSummary,
@@ -101,7 +94,9 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
             where = f"sequence {seq.name} ({', '.join(map(str, seq.paths))})"
             alignment = align_sequence({m: s.columns["stamp_ns"] for m, s in streams.items()}, params.tolerance_ms,
                                        where)
-            truth = _truth(alignment, streams["gt"], params)
+            gt = streams["gt"]
+            truth = truth_of_stream(alignment.reference_ns, gt.columns["stamp_ns"],
+                                    np.stack([gt.columns[f"{a}_m"] for a in "xyz"], axis=1), params)
             ages = _radar_ages(streams["radar"], params)
             sources = [p.name for p in seq.paths]
             write_extracted(extracted_file(out_dir, seq.name), seq.name, drone, class_id, alignment, truth, ages,
@@ -123,31 +118,14 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
 
 
 def _radar_ages(radar: DecodedStream, params: ExtractParams) -> list[np.ndarray]:
-    """Age of every radar point (by stream row), from exact repeats in stamp order."""
-    n = len(radar)
-    if n == 0:
-        return []
-    order = np.argsort(radar.columns["stamp_ns"], kind="stable")
-    rows = np.arange(n)
+    """Age of every radar point (by stream row), from repeats in stamp order."""
+    rows = np.arange(len(radar))
     xyz, doppler = radar.lists("xyz", rows), radar.lists("doppler", rows)
     xyz_off, dop_off = np.asarray(xyz.offsets), np.asarray(doppler.offsets)
     xyz_v, dop_v = xyz.values.to_numpy(), doppler.values.to_numpy()
     frames = [np.concatenate([xyz_v[xyz_off[r]:xyz_off[r + 1]].reshape(-1, 3),
-                              dop_v[dop_off[r]:dop_off[r + 1]].reshape(-1, 1)], axis=1) for r in order]
-    ages = repeat_ages_ns(radar.columns["stamp_ns"][order], frames, int(params.radar_repeat_window_ms * 1e6))
-    by_row: list[np.ndarray] = [np.zeros(0, np.int64)] * n
-    for r, age in zip(order, ages, strict=True):
-        by_row[int(r)] = age
-    return by_row
-
-
-def _truth(alignment: SequenceAlignment, gt: DecodedStream, params: ExtractParams) -> TruthAtStamps:
-    """The ground truth at every reference stamp (`extract.gt_mode`)."""
-    order = order_stream(gt.columns["stamp_ns"])
-    stamps = gt.columns["stamp_ns"][order.keep]
-    xyz = np.stack([gt.columns[f"{a}_m"][order.keep] for a in "xyz"], axis=1).astype(np.float64)
-    return truth_at_stamps(alignment.reference_ns, stamps, xyz, params.gt_mode, int(params.gt_max_gap_ms * 1e6),
-                           int(params.tolerance_ms.get("gt", 100.0) * 1e6))
+                              dop_v[dop_off[r]:dop_off[r + 1]].reshape(-1, 1)], axis=1) for r in rows]
+    return stream_repeat_ages_ns(radar.columns["stamp_ns"], frames, int(params.radar_repeat_window_ms * 1e6))
 
 
 def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool = False,

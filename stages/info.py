@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline.errors import TopicError
+from pipeline.recording.topics import resolve_topics
 from pipeline.records import BagReport, TopicReport
-from pipeline.topics import resolve_topics
 from stages.formats.bags import open_bag
 from stages.formats.salvage import scan_bag
 

@@ -14,15 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.classify import TypeClassifier
 from pipeline.config import PredictParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import ConfigError, InputError
+from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.learning.classify import TypeClassifier
+from pipeline.learning.variant import TrainedVariant, TypedFlight, classify
 from pipeline.records import PredictedFlight, PredictSummary
 from pipeline.schema import PLOTS_DIR, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
-from stages.estimators import Trained, TypedFlight, classify, load_variants, training_prior, trajectory_methods
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic
+from stages.formats.models import load_variants
 from stages.formats.predictions import read_query_stamps, write_submission_rows
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import trajectory_file, write_trajectory
@@ -72,7 +74,7 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
     return PredictSummary(method=method.name, classifier=params.classifier, flights=flights)
 
 
-def _types(params: PredictParams, variants: list[Trained], batch: SampleBatch, sequences: dict[str, np.ndarray]
+def _types(params: PredictParams, variants: list[TrainedVariant], batch: SampleBatch, sequences: dict[str, np.ndarray]
            ) -> dict[str, TypedFlight]:
     """Each flight's predicted drone type (none without a classifier)."""
     if params.classifier is None:

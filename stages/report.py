@@ -2,27 +2,24 @@
 
 from __future__ import annotations
 
-from pipeline.records import Figures, MethodResult, ScoreSummary
+from pipeline.evaluation.tables import ReportTables
+from pipeline.records import MethodKind, MethodResult, ScoreSummary, TrajectoryFigures
 
 
 def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
     return f"{value:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
-def _pos(f: Figures) -> str:
+def _pos(f: TrajectoryFigures) -> str:
     return _ci(f.position_rmse_m, f.position_rmse_ci95_lo_m, f.position_rmse_ci95_hi_m)
 
 
-def _vel(f: Figures) -> str:
+def _vel(f: TrajectoryFigures) -> str:
     return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
 
 
-def _causal(r: MethodResult) -> str:
-    return "yes" if r.causal else ("estimator" if r.estimator_causal else "no")
-
-
 def _method_row(name: str, r: MethodResult) -> str:
-    return (f"| {name} | {r.kind} | {_causal(r)} | {_pos(r)} | {r.position_median_m:.2f} | "
+    return (f"| {name} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
             f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} |")
 
 
@@ -30,11 +27,11 @@ def _listing(names: list[str]) -> str:
     return ", ".join(f"`{n}`" for n in names) if names else "none"
 
 
-def _verdict(summary: ScoreSummary) -> list[str]:
+def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
     m, v = summary.methods, summary.verdict
     bp, bv = m[v.best_sanity_position], m[v.best_sanity_velocity]
-    learned = [n for n, r in m.items() if r.kind == "learned"]
-    baseline = [n for n, r in m.items() if r.kind == "baseline"]
+    learned = [n for n, r in m.items() if r.kind == MethodKind.learned]
+    baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
     lines = [
         f"- Best sanity row on position: `{v.best_sanity_position}`, {_pos(bp)} m; on velocity: "
         f"`{v.best_sanity_velocity}`, {_vel(bv)} m/s.",
@@ -59,21 +56,14 @@ def _verdict(summary: ScoreSummary) -> list[str]:
     lost_base = [n for n in baseline if n in v.not_beating_sanity_position]
     if lost_base:
         lines.append(f"- Baseline forms that do not beat it on position: {_listing(lost_base)}.")
-    kalman = [n for n in baseline if n.startswith("kalman:")] or baseline
-    beaten = [n for n in kalman if m[n].position_rmse_ci95_hi_m < m["constant"].position_rmse_ci95_lo_m]
-    if not beaten:
+    check = tables.baseline_check
+    if check.best is None:
         lines.append("- **The classical baseline does not beat the constant predictor: it is broken, not beaten.**")
     else:
-        best = min(beaten, key=lambda n: m[n].position_rmse_m)
-        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: {_listing(beaten)} (best "
-                     f"`{best}`, {_pos(m[best])} m vs {_pos(m['constant'])} m).")
-    for label, pick in (("causal end to end", lambda r: r.causal), ("causal estimator", lambda r: r.estimator_causal),
-                        ("offline", lambda r: not r.estimator_causal)):
-        for kind in ("baseline", "learned"):
-            pool = [n for n, r in m.items() if r.kind == kind and pick(r)]
-            if pool:
-                best = min(pool, key=lambda n: m[n].position_rmse_m)
-                lines.append(f"- Best {kind} method, {label}: `{best}`, {_pos(m[best])} m, {_vel(m[best])} m/s.")
+        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: {_listing(check.beating)} (best "
+                     f"`{check.best}`, {_pos(m[check.best])} m vs {_pos(m[check.constant])} m).")
+    for label, kind, chosen in tables.best_by_family:
+        lines.append(f"- Best {kind} method, {label}: `{chosen}`, {_pos(m[chosen])} m, {_vel(m[chosen])} m/s.")
     return lines
 
 
@@ -83,11 +73,10 @@ def _table(summary: ScoreSummary, names: list[str]) -> list[str]:
     return head + [_method_row(n, summary.methods[n]) for n in names if n in summary.methods]
 
 
-def render_report(summary: ScoreSummary) -> str:
-    m = summary.methods
+def render_report(summary: ScoreSummary, tables: ReportTables) -> str:
+    """The report of `summary`; which rows each table holds is `tables`' choice."""
     cov = summary.coverage
     boot = summary.bootstrap
-    main = summary.main
     seqs = summary.test_sequences
     lines = [
         f"# Trajectory scores on {len(seqs)} held-out flights (split `{summary.split}`)", "",
@@ -103,16 +92,14 @@ def render_report(summary: ScoreSummary) -> str:
         "docs/EVALUATION.md. causal `yes`: neither the method nor its inputs use a future frame; `estimator`: the "
         "method uses no future frame of the shards, but reads the kept Mid-360 clusters, whose background map and "
         "LSTM filter look ahead (the whole flight, 2 s blocks); `no`: offline, may use the whole flight.",
-        "", "## Verdict", "", *_verdict(summary), "",
+        "", "## Verdict", "", *_verdict(summary, tables), "",
         "## Every method, pooled over the test flights", "",
-        *_table(summary, sorted(m, key=lambda n: ({"sanity": 0, "baseline": 1, "learned": 2}[m[n].kind], n))), "",
+        *_table(summary, tables.every_method), "",
         "(error > loss: share of frames with a position error above the track-loss threshold.)", "",
         "## Per flight (position RMSE m [95 % CI]; velocity RMSE m/s)", "",
         "| method | " + " | ".join(seqs) + " |", "|---|" + "---|" * len(seqs),
     ]
-    chosen = [summary.verdict.best_sanity_position, "constant", "kalman:causal", "kalman:rts", f"{main}:causal",
-              f"{main}:both"]
-    for name in dict.fromkeys(chosen):
+    for name in tables.per_flight:
         if name in summary.per_sequence:
             cells = [f"{_pos(summary.per_sequence[name][s])}; {summary.per_sequence[name][s].velocity_rmse_mps:.2f}"
                      for s in seqs]
@@ -120,12 +107,10 @@ def render_report(summary: ScoreSummary) -> str:
     lines += ["", "## The paper's tables, in form", "",
               "Table 2 (baseline vs fusion) and Table 3 (loss and post-processing), same rows as the paper, "
               "measured here:", "",
-              *_table(summary, ["kalman:causal", "kalman:rts", "kalman:both", f"{main}:both", "fusion_rmse:none",
-                                f"{main}:none", f"{main}:smoothing", f"{main}:outlier_fix"]), "",
+              *_table(summary, tables.paper), "",
               "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
               "modalities (each network sees only its own points, anchor included):", "",
-              *_table(summary, [f"{v}:{form}" for v in ("fusion_paper", "fusion_token", "lidar_only", "radar_only")
-                                for form in ("causal", "both")])]
+              *_table(summary, tables.ablations)]
     if summary.classification is not None:
         lines += ["", *_classification(summary)]
     return "\n".join(lines) + "\n"

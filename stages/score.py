@@ -1,5 +1,5 @@
 """score stage: every estimator on the test flights, with the sanity predictors and the
-classical baseline, scored by `pipeline.evaluate`.
+classical baseline, scored by `pipeline.evaluation.evaluate`.
 
 Loads the shards and the trained variants, calls the evaluation, and writes the metrics
 JSON (the contract DVC reads), the Markdown report, per-sample predictions, PNG plots and
@@ -13,27 +13,23 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import typed
-from pipeline.classify import TypeClassifier, score_classification
+from pipeline import mapping
 from pipeline.config import ScoreParams
-from pipeline.dataset import sequences_of
+from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
-from pipeline.evaluate import Method, Post, score
-from pipeline.records import ClassificationScores, ScoreSummary, VariantInfo
+from pipeline.evaluation.classification import classifier_test_flights, score_classification
+from pipeline.evaluation.evaluate import Method, Post, best, score
+from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.evaluation.tables import report_tables
+from pipeline.learning.classify import TypeClassifier, flight_drones
+from pipeline.learning.variant import TrainedVariant, classifier_params, classify
+from pipeline.records import Causality, ClassificationScores, MethodKind, ScoreSummary, VariantInfo
 from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
-from stages.estimators import (
-    Trained,
-    classifier_params,
-    classifier_prior,
-    flight_class_ids,
-    load_variants,
-    training_prior,
-    trajectory_methods,
-)
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
+from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
-from stages.formats.shards import load_all, load_split
+from stages.formats.shards import concat_splits, load_all_splits, split_of_batches
 from stages.report import render_report
 
 
@@ -51,7 +47,8 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     if params.main not in [v.name for v in variants]:
         raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "
                          "run `mmaud-pipe train`")
-    batch = load_split(shards_dir, params.split)
+    splits = load_all_splits(shards_dir)  # every shard read once: the test split and the classifier's flights
+    batch = split_of_batches(splits, params.split, shards_dir)
     prior = training_prior(variants, params.main)
     sequences = sequences_of(batch)
     methods = trajectory_methods(batch, sequences, prior, variants, params)
@@ -60,49 +57,55 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
                                  epochs_trained=int(v.record.train["epochs"]), best_epoch=v.record.best_epoch)
              for v in variants}
     classifier = next((v for v in variants if isinstance(v.model, TypeClassifier)), None)
-    classification = _classification(classifier, shards_dir, params) if classifier is not None else None
+    classification, classes = None, {s: -1 for s in sequences}
+    if classifier is not None:
+        classification, classes = _classification(classifier, concat_splits(splits), sequences, params)
     summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences),
-                           bootstrap=typed.plain(params.bootstrap), coverage=scores.coverage, methods=scores.methods,
+                           bootstrap=mapping.plain(params.bootstrap), coverage=scores.coverage, methods=scores.methods,
                            per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
                            classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)
     by_name = {m.name: m for m in methods}
     write_predictions(out_dir / PREDICTIONS_FILE, batch, {m.name: (m.position_m, m.velocity_mps) for m in methods})
-    classes = (flight_class_ids(classifier, batch, sequences) if classifier is not None  # predicted, never the label
-               else {s: -1 for s in sequences})
-    write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.both.value}"].position_m,
-                     sequences, classes)
+    write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.outlier_fix_and_smoothing}"]
+                     .position_m, sequences, classes)
     if metrics_path:
         write_json(metrics_path, summary)
     if report_path:
-        write_bytes_atomic(report_path, render_report(summary).encode())
+        write_bytes_atomic(report_path, report_text(summary, params).encode())
     _plots(batch, sequences, by_name, summary, plots_dir or out_dir / PLOTS_DIR)
     return summary
 
 
-def _classification(classifier: Trained, shards_dir: Path, params: ScoreParams) -> ClassificationScores:
-    """The classifier on its held-out flights (or `params.classifier_flights`), in any split."""
-    assert isinstance(classifier.model, TypeClassifier)
+def report_text(summary: ScoreSummary, params: ScoreParams) -> str:
+    """metrics/score.md of `summary`."""
+    return render_report(summary, report_tables(summary, params))
+
+
+def _classification(classifier: TrainedVariant, everything: SampleBatch, trajectory_flights: dict[str, np.ndarray],
+                    params: ScoreParams) -> tuple[ClassificationScores, dict[str, int]]:
+    """The classifier scored on its held-out flights (or `params.classifier_flights`) in any split,
+    and the class id it predicts for each trajectory test flight (the submission's column: never
+    the label); each flight classified once."""
     own = classifier_params(classifier.record)
     flights = own if params.classifier_flights is None else replace(own, test_flights=params.classifier_flights)
-    return score_classification(classifier.model, load_all(shards_dir), classifier_prior(classifier.record), flights,
-                                params.bootstrap)
+    scored = classifier_test_flights(everything, flights)
+    rows = sequences_of(everything)
+    typed_flights = classify(classifier, everything, {**scored, **{s: rows[s] for s in trajectory_flights}})
+    scores = score_classification({n: typed_flights[n].result for n in scored}, flight_drones(everything), flights,
+                                  params.bootstrap)
+    return scores, {s: typed_flights[s].class_id for s in trajectory_flights}
 
 
-def _best(summary: ScoreSummary, kind: str, causal: bool) -> str:
-    """The method of that kind and family (causal: the estimator uses no future frame) with the
-    lowest pooled position RMSE."""
-    pool = {n: r for n, r in summary.methods.items() if r.kind == kind and r.estimator_causal == causal}
-    return min(pool, key=lambda n: pool[n].position_rmse_m) if pool else summary.verdict.best_sanity_position
-
-
-def _plots(batch, sequences: dict[str, np.ndarray], methods: dict[str, Method], summary: ScoreSummary,
+def _plots(batch: SampleBatch, sequences: dict[str, np.ndarray], methods: dict[str, Method], summary: ScoreSummary,
            plot_dir: Path) -> None:
     """Per flight: the truth and the best sanity row, the paper's fusion, the best offline
     baseline, the best offline and causal learned methods; their errors over time."""
-    shown = [summary.verdict.best_sanity_position, f"{summary.main}:{Post.both.value}",
-             *(_best(summary, kind, causal) for kind, causal in (("baseline", False), ("learned", False),
-                                                                 ("learned", True)))]
+    families = ((MethodKind.baseline, Causality.offline), (MethodKind.learned, Causality.offline),
+                (MethodKind.learned, Causality.estimator))
+    fallback = summary.verdict.best_sanity_position
+    shown = [fallback, f"{summary.main}:{Post.outlier_fix_and_smoothing}",
+             *(best(summary.methods, kind, family, fallback) for kind, family in families)]
     truth = batch.target.numpy().astype(np.float64)
     valid = batch.gt_valid.numpy()
     for name, idx in sequences.items():

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from pipeline.config import BagFormat, Compression, SynthParams
 from pipeline.errors import ConfigError
+from pipeline.recording.rosmsg import Serialization, normalize_msgtype
 from pipeline.records import FlightRecord, SynthManifest
-from pipeline.rosmsg import Serialization, normalize_msgtype
 from pipeline.schema import CLOUD_MODALITIES, GT_BAG_SUFFIX, SYNTH_MANIFEST
 from pipeline.synth.config import MessageTypes, Topics, WorldConfig, preset_config
 from pipeline.synth.messages import serialize_frame

@@ -3,33 +3,27 @@
 from __future__ import annotations
 
 from contextlib import nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from pipeline import distributed
-from pipeline.classify import TypeClassifier, train_classifier, training_set
 from pipeline.config import ClassifierParams, Variant
 from pipeline.dataset import SampleBatch, truth_mean
-from pipeline.distributed import World
 from pipeline.errors import ConfigError
+from pipeline.learning import distributed
+from pipeline.learning.classify import TypeClassifier, train_classifier, training_set
+from pipeline.learning.distributed import ProcessRank
+from pipeline.learning.temporal import train_temporal
+from pipeline.learning.train import TrainingRun, train
 from pipeline.records import EpochRecord, ShardManifest, TrainSummary
 from pipeline.schema import SHARD_MANIFEST
-from pipeline.temporal import TrainedTemporal, train_temporal
-from pipeline.train import Trained, train
 from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, sha256_file
 from stages.formats.models import save_model
 from stages.formats.shards import load_all, load_split, read_manifest
 from stages.progress import make_progress
-
-
-@dataclass(frozen=True)
-class _TrainedClassifier:
-    model: TypeClassifier
-    curve: list[EpochRecord]
-    best_epoch: int
 
 
 def shard_facts(params: ClassifierParams, manifest: ShardManifest) -> ClassifierParams:
@@ -39,13 +33,14 @@ def shard_facts(params: ClassifierParams, manifest: ShardManifest) -> Classifier
     return replace(params, mid360_min_hits=int(size)) if size else params
 
 
-def _train_classifier(everything: SampleBatch, prior_m: np.ndarray, params: ClassifierParams) -> _TrainedClassifier:
+def _train_classifier(everything: SampleBatch, prior_m: np.ndarray, params: ClassifierParams
+                      ) -> TrainingRun[TypeClassifier]:
     """The drone-type classifier on its training flights, from any split."""
     data = training_set(everything, prior_m, params)
     model, losses = train_classifier(data.features, data.labels, len(params.classes), params, data.flight_index)
     curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
              for k, loss in enumerate(losses)]
-    return _TrainedClassifier(model, curve, len(curve))
+    return TrainingRun(model, curve, len(curve))
 
 
 def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = False, nproc: int = 1) -> TrainSummary:
@@ -54,30 +49,30 @@ def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = Fa
     `nproc` > 1 trains in that many processes on this machine (`distributed.spawn`); under
     torchrun this process is one rank already. Either way rank 0 alone validates, shows the
     progress and writes the model; every rank returns the same summary."""
-    world = distributed.world_from_env()
-    if nproc > 1 and world.distributed:
-        raise ConfigError(f"--nproc {nproc} under torchrun (already {world.size} processes): use one or the other")
-    processes = max(nproc, world.size)
+    process = distributed.rank_from_env()
+    if nproc > 1 and process.distributed:
+        raise ConfigError(f"--nproc {nproc} under torchrun (already {process.size} processes): use one or the other")
+    processes = max(nproc, process.size)
     if processes > 1 and (variant.temporal is not None or variant.classifier is not None):
         kind = "a temporal model" if variant.temporal is not None else "the drone-type classifier"
         raise ConfigError(f"params train.variants.{variant.name}: trains {kind}, and only the per-frame fusion "
                           f"network trains in several processes; train it in one (without --nproc or torchrun)")
     # the lock's holder: this process when it spawns the ranks, else rank 0 (torchrun's ranks are peers)
-    with output_lock(model_dir, "train") if world.is_main else nullcontext():
+    with output_lock(model_dir, "train") if process.is_main else nullcontext():
         if nproc > 1:
             return distributed.spawn(_run, nproc, variant.train.device, variant, shards_dir, model_dir, quiet)[0]
-        with distributed.process_group(world, variant.train.device):
-            return _run(variant, shards_dir, model_dir, quiet, world=world)
+        with distributed.process_group(process, variant.train.device):
+            return _run(variant, shards_dir, model_dir, quiet, process=process)
 
 
-def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, world: World) -> TrainSummary:
-    """One rank's run (the only one in a world of one)."""
+def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, process: ProcessRank) -> TrainSummary:
+    """One rank's run (the only one in a single process)."""
     manifest = read_manifest(shards_dir)
     manifest_sha256 = sha256_file(shards_dir / SHARD_MANIFEST)
     batch = load_split(shards_dir, "train")
     held_out = variant.train.validation_split
     validation = load_split(shards_dir, held_out) if held_out in manifest.splits.values() else None
-    with make_progress(disable=quiet or not world.is_main) as progress:
+    with make_progress(disable=quiet or not process.is_main) as progress:
         task = progress.add_task(f"train {variant.name}", total=variant.train.epochs, unit="epoch")
 
         def on_epoch(epoch: int, loss: float, val_rmse: float) -> None:
@@ -89,23 +84,23 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, wo
             classifier = shard_facts(variant.classifier, manifest)
             variant = replace(variant, classifier=classifier)  # saved with the model
             everything = load_all(shards_dir)
-            trained: Trained | TrainedTemporal | _TrainedClassifier = _train_classifier(everything, prior, classifier)
+            trained: TrainingRun[Any] = _train_classifier(everything, prior, classifier)
             class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
                          if d is not None}
         elif variant.temporal is not None:
             trained = train_temporal(batch, validation, variant.model, variant.temporal, variant.train, prior,
                                      on_epoch=on_epoch)
         else:
-            trained = train(batch, validation, variant.model, variant.train, on_epoch=on_epoch, world=world)
+            trained = train(batch, validation, variant.model, variant.train, on_epoch=on_epoch, process=process)
     files: dict[str, str] = {}
-    if world.is_main:  # every rank has the same weights (same seed, averaged gradients): one writes them
+    if process.is_main:  # every rank has the same weights (same seed, averaged gradients): one writes them
         png = plots.training_curve(trained.curve, f"{variant.name}: training (kept epoch {trained.best_epoch})")
         with disk_full_as_error(model_dir):
             files = save_model(trained.model, variant, manifest_sha256, trained.curve, trained.best_epoch, png,
                                model_dir, prior_m=[float(v) for v in prior], class_ids=class_ids,
-                               world_size=world.size)
-    files = distributed.broadcast_object(files, world)  # the other ranks wait here until the files are in place
+                               world_size=process.size)
+    files = distributed.broadcast_object(files, process)  # the other ranks wait here until the files are in place
     return TrainSummary(variant=variant.name, samples=len(batch),
                         validation_samples=len(validation) if validation is not None else 0,
                         best_epoch=trained.best_epoch, final=trained.curve[-1] if trained.curve else None, files=files,
-                        world_size=world.size)
+                        world_size=process.size)

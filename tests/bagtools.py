@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import BagFormat, Compression
-from pipeline.rosmsg import typestore
+from pipeline.recording.rosmsg import typestore
 from stages.formats.bags import write_bag
 
 ROS1 = typestore("ros1")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import BagFormat, ClusterParams, Compression, ExtractParams, FilterParams, Preset
+from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams, Preset
 from pipeline.synth.config import preset_config
 
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -87,6 +87,6 @@ def small_shards(small_extracted, tmp_path_factory) -> Path:
     from stages import cluster
 
     out = tmp_path_factory.mktemp("shards") / "shards"
-    cluster.run(ClusterParams(workers=1, filter=FilterParams(epochs=20)), small_extracted, out,
+    cluster.run(ClusterParams(workers=1, filter=ClusterFilterParams(epochs=20)), small_extracted, out,
                 quiet=True)
     return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.classify import SensorHits, _spread, fit_temperature, log_rate
+from pipeline.learning.classify import SensorHits, _spread, fit_temperature, log_rate
 
 WINDOW = 100_000  # every frame's window is the whole draw
 

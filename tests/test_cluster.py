@@ -16,7 +16,7 @@ from pipeline.cluster.background import foreground_mask, static_voxels
 from pipeline.cluster.clusters import cluster_features, cluster_frame
 from pipeline.cluster.lstm_filter import drone_probability, train_filter
 from pipeline.cluster.tracks import build_tracks, track_features
-from pipeline.config import BackgroundParams, ClusterParams, FilterParams, HdbscanParams, Preset, TrackParams
+from pipeline.config import BackgroundParams, ClusterFilterParams, ClusterParams, HdbscanParams, Preset, TrackParams
 from pipeline.errors import FormatError
 from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
@@ -84,7 +84,7 @@ def test_hdbscan_after_background_removal_finds_the_drone(labelled):
 
 def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled):
     seqs, truth, _, _ = labelled["mavic3"]
-    model = train_filter(seqs, (truth == Source.drone).astype(int), FilterParams(epochs=30))
+    model = train_filter(seqs, (truth == Source.drone).astype(int), ClusterFilterParams(epochs=30))
     seqs_t, truth_t, _, _ = labelled["m300"]  # another drone type, as in the paper's split
     kept = drone_probability(model, seqs_t) >= 0.5
     drone = truth_t == Source.drone
@@ -141,7 +141,7 @@ def test_shard_dataset_batches_through_a_dataloader(small_shards):
 
 def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shards, tmp_path):
     again = tmp_path / "again"
-    cluster.run(ClusterParams(workers=2, filter=FilterParams(epochs=20)), small_extracted, again,
+    cluster.run(ClusterParams(workers=2, filter=ClusterFilterParams(epochs=20)), small_extracted, again,
                 quiet=True)
     a = {p.relative_to(small_shards): p.read_bytes() for p in sorted(small_shards.rglob("*")) if p.is_file()}
     b = {p.relative_to(again): p.read_bytes() for p in sorted(again.rglob("*")) if p.is_file()}

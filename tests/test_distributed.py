@@ -1,5 +1,5 @@
-"""Data-parallel training (pipeline/distributed.py): how an epoch is dealt to the ranks, that
-ranks stay bit-identical, that a world of one trains exactly as one process did before, and
+"""Data-parallel training (pipeline/learning/distributed.py): how an epoch is dealt to the ranks, that
+ranks stay bit-identical, that a process of one trains exactly as one process did before, and
 the stage and command around it. Every process group here is gloo on CPU with two ranks."""
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from typer.testing import CliRunner
 
 from pipeline.config import FusionConfig, TemporalConfig, TrainParams, Variant
 from pipeline.dataset import ModelInputs, SampleBatch
-from pipeline.distributed import World, shard, spawn, world_from_env
 from pipeline.errors import ConfigError, InputError
-from pipeline.model import FusionNet
+from pipeline.learning.distributed import ProcessRank, rank_from_env, rank_slice, spawn
+from pipeline.learning.model import FusionNet
+from pipeline.learning.train import BestEpoch, TrainingRun, _rmse, loss_fn, network_inputs, train, trainable, yaw_turns
 from pipeline.records import FilterRecord, Overflow, SchemaField, ShardManifest
 from pipeline.schema import MAX_CLUSTERS, MODEL_CONFIG, SHARD_FORMAT, SHARD_VERSION, shard_schema
-from pipeline.train import BestEpoch, Trained, _rmse, loss_fn, network_inputs, train, trainable, yaw_turns
 from stages import train as train_stage
 from stages.cli import app
 from stages.formats.models import load_model
@@ -71,7 +71,7 @@ def _assert_same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
 @pytest.mark.parametrize("size", [1, 2, 3, 4])
 def test_every_sample_is_dealt_and_every_rank_takes_as_many_steps(samples, size):
     order = torch.randperm(samples, generator=torch.Generator().manual_seed(samples))
-    shares = [shard(order, World(rank, size, rank)) for rank in range(size)]
+    shares = [rank_slice(order, ProcessRank(rank, size, rank)) for rank in range(size)]
     per_rank = -(-samples // size)
     assert [len(s) for s in shares] == [per_rank] * size  # the same steps on every rank: no hung collective
     dealt = torch.stack(shares, dim=1).reshape(-1)  # round-robin, as DistributedSampler deals
@@ -80,7 +80,7 @@ def test_every_sample_is_dealt_and_every_rank_takes_as_many_steps(samples, size)
     assert dealt[:samples].tolist() == order.tolist()  # the order itself, then repeats from its start
     assert dealt[samples:].tolist() == order.repeat(size)[:padding].tolist()
     if size == 1:
-        assert shares[0] is order  # a world of one: untouched
+        assert shares[0] is order  # a process of one: untouched
 
 
 def test_every_epoch_deals_a_new_order_the_same_on_every_rank_and_every_run():
@@ -89,7 +89,7 @@ def test_every_epoch_deals_a_new_order_the_same_on_every_rank_and_every_run():
     and a rerun deals the same epochs again."""
     def epochs(rank: int, size: int = 2, samples: int = 9) -> list[list[int]]:
         generator = torch.Generator().manual_seed(0)
-        return [shard(torch.randperm(samples, generator=generator), World(rank, size, rank)).tolist()
+        return [rank_slice(torch.randperm(samples, generator=generator), ProcessRank(rank, size, rank)).tolist()
                 for _ in range(3)]
 
     rank0, rank1 = epochs(0), epochs(1)
@@ -100,21 +100,21 @@ def test_every_epoch_deals_a_new_order_the_same_on_every_rank_and_every_run():
 
 
 def test_the_world_comes_from_torchruns_environment():
-    assert world_from_env({}) == World() and not World().distributed
+    assert rank_from_env({}) == ProcessRank() and not ProcessRank().distributed
     torchrun = {"RANK": "3", "WORLD_SIZE": "4", "LOCAL_RANK": "1", "MASTER_ADDR": "h", "MASTER_PORT": "29500"}
-    assert world_from_env(torchrun) == World(rank=3, size=4, local_rank=1)
-    assert world_from_env({"RANK": "0", "WORLD_SIZE": "1", "LOCAL_RANK": "0"}) == World()  # no rendezvous needed
+    assert rank_from_env(torchrun) == ProcessRank(rank=3, size=4, local_rank=1)
+    assert rank_from_env({"RANK": "0", "WORLD_SIZE": "1", "LOCAL_RANK": "0"}) == ProcessRank()  # no rendezvous needed
     for broken in ({"RANK": "0"}, {**torchrun, "RANK": "4"}, {**torchrun, "WORLD_SIZE": "two"},
                    {k: v for k, v in torchrun.items() if k != "MASTER_PORT"}):
         with pytest.raises(ConfigError, match="environment"):
-            world_from_env(broken)
+            rank_from_env(broken)
 
 
 # --- training -----------------------------------------------------------------------------------
 
 
 def _train_before_distributed(batch: SampleBatch, validation: SampleBatch | None, config: FusionConfig,
-                              params: TrainParams) -> Trained:
+                              params: TrainParams) -> TrainingRun:
     """The single-process loop as it was before data parallelism (commit 60576bb), the oracle
     that one process must still match bit for bit."""
     torch.manual_seed(params.seed)
@@ -150,7 +150,7 @@ def _train_before_distributed(batch: SampleBatch, validation: SampleBatch | None
             total += float(loss.detach()) * len(idx)
             count += len(idx)
         keeper.end_epoch(total / count, _rmse(model, val) if val is not None else float("nan"))
-    return Trained(model, keeper.curve, keeper.finish())
+    return TrainingRun(model, keeper.curve, keeper.finish())
 
 
 @pytest.mark.parametrize("config", [SMALL, replace(SMALL, attention="paper", uncertainty=False, dropout=0.1)])
@@ -158,7 +158,8 @@ def test_one_process_trains_exactly_as_before(config):
     params = TrainParams(epochs=3, batch_size=7, augment_yaw=True, threads=1)
     batch, validation = tiny_batch(30), tiny_batch(12, seed=1)
     before = _train_before_distributed(batch, validation, config, params)
-    for now in (train(batch, validation, config, params), train(batch, validation, config, params, world=World())):
+    for now in (train(batch, validation, config, params),
+                train(batch, validation, config, params, process=ProcessRank())):
         _assert_same_weights(now.model, before.model)
         assert now.curve == before.curve and now.best_epoch == before.best_epoch
 

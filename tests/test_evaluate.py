@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.align import truth_at_stamps
-from pipeline.baseline import FrameCandidates, track
 from pipeline.config import GtMode, KalmanParams, ScoreParams, train_variant
-from pipeline.metrics import Resampler, errors, track_velocity
-from pipeline.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average
+from pipeline.evaluation.metrics import Resampler, errors
+from pipeline.recording.align import truth_at_stamps
+from pipeline.tracking.baseline import FrameCandidates, track
+from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
 from stages import score
 from stages import train as train_stage
 
@@ -176,9 +176,10 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
 def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tmp_path):
     """A radar-only estimate sees no LiDAR anywhere: not in the network, its anchor or its gaps."""
     from pipeline.dataset import sequences_of
-    from pipeline.evaluate import Kind, PerFrame, per_frame_forms
-    from pipeline.model import has_evidence
-    from pipeline.train import predict
+    from pipeline.evaluation.evaluate import PerFrame, per_frame_forms
+    from pipeline.learning.model import has_evidence
+    from pipeline.learning.train import predict
+    from pipeline.records import MethodKind
     from stages.formats.models import load_model
     from stages.formats.shards import load_split
 
@@ -192,7 +193,7 @@ def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tm
         moved.lidar[:] = moved.lidar + shift
         moved.lidar_mask[:] = moved.lidar_mask if shift == 0 else ~moved.lidar_mask
         known = has_evidence(moved.lidar_mask, moved.radar_mask, model.config.modalities).numpy()
-        est = PerFrame("radar_only", Kind.learned, "", predict(model, moved).astype(np.float64), known)
+        est = PerFrame("radar_only", MethodKind.learned, "", predict(model, moved).astype(np.float64), known)
         tracks.append({m.name: m.position_m for m in per_frame_forms(est, moved, sequences_of(moved), np.zeros(3),
                                                                       ScoreParams())})
     for name in tracks[0]:

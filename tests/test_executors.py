@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from rosbags.rosbag1 import Reader
 
-from pipeline.config import ClusterParams, Executor, ExtractParams, FilterParams
+from pipeline.config import ClusterFilterParams, ClusterParams, Executor, ExtractParams
 from pipeline.errors import ConfigError, DamagedError
 from stages import cluster, executors, extract
 
@@ -44,7 +44,7 @@ def test_extract_on_ray_gives_the_bytes_of_local_processes(ray_cluster, tiny_bag
 
 
 def test_cluster_on_ray_gives_the_bytes_of_local_processes(ray_cluster, small_extracted, small_shards, tmp_path):
-    params = ClusterParams(workers=1, filter=FilterParams(epochs=20), executor=Executor.ray)
+    params = ClusterParams(workers=1, filter=ClusterFilterParams(epochs=20), executor=Executor.ray)
     cluster.run(params, small_extracted, tmp_path / "ray", quiet=True)
     assert _files(small_shards) == _files(tmp_path / "ray")
     manifest = json.loads((tmp_path / "ray" / "manifest.json").read_text())

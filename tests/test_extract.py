@@ -13,8 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from pipeline.align import nearest, order_stream
 from pipeline.config import ExtractParams, GtMode
+from pipeline.recording.align import nearest, order_stream
 from pipeline.synth.world import FlightSim
 from stages import extract
 from stages.cli import app
@@ -369,7 +369,7 @@ def test_sequence_names_from_files_stay_inside_the_output(tmp_path):
 
 def test_topic_detection_by_type_hints_and_ambiguity():
     from pipeline.errors import TopicError
-    from pipeline.topics import resolve_topics
+    from pipeline.recording.topics import resolve_topics
 
     available = {"/livox/lidar": "sensor_msgs/msg/PointCloud2", "/livox/avia": "livox_ros_driver/msg/CustomMsg",
                  "/radar_pcl": "sensor_msgs/msg/PointCloud", "/leica/point/relative": "geometry_msgs/msg/PointStamped"}

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from pipeline.config import FusionConfig, Modalities, TrainParams
-from pipeline.model import CrossAttention, FusionNet, masked_max
-from pipeline.train import predict, train, trainable
+from pipeline.learning.model import CrossAttention, FusionNet, masked_max
+from pipeline.learning.train import predict, train, trainable
 from stages.formats.shards import load_split
 
 

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from pipeline.config import BagFormat, ClusterParams, Compression, ExtractParams, FilterParams
+from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams
 from pipeline.errors import BusyError, DiskFullError
 from pipeline.records import SynthManifest
 from stages import cluster, extract, synth
@@ -165,7 +165,7 @@ def test_full_disk_while_spilling_is_one_line_naming_the_output(bags, tmp_path, 
 def test_full_disk_during_cluster_keeps_the_earlier_shards(bags, tmp_path, monkeypatch):
     extracted = tmp_path / "extracted"
     extract.run(ExtractParams(), [bags], extracted, quiet=True)
-    params = ClusterParams(workers=1, filter=FilterParams(epochs=2), splits={"train": ["mavic3"]})
+    params = ClusterParams(workers=1, filter=ClusterFilterParams(epochs=2), splits={"train": ["mavic3"]})
     shards = tmp_path / "shards"
     cluster.run(params, extracted, shards, quiet=True)
     before = _files(shards)

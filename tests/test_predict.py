@@ -10,13 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.classify import score_classification
 from pipeline.config import (
     BagFormat,
+    ClusterFilterParams,
     ClusterParams,
     Compression,
     ExtractParams,
-    FilterParams,
     HdbscanParams,
     PredictParams,
     Preset,
@@ -24,11 +23,15 @@ from pipeline.config import (
     train_variant,
 )
 from pipeline.dataset import sequences_of
+from pipeline.evaluation.classification import classifier_test_flights, score_classification
+from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.learning.classify import flight_drones
+from pipeline.learning.variant import classifier_params, classify
 from pipeline.synth.config import NEAR, preset_config
 from stages import cluster, extract, predict, synth
 from stages import score as score_stage
 from stages import train as train_stage
-from stages.estimators import classifier_params, load_variants, training_prior, trajectory_methods
+from stages.formats.models import load_variants
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import read_trajectory, trajectory_file
 
@@ -115,7 +118,7 @@ def two_types(tmp_path_factory) -> Path:
     world = replace(world, flights=flights, gt=replace(world.gt, start_delay_s=0.5, end_early_s=0.5, gap_s=0.5))
     synth.run_world(world, root / "bags", fmt=BagFormat.ros1, compression=Compression.none, workers=2, quiet=True)
     extract.run(ExtractParams(workers=1), [root / "bags"], root / "extracted", quiet=True)
-    cluster.run(ClusterParams(workers=1, splits={"train": ["*"]}, filter=FilterParams(epochs=10)),
+    cluster.run(ClusterParams(workers=1, splits={"train": ["*"]}, filter=ClusterFilterParams(epochs=10)),
                 root / "extracted", root / "shards", quiet=True)
     return root / "shards"
 
@@ -128,14 +131,16 @@ def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights
         "test_flights": ["*-12-00-00_*", "*-13-00-00_*"]}}}}
     train_stage.run(train_variant(section, "types"), two_types, tmp_path / "types", quiet=True)
     (classifier,) = load_variants(tmp_path)
-    scores = score_classification(classifier.model, load_all(two_types),
-                                  np.asarray(classifier.record.prior_m), classifier_params(classifier.record),
+    batch, params = load_all(two_types), classifier_params(classifier.record)
+    flights = classifier_test_flights(batch, params)
+    typed_flights = classify(classifier, batch, flights)
+    scores = score_classification({n: typed_flights[n].result for n in flights}, flight_drones(batch), params,
                                   ScoreParams().bootstrap)
     print(f"two-type classifier: flights {scores.predicted}, frame accuracy {scores.frame_accuracy} "
           f"{scores.frame_accuracy_ci95}")
     assert scores.frame_accuracy_ci95[0] > scores.chance_accuracy
     assert scores.predicted == scores.test_flights
     # score can take it to other flights (recordings it never saw): here all four
-    everything = score_stage._classification(classifier, two_types, ScoreParams(classifier_flights=["*"]))
-    assert sorted(everything.test_flights) == sorted(set(load_all(two_types).sequence.tolist()))
+    everything, _ = score_stage._classification(classifier, batch, {}, ScoreParams(classifier_flights=["*"]))
+    assert sorted(everything.test_flights) == sorted(set(batch.sequence.tolist()))
     assert classifier_params(classifier.record).mid360_min_hits == HdbscanParams().min_cluster_size

@@ -16,11 +16,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline.align import nearest, order_stream
-from pipeline.codec import POINTFIELD_CODES, decode_pointcloud2
-from pipeline.config import BagFormat, ClusterParams, Compression, ExtractParams, FilterParams
+from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams
 from pipeline.errors import InputError
-from pipeline.rosmsg import typestore
+from pipeline.recording.align import nearest, order_stream
+from pipeline.recording.codec import POINTFIELD_CODES, decode_pointcloud2
+from pipeline.recording.rosmsg import typestore
 from stages import cluster, extract
 from stages.formats.extracted import finished_extraction
 from stages.formats.shards import verify
@@ -112,7 +112,7 @@ def test_extract_killed_at_random_points_recovers_identically(kill_bags, tmp_pat
 def test_cluster_killed_at_random_points_recovers_identically(kill_bags, tmp_path):
     extracted = tmp_path / "extracted"
     extract.run(ExtractParams(workers=1), [kill_bags], extracted, quiet=True)
-    params = ClusterParams(workers=2, filter=FilterParams(epochs=5))
+    params = ClusterParams(workers=2, filter=ClusterFilterParams(epochs=5))
     reference = tmp_path / "reference"
     cluster.run(params, extracted, reference, quiet=True)
     (tmp_path / "params.yaml").write_text("cluster:\n  workers: 2\n  filter: {epochs: 5}\n")

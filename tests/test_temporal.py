@@ -11,9 +11,9 @@ import torch
 
 from pipeline.config import FusionConfig, SmootherParams, TemporalConfig, TrainParams
 from pipeline.dataset import sequences_of, truth_mean
-from pipeline.radar import repeat_ages_ns
-from pipeline.smoother import FrameEvidence, filter_causal, smooth
-from pipeline.temporal import flight_inputs, predict_flight, train_temporal
+from pipeline.learning.temporal import flight_inputs, predict_flight, train_temporal
+from pipeline.recording.radar import repeat_ages_ns
+from pipeline.tracking.smoother import FrameEvidence, smooth, track_causal
 from stages.formats.shards import load_split
 
 NS = 1_000_000_000
@@ -49,7 +49,7 @@ def test_the_smoother_recovers_a_constant_velocity_track_through_outliers():
     error = np.linalg.norm(result.position_m - truth, axis=1)
     assert np.sqrt(np.mean(error**2)) < 0.2  # per-axis measurement noise 0.5 m, 3-D ~0.87 m
     np.testing.assert_allclose(result.velocity_mps[20:-20], np.tile(velocity, (160, 1)), atol=0.25)
-    causal = filter_causal(stamps, evidence, evidence, np.zeros(3), params, keep_primary=False)
+    causal = track_causal(stamps, evidence, evidence, np.zeros(3), params, keep_primary=False)
     assert np.sqrt(np.mean(np.linalg.norm(causal.position_m[20:] - truth[20:], axis=1) ** 2)) < 0.45
 
 
@@ -91,11 +91,11 @@ def _perturbed(evidence: list[FrameEvidence], k: int) -> list[FrameEvidence]:
 def test_the_causal_filter_never_reads_a_future_frame():
     stamps, truth, _, evidence = _constant_velocity_flight()
     params = SmootherParams()
-    base = filter_causal(stamps, evidence, evidence, np.zeros(3), params, keep_primary=False)
+    base = track_causal(stamps, evidence, evidence, np.zeros(3), params, keep_primary=False)
     good = [i for i, ev in enumerate(evidence)
             if len(ev.positions_m) and np.linalg.norm(ev.positions_m[0] - truth[i]) < 1]
     for k in (good[40], good[100]):  # frames with a measurement near the truth: the filter uses them
-        moved = filter_causal(stamps, _perturbed(evidence, k), _perturbed(evidence, k), np.zeros(3), params,
+        moved = track_causal(stamps, _perturbed(evidence, k), _perturbed(evidence, k), np.zeros(3), params,
                               keep_primary=False)
         np.testing.assert_array_equal(moved.position_m[:k], base.position_m[:k])
         np.testing.assert_array_equal(moved.velocity_mps[:k], base.velocity_mps[:k])
@@ -131,7 +131,7 @@ def test_the_causal_temporal_model_never_reads_a_future_frame(small_shards, k):
     seq = batch.select(rows)
     frame, config, _ = _tiny_temporal(bidirectional=False)
     torch.manual_seed(0)
-    from pipeline.temporal import TemporalNet
+    from pipeline.learning.temporal import TemporalNet
 
     model = TemporalNet(frame, config).eval()
     prior = np.zeros(3)

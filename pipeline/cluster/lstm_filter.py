@@ -10,7 +10,7 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
 from pipeline.cluster.clusters import FEATURE_DIM
-from pipeline.config import FilterParams
+from pipeline.config import ClusterFilterParams
 from pipeline.records import FilterMetrics
 
 
@@ -43,7 +43,7 @@ def pad_sequences(sequences: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tens
     return out, lengths
 
 
-def train_filter(sequences: list[np.ndarray], labels: np.ndarray, params: FilterParams) -> ClusterLSTM:
+def train_filter(sequences: list[np.ndarray], labels: np.ndarray, params: ClusterFilterParams) -> ClusterLSTM:
     """Class-weighted cross-entropy, Adam; deterministic on CPU for a given seed."""
     torch.manual_seed(params.seed)
     model = ClusterLSTM(params.hidden_size, params.num_layers)
@@ -92,5 +92,5 @@ def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> FilterM
                          precision=round(precision, 4), recall=round(recall, 4), f1=round(f1, 4))
 
 
-def config_dict(params: FilterParams) -> dict[str, object]:
+def config_dict(params: ClusterFilterParams) -> dict[str, object]:
     return {"model": "ClusterLSTM", "input_size": FEATURE_DIM, **asdict(params)}

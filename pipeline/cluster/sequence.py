@@ -4,7 +4,7 @@ Phase 1, per sequence: static-background removal, HDBSCAN per Mid-360 frame, tra
 K-frame blocks, ground-truth labels (`cluster_sequence`). Between the phases only the
 tracks' 9-D feature sequences are needed (`SequenceTracks`). The LSTM filter is trained on
 the training split's labelled tracks and scored on every split
-(`train_and_score_filter`). Phase 2, per frame: the LiDAR input is the Avia points plus the
+(`train_and_score_cluster_filter`). Phase 2, per frame: the LiDAR input is the Avia points plus the
 Mid-360 points of the kept clusters, and everything is zero-padded (`model_inputs`).
 """
 
@@ -90,14 +90,14 @@ def label_tracks(name: str, drone: str | None, stamps_ns: np.ndarray, clusters: 
 
 
 @dataclass(frozen=True)
-class FilterResult:
+class ClusterFilterResult:
     model: ClusterLSTM
     keep_probability: dict[str, list[np.ndarray]]  # sequence -> per frame, per cluster
     metrics: dict[str, FilterMetrics]  # per split, on the labelled tracks
 
 
-def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
-                           ) -> FilterResult:
+def train_and_score_cluster_filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
+                           ) -> ClusterFilterResult:
     """The LSTM trained on the training split's labelled tracks only, then applied everywhere."""
     if "train" not in splits.values() and "train" not in params.splits:
         raise ConfigError("params cluster.splits needs a 'train' split to train the LSTM filter (or pass a trained "
@@ -113,11 +113,11 @@ def train_and_score_filter(sequences: list[SequenceTracks], splits: dict[str, st
     if not train_x or len(set(train_y)) < 2:
         raise InputError("the training split has no labelled drone and non-drone tracks; check the split "
                          f"params ({params.splits}) and that the training sequences have ground truth")
-    return apply_filter(train_filter(train_x, np.array(train_y), params.filter), sequences, splits, params)
+    return apply_cluster_filter(train_filter(train_x, np.array(train_y), params.filter), sequences, splits, params)
 
 
-def apply_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
-                 ) -> FilterResult:
+def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: dict[str, str],
+                         params: ClusterParams) -> ClusterFilterResult:
     """A trained LSTM over every track: per-cluster keep probabilities, and its precision and
     recall per split on the tracks that have ground-truth labels."""
     features = {s.name: s.track_features() for s in sequences}
@@ -136,7 +136,7 @@ def apply_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: di
         predicted.append(prob[labelled] >= params.filter.keep_threshold)
     metrics = {split: classification_metrics(np.concatenate(labels), np.concatenate(predicted))
                for split, (labels, predicted) in sorted(buckets.items())}
-    return FilterResult(model, keep, metrics)
+    return ClusterFilterResult(model, keep, metrics)
 
 
 def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],

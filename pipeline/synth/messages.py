@@ -6,15 +6,15 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.codec import (
+from pipeline.errors import ConfigError
+from pipeline.recording.codec import (
     LIVOX2_POINT_STEP,
     LIVOX2_POINTCLOUD2_FIELDS,
     POINTFIELD_CODES,
     encode_livox_custom,
     livox2_pointcloud2_data,
 )
-from pipeline.errors import ConfigError
-from pipeline.rosmsg import (
+from pipeline.recording.rosmsg import (
     LIVOX_CUSTOM_TYPES,
     POINT_STAMPED,
     POINTCLOUD,

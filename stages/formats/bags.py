@@ -3,11 +3,12 @@
 refuses) through `mcap`; writers through rosbags.
 
 A `BagSource` lists topics and yields `(topic, bag_time_ns, raw_bytes)`; decoding is
-`pipeline.codec`'s job. ROS1 bags can also be read in time slices aligned to chunk starts, so
+`pipeline.recording.codec`'s job. ROS1 bags can also be read in time slices aligned to chunk starts, so
 several processes decompress disjoint chunks in parallel.
 
 A truncated or damaged bag is a `DamagedError` naming `--salvage`; salvage mode's scan of the
-intact part lives in `stages.formats.salvage` and is read through `open_bag(path, scan)`.
+intact part lives in `stages.formats.salvage` (which builds on this module, never the other way)
+and is read through `open_bag(path, scan)` as an `IntactPart`.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import heapq
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Connection
@@ -29,14 +31,29 @@ from rosbags.rosbag2 import Writer as Ros2Writer
 
 from pipeline.config import BagFormat, Compression
 from pipeline.errors import ConfigError, DamagedError, InputError
-from pipeline.rosmsg import Serialization, normalize_msgtype, typestore
+from pipeline.recording.rosmsg import Serialization, normalize_msgtype, typestore
 from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
-
-if TYPE_CHECKING:
-    from stages.formats.salvage import BagScan
 
 SALVAGE_HINT = ("re-copy it, or rerun with --salvage to keep its intact chunks (for extract also "
                 "params extract.on_damaged_bag: salvage)")
+
+
+class BagKind(StrEnum):
+    """What a recording is, as read (a rosbag2 directory by its storage files)."""
+
+    ros1 = "ros1"
+    rosbag2_sqlite3 = "rosbag2-sqlite3"
+    rosbag2_mcap = "rosbag2-mcap"
+    mcap_ros1 = "mcap-ros1"  # ROS1-profile MCAP (`mcap convert x.bag`): rosbags refuses it, `mcap` reads it
+
+
+class IntactPart(Protocol):
+    """The intact part of a damaged bag, as salvage mode's scan found it (`salvage.BagScan`)."""
+
+    def messages(self, topics: list[str], start_ns: int | None = None, stop_ns: int | None = None
+                 ) -> Iterator[tuple[str, int, bytes]]: ...
+
+    def source(self) -> BagSource: ...
 
 
 @dataclass(frozen=True)
@@ -49,14 +66,14 @@ class TopicInfo:
 @dataclass
 class BagSource:
     path: Path
-    kind: str  # "ros1", "rosbag2-sqlite3", "rosbag2-mcap", "mcap-ros1"
+    kind: BagKind
     serialization: Serialization
     compression: str
     start_ns: int
     end_ns: int
     topics: dict[str, TopicInfo]
     chunk_starts_ns: list[int]  # ROS1 (and salvaged bags): start time of every chunk, ascending
-    scan: BagScan | None = None  # salvage mode: the intact part, read from this index
+    scan: IntactPart | None = None  # salvage mode: the intact part, read from its index
 
     @property
     def duration_s(self) -> float:
@@ -73,26 +90,26 @@ class BagSource:
         except InputError:
             raise
         except Exception as err:  # rosbags, bz2, lz4, sqlite and mcap raise their own types on corrupt data
-            hint = SALVAGE_HINT if self.kind != "rosbag2-sqlite3" and self.scan is None else "re-copy it"
+            hint = SALVAGE_HINT if self.kind != BagKind.rosbag2_sqlite3 and self.scan is None else "re-copy it"
             raise DamagedError(f"{self.path}: damaged bag while reading messages ({type(err).__name__}: {err}); "
                                f"{hint}", self.path) from err
 
 
-def detect_kind(path: Path) -> str:
+def detect_kind(path: Path) -> BagKind:
     if path.is_dir():
         if not (path / "metadata.yaml").exists():
             raise InputError(f"{path}: a directory without metadata.yaml is not a rosbag2 bag")
         storage = {p.suffix for p in path.iterdir()}
-        return "rosbag2-mcap" if ".mcap" in storage else "rosbag2-sqlite3"
+        return BagKind.rosbag2_mcap if ".mcap" in storage else BagKind.rosbag2_sqlite3
     if not path.exists():
         raise InputError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".bag":
-        return "ros1"
+        return BagKind.ros1
     if suffix == ".db3":
-        return "rosbag2-sqlite3"
+        return BagKind.rosbag2_sqlite3
     if suffix == ".mcap":
-        return "mcap-ros1" if _mcap_profile(path) == "ros1" else "rosbag2-mcap"
+        return BagKind.mcap_ros1 if _mcap_profile(path) == "ros1" else BagKind.rosbag2_mcap
     raise InputError(f"{path}: unknown bag type (expected .bag, .db3, .mcap or a rosbag2 directory)")
 
 
@@ -108,7 +125,7 @@ def _mcap_profile(path: Path) -> str:
 
 
 @contextmanager
-def open_bag(path: Path, scan: BagScan | None = None) -> Iterator[BagSource]:
+def open_bag(path: Path, scan: IntactPart | None = None) -> Iterator[BagSource]:
     """Open any supported bag (or the intact part `scan` found of a damaged one); InputError
     with the file name on anything unreadable, DamagedError where salvage mode may help."""
     if scan is not None:
@@ -120,14 +137,15 @@ def open_bag(path: Path, scan: BagScan | None = None) -> Iterator[BagSource]:
     except InputError:
         raise
     except Exception as err:
-        hint = "re-copy it (salvage mode reads ROS1 and MCAP bags only)" if kind == "rosbag2-sqlite3" else SALVAGE_HINT
+        sqlite = kind == BagKind.rosbag2_sqlite3
+        hint = "re-copy it (salvage mode reads ROS1 and MCAP bags only)" if sqlite else SALVAGE_HINT
         raise DamagedError(f"{path}: cannot open {kind} bag ({type(err).__name__}: {err}); the file looks "
                            f"truncated or corrupt: {hint}", path) from err
     yield source
 
 
-def _describe(path: Path, kind: str) -> BagSource:
-    if kind == "ros1":
+def _describe(path: Path, kind: BagKind) -> BagSource:
+    if kind == BagKind.ros1:
         with Ros1Reader(path) as reader:
             compression = _ros1_compression(reader)
             _check_ros1_index(path, reader)
@@ -137,7 +155,7 @@ def _describe(path: Path, kind: str) -> BagSource:
             if not reader.chunk_infos:
                 return BagSource(path, kind, "ros1", compression, 0, 0, topics, [])
             return BagSource(path, kind, "ros1", compression, reader.start_time, reader.end_time, topics, starts)
-    if kind == "mcap-ros1":
+    if kind == BagKind.mcap_ros1:
         from mcap.reader import make_reader
 
         with path.open("rb") as fh:
@@ -183,10 +201,10 @@ def _ros1_compression(reader: Ros1Reader) -> str:
 def _iter_messages(source: BagSource, topics: list[str], start_ns: int | None, stop_ns: int | None
                    ) -> Iterator[tuple[str, int, bytes]]:
     wanted = set(topics)
-    if source.kind == "ros1":
+    if source.kind == BagKind.ros1:
         yield from _iter_ros1(source.path, wanted, start_ns, stop_ns)
         return
-    if source.kind == "mcap-ros1":
+    if source.kind == BagKind.mcap_ros1:
         from mcap.reader import make_reader
 
         with source.path.open("rb") as fh:
@@ -207,8 +225,7 @@ def _iter_ros1(path: Path, wanted: set[str], start_ns: int | None, stop_ns: int 
                ) -> Iterator[tuple[str, int, bytes]]:
     """A ROS1 bag's messages of `wanted` topics through its index, in rosbags' order (bag time;
     equal times by connection, then chunk and offset); each chunk decompressed once, when its first message is due, and
-    dropped after its last. (Decompressing ahead in a background thread was measured 2x slower
-    here: BENCHMARKS.md.)"""
+    dropped after its last. (Decompressing ahead in a background thread was slower: BENCHMARKS.md.)"""
     with Ros1Reader(path) as reader:
         conns = {c.id: c for c in reader.connections if c.topic in wanted}
         entries = [e for e in heapq.merge(*(reader.indexes[i] for i in conns))

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.codec import Cloud, GroundTruthPoint, clean_cloud
 from pipeline.errors import InputError
+from pipeline.recording.codec import Cloud, GroundTruthPoint, clean_cloud
 
 FOLDERS = {"mid360": "lidar_360", "avia": "livox_avia", "radar": "radar_enhance_pcl", "gt": "ground_truth"}
 CLASS_FOLDER = "class"

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.codec import Cloud, GroundTruthPoint
+from pipeline.recording.codec import Cloud, GroundTruthPoint
 from pipeline.schema import MODALITIES, SPILL_CLOUD_SCHEMA, SPILL_FILE, SPILL_GT_SCHEMA
 
 SPILL_BATCH_FRAMES = 32

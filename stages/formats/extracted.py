@@ -16,8 +16,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.align import SequenceAlignment, TruthAtStamps
 from pipeline.errors import FormatError, InputError
+from pipeline.recording.align import SequenceAlignment, TruthAtStamps
 from pipeline.records import ExtractRunSummary, SequenceSummary
 from pipeline.schema import (
     EXTRACT_FILE,

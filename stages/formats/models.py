@@ -13,14 +13,15 @@ from pathlib import Path
 
 import torch
 
-from pipeline import typed
-from pipeline.classify import TypeClassifier
+from pipeline import mapping
 from pipeline.config import Variant
-from pipeline.errors import FormatError
-from pipeline.model import FusionNet
+from pipeline.errors import FormatError, InputError
+from pipeline.learning.classify import TypeClassifier
+from pipeline.learning.model import FusionNet
+from pipeline.learning.temporal import TemporalNet
+from pipeline.learning.variant import TrainedVariant
 from pipeline.records import EpochRecord, ModelRecord
 from pipeline.schema import MODEL_CONFIG, MODEL_CURVE, MODEL_CURVE_PLOT, MODEL_WEIGHTS
-from pipeline.temporal import TemporalNet
 from stages.formats.atomic import TMP_PREFIX, atomic_path, sha256_file
 
 RETRAIN = "retrain it with `mmaud-pipe train`"
@@ -39,18 +40,18 @@ def save_model(model: FusionNet | TemporalNet | TypeClassifier, variant: Variant
     pairs new weights with an old config. Returns the sha256 of weights and config."""
     from safetensors.torch import save_file
 
-    record = ModelRecord(variant=variant.name, model=typed.plain(variant.model), train=typed.plain(variant.train),
+    record = ModelRecord(variant=variant.name, model=mapping.plain(variant.model), train=mapping.plain(variant.train),
                          shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch,
-                         temporal=typed.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
-                         classifier=typed.plain(variant.classifier) if variant.classifier else None,
+                         temporal=mapping.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
+                         classifier=mapping.plain(variant.classifier) if variant.classifier else None,
                          class_ids=class_ids, world_size=world_size)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
         tmp.mkdir()
         save_file(state(model), str(tmp / MODEL_WEIGHTS),
-                  metadata={"config": json.dumps(typed.plain(record), sort_keys=True)})
+                  metadata={"config": json.dumps(mapping.plain(record), sort_keys=True)})
         (tmp / MODEL_CONFIG).write_text(text)
-        (tmp / MODEL_CURVE).write_text(json.dumps([typed.plain(c) for c in curve], indent=1) + "\n")
+        (tmp / MODEL_CURVE).write_text(json.dumps([mapping.plain(c) for c in curve], indent=1) + "\n")
         (tmp / MODEL_CURVE_PLOT).write_bytes(curve_png)
     return {n: sha256_file(model_dir / n) for n in (MODEL_WEIGHTS, MODEL_CONFIG)}
 
@@ -70,12 +71,13 @@ def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifie
     where = str(model_dir / MODEL_CONFIG)
     try:
         record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
-        config = typed.build(FusionConfig, record.model, f"{where}: model", FormatError)
+        config = mapping.build(FusionConfig, record.model, f"{where}: model", FormatError)
         model: FusionNet | TemporalNet | TypeClassifier = FusionNet(config)
         if record.temporal is not None:
-            model = TemporalNet(config, typed.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError))
+            temporal = mapping.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError)
+            model = TemporalNet(config, temporal)
         if record.classifier is not None:
-            classifier = typed.build(ClassifierParams, record.classifier, f"{where}: classifier", FormatError)
+            classifier = mapping.build(ClassifierParams, record.classifier, f"{where}: classifier", FormatError)
             model = TypeClassifier(len(classifier.classes), classifier.hidden_size)
         model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
     except FormatError as err:
@@ -84,3 +86,11 @@ def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifie
         raise FormatError(f"{model_dir}: cannot load the model ({type(err).__name__}: {err}); {RETRAIN}") from err
     model.eval()
     return model, record
+
+
+def load_variants(models_dir: Path) -> list[TrainedVariant]:
+    """Every trained variant under `models_dir` (one sub-directory each), by name."""
+    names = sorted(p.name for p in models_dir.iterdir() if is_model_dir(p)) if models_dir.is_dir() else []
+    if not names:
+        raise InputError(f"{models_dir}: no trained models; run `mmaud-pipe train` (or `dvc repro`)")
+    return [TrainedVariant(name, *load_model(models_dir / name)) for name in names]

@@ -23,9 +23,9 @@ from rosbags.rosbag1.reader import Header, ReaderError, RecordType
 from rosbags.rosbag1.reader import normalize as normalize_topic
 
 from pipeline.errors import InputError
+from pipeline.recording.rosmsg import Serialization, normalize_msgtype
 from pipeline.records import SalvageReport, TopicSalvage
-from pipeline.rosmsg import Serialization, normalize_msgtype
-from stages.formats.bags import BagSource, TopicInfo, detect_kind
+from stages.formats.bags import BagKind, BagSource, TopicInfo, detect_kind
 from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
 if TYPE_CHECKING:
@@ -58,7 +58,7 @@ class BagScan:
     """
 
     path: Path
-    kind: str
+    kind: BagKind
     serialization: Serialization
     files: tuple[Path, ...]
     topics: tuple[str, ...]
@@ -114,7 +114,7 @@ class _ScanState:
         return self.topics.index(topic)
 
 
-SALVAGE_KINDS = ("ros1", "rosbag2-mcap", "mcap-ros1")  # what `scan_bag` reads
+SALVAGE_KINDS = (BagKind.ros1, BagKind.rosbag2_mcap, BagKind.mcap_ros1)  # what `scan_bag` reads
 
 
 def scan_bag(path: Path) -> BagScan:
@@ -122,17 +122,17 @@ def scan_bag(path: Path) -> BagScan:
     index every intact chunk up to the first damaged record. InputError for other formats."""
     kind = detect_kind(path)
     state = _ScanState()
-    if kind == "ros1":
+    if kind == BagKind.ros1:
         files: tuple[Path, ...] = (path,)
         _scan_ros1(path, 0, state)
         serialization: Serialization = "ros1"
-    elif kind in ("rosbag2-mcap", "mcap-ros1"):
+    elif kind in (BagKind.rosbag2_mcap, BagKind.mcap_ros1):
         files = _rosbag2_files(path) if path.is_dir() else (path,)
         if not files:
             raise InputError(f"{path}: a rosbag2 directory without .mcap files; nothing to salvage")
         whole = [_scan_mcap(f, i, state) for i, f in enumerate(files)]
         state.complete = all(whole)
-        serialization = "ros1" if kind == "mcap-ros1" else "cdr"
+        serialization = "ros1" if kind == BagKind.mcap_ros1 else "cdr"
     else:
         raise InputError(f"{path}: salvage mode reads ROS1 .bag and MCAP bags only, not {kind}; re-copy it "
                          "(a damaged sqlite3 file may be rescued with `sqlite3 file.db3 .recover`)")
@@ -157,7 +157,7 @@ def _rosbag2_files(directory: Path) -> tuple[Path, ...]:
                                                                  for t in re.split(r"(\d+)", f.name)]))
 
 
-def _finish(path: Path, kind: str, serialization: Serialization, files: tuple[Path, ...],
+def _finish(path: Path, kind: BagKind, serialization: Serialization, files: tuple[Path, ...],
             state: _ScanState) -> BagScan:
     for name, msgtype in state.conn_topic.values():  # topics without an intact message count too, as 0
         state.topic_index(name, msgtype)

@@ -1,23 +1,26 @@
 """The shards: zero-padded training samples in Parquet, their manifest, verification, and
-the tensors train and score read back. Writer and readers side by side; columns are
-declared in `pipeline.schema.shard_schema` and documented in docs/FORMAT.md.
+the tensors train and score read back. The codec of a shard row (`shard_rows`, `batch_from_table`)
+is derived from `pipeline.schema.shard_schema` and `shard_fixed_columns`, writer and reader side
+by side; docs/FORMAT.md documents the columns.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import torch
 
-from pipeline.dataset import ModelInputs, SampleBatch, batch_from_table, concat
+from pipeline.dataset import ModelInputs, SampleBatch, concat
 from pipeline.errors import FormatError
+from pipeline.padding import mask
 from pipeline.records import ShardEntry, ShardManifest
 from pipeline.schema import (
-    MAX_CLUSTERS,
     SHARD_FILE,
     SHARD_FORMAT,
     SHARD_MANIFEST,
@@ -25,6 +28,7 @@ from pipeline.schema import (
     SHARD_ROW_GROUP_ROWS,
     SHARD_VERSION,
     check_format,
+    shard_fixed_columns,
     shard_schema,
     with_format_metadata,
 )
@@ -33,37 +37,80 @@ from stages.formats.atomic import atomic_path, sha256_file
 FIX = "rebuild the shards with `mmaud-pipe cluster` (or `dvc repro cluster`)"
 
 
-# --- writing ----------------------------------------------------------------------------------
+# --- a shard row: the codec ----------------------------------------------------------------
+
+# Columns that travel from the extracted file as they are (the rest are derived below).
+_CARRIED = ("sequence", "frame_index", "stamp_ns", "drone", "class_id")
 
 
-def _fixed(values: np.ndarray, width: int, rows: int) -> pa.Array:
+def _encode_fixed(values: np.ndarray, shape: tuple[int, ...], rows: int) -> pa.Array:
     flat = np.ascontiguousarray(values, dtype="<f4").view(np.uint8).reshape(-1)
+    width = 4 * math.prod(shape)
     return pa.FixedSizeBinaryArray.from_buffers(pa.binary(width), rows, [None, pa.py_buffer(flat)])
+
+
+def _decode_fixed(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
+    """fixed_size_binary column -> writable float32 array (copy: Arrow buffers are read-only)."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    width = array.type.byte_width
+    data = np.frombuffer(array.buffers()[1], np.uint8)[array.offset * width : (array.offset + len(array)) * width]
+    return data.view("<f4").reshape(len(array), *shape).copy()
 
 
 def shard_rows(carried: pa.Table, split: str, inputs: ModelInputs, lidar_pad: int, radar_pad: int) -> pa.Table:
     """One row per frame: the extracted file's scalars (`carried`) and the padded inputs."""
     n = carried.num_rows
-    gt_valid = carried.column("gt_valid").to_numpy(zero_copy_only=False)
-    cols = {
-        "sequence": carried.column("sequence"), "frame_index": carried.column("frame_index"),
-        "stamp_ns": carried.column("stamp_ns"), "split": pa.array([split] * n, pa.string()),
-        "drone": carried.column("drone"), "class_id": carried.column("class_id"),
-        "gt_valid": pa.array(gt_valid),
-        "gt_stamp_ns": pa.array(carried.column("gt_stamp_ns").fill_null(0).to_numpy(), pa.int64()),
-        **{f"gt_{a}_m": pa.array(np.nan_to_num(carried.column(f"gt_{a}_m").to_numpy(zero_copy_only=False)
-                                               .astype(np.float64), nan=0.0)) for a in "xyz"},
-        **{f"gt_v{a}_mps": pa.array(carried.column(f"gt_v{a}_mps").to_numpy(zero_copy_only=False).astype(np.float64))
-           for a in "xyz"},
-        "lidar_count": pa.array(inputs.lidar_count), "lidar_avia_count": pa.array(inputs.lidar_avia_count),
-        "lidar_points": _fixed(inputs.lidar_points, lidar_pad * 12, n),
-        "radar_count": pa.array(inputs.radar_count), "radar_points": _fixed(inputs.radar_points, radar_pad * 12, n),
-        "radar_doppler": _fixed(inputs.radar_doppler, radar_pad * 4, n),
-        "radar_age_s": _fixed(inputs.radar_age_s, radar_pad * 4, n),
-        "cluster_count": pa.array(inputs.cluster_count), "clusters": _fixed(inputs.clusters, MAX_CLUSTERS * 16, n),
-    }
     schema = shard_schema(lidar_pad, radar_pad)
-    return pa.table([cols[f.name] for f in schema], schema=schema)
+    fixed = shard_fixed_columns(lidar_pad, radar_pad)
+
+    def column(name: str) -> pa.Array | pa.ChunkedArray:
+        if name in fixed:
+            return _encode_fixed(getattr(inputs, name), fixed[name], n)
+        if name in _CARRIED:
+            return carried.column(name)
+        if name == "split":
+            return pa.array([split] * n, pa.string())
+        if name == "gt_valid":
+            return pa.array(carried.column("gt_valid").to_numpy(zero_copy_only=False))
+        if name == "gt_stamp_ns":
+            return pa.array(carried.column("gt_stamp_ns").fill_null(0).to_numpy(), pa.int64())
+        if name.startswith("gt_"):  # positions zero where unknown, velocities NaN
+            values = carried.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+            return pa.array(values if name.endswith("_mps") else np.nan_to_num(values, nan=0.0))
+        return pa.array(getattr(inputs, name))  # the counts
+
+    return pa.table([column(f.name) for f in schema], schema=schema)
+
+
+def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleBatch:
+    """Shard rows -> writable tensors with padding masks."""
+    points = {name: torch.from_numpy(_decode_fixed(table.column(name), shape))
+              for name, shape in shard_fixed_columns(lidar_pad, radar_pad).items()}
+
+    def ints(name: str) -> np.ndarray:
+        return table.column(name).to_numpy().astype(np.int64)
+
+    def floats(*names: str) -> torch.Tensor:
+        return torch.from_numpy(np.stack([table.column(n).to_numpy() for n in names], axis=1).astype(np.float32))
+
+    return SampleBatch(
+        lidar=points["lidar_points"], lidar_mask=torch.from_numpy(mask(ints("lidar_count"), lidar_pad)),
+        lidar_avia_count=torch.from_numpy(ints("lidar_avia_count")),
+        radar=points["radar_points"], radar_mask=torch.from_numpy(mask(ints("radar_count"), radar_pad)),
+        radar_doppler=points["radar_doppler"], radar_age_s=points["radar_age_s"],
+        target=floats("gt_x_m", "gt_y_m", "gt_z_m"),
+        gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
+        target_velocity=floats("gt_vx_mps", "gt_vy_mps", "gt_vz_mps"),
+        clusters=points["clusters"], cluster_count=torch.from_numpy(ints("cluster_count")),
+        stamp_ns=table.column("stamp_ns").to_numpy().copy(),
+        gt_stamp_ns=table.column("gt_stamp_ns").to_numpy().copy(),
+        sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
+        drone=np.asarray(table.column("drone").to_pylist(), dtype=object),
+        class_id=table.column("class_id").to_numpy().copy(),
+    )
+
+
+# --- writing ----------------------------------------------------------------------------------
 
 
 def write_shards(rows: pa.Table, sequence: str, split: str, shards_dir: Path, lidar_pad: int, radar_pad: int,
@@ -153,15 +200,39 @@ def verify(shards_dir: Path) -> list[str]:
     return problems
 
 
+def load_all_splits(shards_dir: Path) -> dict[str, SampleBatch]:
+    """Every split's samples, each shard read once, by split name (sorted)."""
+    manifest = read_manifest(shards_dir)
+    return {split: _load(shards_dir, manifest, split) for split in sorted({e.split for e in manifest.shards})}
+
+
+def concat_splits(splits: dict[str, SampleBatch]) -> SampleBatch:
+    """The samples of every split (as `load_all`) from `load_all_splits`."""
+    return concat(list(splits.values()))
+
+
+def split_of_batches(splits: dict[str, SampleBatch], split: str, shards_dir: Path) -> SampleBatch:
+    """One split of `load_all_splits`, or the error `load_split` gives."""
+    if split not in splits:
+        raise _no_split(shards_dir, split, sorted(splits))
+    return splits[split]
+
+
 def load_all(shards_dir: Path) -> SampleBatch:
     """Every split's samples (e.g. for a classifier whose flights cross the trajectory splits)."""
-    manifest = read_manifest(shards_dir)
-    return concat([load_split(shards_dir, split) for split in sorted({e.split for e in manifest.shards})])
+    return concat_splits(load_all_splits(shards_dir))
 
 
 def load_split(shards_dir: Path, split: str) -> SampleBatch:
     """All samples of one split as tensors. FormatError on a wrong version or damaged shard."""
-    manifest = read_manifest(shards_dir)
+    return _load(shards_dir, read_manifest(shards_dir), split)
+
+
+def _no_split(shards_dir: Path, split: str, found: list[str]) -> FormatError:
+    return FormatError(f"{shards_dir}: no shards of split {split!r} (splits: {found}); check params cluster.splits")
+
+
+def _load(shards_dir: Path, manifest: ShardManifest, split: str) -> SampleBatch:
     lidar_pad, radar_pad = manifest.lidar_pad, manifest.radar_pad
     batches = []
     for entry in manifest.shards:
@@ -179,6 +250,5 @@ def load_split(shards_dir: Path, split: str) -> SampleBatch:
             raise FormatError(f"{path}: damaged shard ({type(err).__name__}: {err}); run `mmaud-pipe verify "
                               f"{shards_dir}` and {FIX}") from err
     if not batches:
-        raise FormatError(f"{shards_dir}: no shards of split {split!r} (splits: "
-                          f"{sorted({e.split for e in manifest.shards})}); check params cluster.splits")
+        raise _no_split(shards_dir, split, sorted({e.split for e in manifest.shards}))
     return concat(batches)

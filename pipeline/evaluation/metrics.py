@@ -5,7 +5,7 @@
 - Velocity error: 3-D distance to the truth velocity (from the interpolated ground truth),
   over the frames that have one. A method's velocity is its own estimate where it has one
   (a filter or smoother state, a temporal model); otherwise differences of its track:
-  central for offline methods, backward for causal ones (`track_velocity`).
+  central for offline methods, backward for causal ones (`pipeline.tracking.postprocess.track_velocity`).
 - Each RMSE carries a 95 % block-bootstrap interval: (circular) blocks of about `block_s`,
   resampled within each flight, the flights concatenated, a fixed seed.
 """
@@ -14,25 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.records import Figures
-
-
-def track_velocity(stamps_ns: np.ndarray, positions: np.ndarray, causal: bool) -> np.ndarray:
-    """(n, 3) velocities of one sequence's track by differences: backward (uses only the past)
-    or central (one-sided at the ends). A single frame has velocity 0."""
-    n = len(stamps_ns)
-    out = np.zeros((n, 3))
-    if n < 2:
-        return out
-    t = np.asarray(stamps_ns, np.int64)
-    if causal:
-        out[1:] = np.diff(positions, axis=0) / (np.diff(t) / 1e9)[:, None]
-        out[0] = out[1]
-        return out
-    out[1:-1] = (positions[2:] - positions[:-2]) / ((t[2:] - t[:-2]) / 1e9)[:, None]
-    out[0] = (positions[1] - positions[0]) / ((t[1] - t[0]) / 1e9)
-    out[-1] = (positions[-1] - positions[-2]) / ((t[-1] - t[-2]) / 1e9)
-    return out
+from pipeline.records import TrajectoryFigures
 
 
 def errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -96,14 +78,14 @@ def _round(value: float | np.floating, digits: int = 4) -> float:
 
 
 def figures(position_err: list[np.ndarray], velocity_err: list[np.ndarray], position_resampler: Resampler,
-            velocity_resampler: Resampler, track_loss_m: float) -> Figures:
+            velocity_resampler: Resampler, track_loss_m: float) -> TrajectoryFigures:
     """The contract's figures over one or more flights (lists hold one series per flight)."""
     pos = np.concatenate(position_err) if position_err else np.zeros(0)
     vel = np.concatenate(velocity_err) if velocity_err else np.zeros(0)
     nan = float("nan")
     p_lo, p_hi = position_resampler.rmse_interval(position_err)
     v_lo, v_hi = velocity_resampler.rmse_interval(velocity_err)
-    return Figures(
+    return TrajectoryFigures(
         position_rmse_m=_round(np.sqrt(np.mean(pos**2))) if len(pos) else nan,
         position_rmse_ci95_lo_m=_round(p_lo), position_rmse_ci95_hi_m=_round(p_hi),
         velocity_rmse_mps=_round(np.sqrt(np.mean(vel**2))) if len(vel) else nan,

@@ -1,8 +1,8 @@
 """A learned temporal model: per-frame point encoders and a GRU over the frames of a flight.
 
 Each frame's LiDAR and radar points (radar with Doppler and repeat age) are centred on a
-classical reference track (`pipeline.evidence.candidate_track`: the offline smoother for
-the bidirectional model, the causal filter for the causal one) and encoded by the paper's
+classical reference track (`pipeline.tracking.evidence.candidate_track`: the offline smoother for
+the bidirectional model, the causal tracker for the causal one) and encoded by the paper's
 PointNet encoders; the GRU reads those embeddings with the track's velocity and uncertainty,
 the frame's evidence flags and the time step, and predicts per frame a correction of the
 track's position and velocity. Everything the model sees is relative to the track, so there
@@ -23,10 +23,9 @@ from torch.nn import functional as F
 from pipeline.config import FusionConfig, TemporalConfig, TrainParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
-from pipeline.evidence import candidate_track
-from pipeline.model import PointEncoder
-from pipeline.records import EpochRecord
-from pipeline.train import BestEpoch, yaw_turns
+from pipeline.learning.model import PointEncoder
+from pipeline.learning.train import BestEpoch, TrainingRun, yaw_turns
+from pipeline.tracking.evidence import candidate_track
 
 FRAME_FEATURES = 3 + 2 + 4  # track velocity, log horizontal / vertical track std, [has lidar, has radar, dt, start]
 
@@ -169,16 +168,9 @@ def _rmse(model: TemporalNet, batch: SampleBatch, flights: list[FlightInputs]) -
     return float(np.sqrt(np.mean(all_errors**2))) if len(all_errors) else float("nan")
 
 
-@dataclass(frozen=True)
-class TrainedTemporal:
-    model: TemporalNet
-    curve: list[EpochRecord]
-    best_epoch: int
-
-
 def train_temporal(batch: SampleBatch, validation: SampleBatch | None, frame: FusionConfig, config: TemporalConfig,
                    params: TrainParams, prior_m: np.ndarray,
-                   on_epoch: Callable[[int, float, float], None] | None = None) -> TrainedTemporal:
+                   on_epoch: Callable[[int, float, float], None] | None = None) -> TrainingRun[TemporalNet]:
     """Adam on windows of the training flights; the epoch with the lowest RMSE on the whole
     validation flights is kept."""
     torch.manual_seed(params.seed)
@@ -214,6 +206,6 @@ def train_temporal(batch: SampleBatch, validation: SampleBatch | None, frame: Fu
         keeper.end_epoch(total / count, _rmse(model, validation, val_flights) if validation is not None
                          else float("nan"))
     best_epoch = keeper.finish()
-    return TrainedTemporal(model, keeper.curve, best_epoch)
+    return TrainingRun(model, keeper.curve, best_epoch)
 
 

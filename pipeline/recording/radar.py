@@ -23,3 +23,16 @@ def repeat_ages_ns(stamps_ns: np.ndarray, frames: list[np.ndarray], window_ns: i
     age = point_stamp - point_stamp[first][inverse.ravel()]
     age[age > window_ns] = 0
     return np.split(age, np.cumsum(counts)[:-1])
+
+
+def stream_repeat_ages_ns(stamps_ns: np.ndarray, frames: list[np.ndarray], window_ns: int) -> list[np.ndarray]:
+    """`repeat_ages_ns` of a radar stream as decoded (arrival order), by stream row: the frames
+    are taken in stamp order (stable) and each row gets its own points' ages back."""
+    if not frames:
+        return []
+    order = np.argsort(np.asarray(stamps_ns, np.int64), kind="stable")
+    ages = repeat_ages_ns(np.asarray(stamps_ns, np.int64)[order], [frames[int(r)] for r in order], window_ns)
+    by_row: list[np.ndarray] = [np.zeros(0, np.int64)] * len(frames)
+    for r, age in zip(order, ages, strict=True):
+        by_row[int(r)] = age
+    return by_row

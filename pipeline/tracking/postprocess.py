@@ -1,6 +1,6 @@
 """Per-frame tracks made whole and post-processed: gap filling (causal: hold the last
-estimate; offline: interpolate), and the paper's outlier fix and moving average (section
-2.3), both of which look at the next frames too (offline)."""
+estimate; offline: interpolate), the paper's outlier fix and moving average (section 2.3),
+both of which look at the next frames too (offline), and a track's velocity by differences."""
 
 from __future__ import annotations
 
@@ -52,3 +52,21 @@ def moving_average(positions: np.ndarray, window: int) -> np.ndarray:
     half = np.minimum(np.minimum(idx, n - 1 - idx), window // 2)
     lo, hi = idx - half, idx + half + 1
     return (csum[hi] - csum[lo]) / (hi - lo)[:, None]
+
+
+def track_velocity(stamps_ns: np.ndarray, positions: np.ndarray, causal: bool) -> np.ndarray:
+    """(n, 3) velocities of one sequence's track by differences: backward (uses only the past)
+    or central (one-sided at the ends). A single frame has velocity 0."""
+    n = len(stamps_ns)
+    out = np.zeros((n, 3))
+    if n < 2:
+        return out
+    t = np.asarray(stamps_ns, np.int64)
+    if causal:
+        out[1:] = np.diff(positions, axis=0) / (np.diff(t) / 1e9)[:, None]
+        out[0] = out[1]
+        return out
+    out[1:-1] = (positions[2:] - positions[:-2]) / ((t[2:] - t[:-2]) / 1e9)[:, None]
+    out[0] = (positions[1] - positions[0]) / ((t[1] - t[0]) / 1e9)
+    out[-1] = (positions[-1] - positions[-2]) / ((t[-1] - t[-2]) / 1e9)
+    return out

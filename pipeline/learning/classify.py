@@ -33,12 +33,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from pipeline.config import BootstrapParams, ClassifierParams
+from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
-from pipeline.evidence import candidate_track
-from pipeline.metrics import wilson_interval
-from pipeline.records import ClassificationScores
+from pipeline.tracking.evidence import candidate_track
 
 FEATURE_NAMES = ("log_avia_rate", "log_mid360_rate", "vertical_spread_m", "horizontal_spread_m",
                  "avia_unseen", "mid360_unseen", "radar_hits_per_frame", "speed_mps", "speed_p90_mps",
@@ -312,52 +310,3 @@ def training_set(batch: SampleBatch, prior_m: np.ndarray, params: ClassifierPara
 
 def flight_drones(batch: SampleBatch) -> dict[str, str | None]:
     return {name: batch.drone[rows[0]] for name, rows in sequences_of(batch).items()}
-
-
-def _flight_bootstrap(correct: list[np.ndarray], bootstrap: BootstrapParams) -> tuple[float, float]:
-    """95 % interval of the pooled frame accuracy, resampling whole flights (the frames of a
-    flight share its range, speed and look: they are not independent, the flights are)."""
-    rng = np.random.default_rng(bootstrap.seed)
-    hits = np.array([c.sum() for c in correct])
-    frames = np.array([len(c) for c in correct])
-    draws = rng.integers(0, len(correct), size=(bootstrap.replicates, len(correct)))
-    accuracy = hits[draws].sum(axis=1) / np.maximum(frames[draws].sum(axis=1), 1)
-    lo, hi = np.percentile(accuracy, [2.5, 97.5])
-    return float(lo), float(hi)
-
-
-def score_classification(model: TypeClassifier, batch: SampleBatch, prior_m: np.ndarray, params: ClassifierParams,
-                         bootstrap: BootstrapParams) -> ClassificationScores:
-    """Accuracy per flight and per frame on the test flights, intervals, chance and confusion."""
-    drones = flight_drones(batch)
-    flights = {n: r for n, r in matching_flights(sequences_of(batch), drones, params.test_flights).items()
-               if drones[n] in params.classes}
-    if not flights:
-        raise InputError(f"no test flight for the classifier matches {params.test_flights} with a type in "
-                         f"{params.classes}; check params train.variants.<name>.classifier.test_flights")
-    results = classify_flights(model, batch, flights, prior_m, params)
-    k = len(params.classes)
-    confusion_flights, confusion_frames = np.zeros((k, k), np.int64), np.zeros((k, k), np.int64)
-    correct_frames = []
-    for name, result in results.items():
-        truth = params.classes.index(str(drones[name]))
-        confusion_flights[truth, result.flight.index] += 1
-        frame_pred = result.frame_probabilities.argmax(axis=1)
-        np.add.at(confusion_frames[truth], frame_pred, 1)
-        correct_frames.append((frame_pred == truth).astype(np.float64))
-    lengths = [len(c) for c in correct_frames]
-    frames_total = int(sum(lengths))
-    flight_hits = int(np.trace(confusion_flights))
-    true_counts = confusion_frames.sum(axis=1)
-    return ClassificationScores(
-        classes=list(params.classes), train_flights=list(params.train_flights),
-        test_flights={n: str(drones[n]) for n in results},
-        predicted={n: params.classes[r.flight.index] for n, r in results.items()},
-        confidence={n: r.flight.confidence for n, r in results.items()},
-        flight_accuracy=round(flight_hits / len(results), 4),
-        flight_accuracy_ci95=[round(v, 4) for v in wilson_interval(flight_hits, len(results))],
-        frame_accuracy=round(float(np.concatenate(correct_frames).mean()), 4),
-        frame_accuracy_ci95=[round(v, 4) for v in _flight_bootstrap(correct_frames, bootstrap)],
-        frames=frames_total, chance_accuracy=round(1.0 / k, 4),
-        majority_frame_share=round(float(true_counts.max() / max(frames_total, 1)), 4),
-        confusion_flights=confusion_flights.tolist(), confusion_frames=confusion_frames.tolist())

@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from pipeline.errors import DecodeError
-from pipeline.rosmsg import (
+from pipeline.recording.rosmsg import (
     LIVOX_CUSTOM_TYPES,
     ODOMETRY,
     POINT_STAMPED,

@@ -13,7 +13,7 @@ Offline (`smooth`): a Kalman filter and an RTS pass, repeated with Student-t wei
 (iteratively reweighted: a measurement's variance is multiplied by (nu + r^2) / (nu + d) for
 its normalised residual r^2 with d degrees of freedom, so outliers fade instead of pulling
 the track); then the raw candidates inside the gate of the smoothed track are used and the
-whole is smoothed again. Causal (`filter_causal`): the same filter, the candidates gated
+whole is smoothed again. Causal (`track_causal`): the same filter, the candidates gated
 against the prediction, a primary estimate (a network's) weighted by its innovation; it
 seeds on one candidate and re-seeds when it has had no evidence for a while; no backward
 pass, no future. Frames with no
@@ -256,12 +256,11 @@ def _seed(ev: FrameEvidence) -> FrameEvidence:
     return ev.only(np.arange(len(ev.positions_m)) == j)
 
 
-def filter_causal(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list[FrameEvidence],
+def track_causal(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list[FrameEvidence],
                   prior_m: np.ndarray, params: SmootherParams, keep_primary: bool = True) -> Smoothed:
     """Causal: one forward pass. The track seeds on one measurement of the first frame with
-    primary evidence; it re-seeds the same way after `restart_after_s` without evidence. (A
-    re-seed on a high mean normalised innovation was tried on the training flights and made the
-    learned causal track worse, 1.7 -> 4.1 m; it is not here.) In between, each frame uses its
+    primary evidence; it re-seeds the same way after `restart_after_s` without evidence (not on a
+    high normalised innovation: docs/EVALUATION.md says why). In between, each frame uses its
     candidates inside the gate of the prediction, and its primary evidence (weighted by its
     innovation) when `keep_primary`. Uses nothing after the frame it estimates."""
     model = _Model(params)

@@ -25,10 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline import kalman
 from pipeline.config import KalmanParams
-from pipeline.metrics import track_velocity
-from pipeline.postprocess import fill_gaps
+from pipeline.tracking import kalman
+from pipeline.tracking.postprocess import fill_gaps, track_velocity
 
 
 @dataclass(frozen=True)

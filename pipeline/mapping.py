@@ -104,7 +104,7 @@ def convert(value: Any, hint: Any, where: str, error: ErrorType) -> Any:
         key_hint, value_hint = args if args else (Any, Any)
         return {convert(k, key_hint, f"{where} key", error): convert(v, value_hint, f"{where}.{k}", error)
                 for k, v in value.items()}
-    raise TypeError(f"pipeline.typed cannot convert to {hint!r} (at {where})")  # a programming error
+    raise TypeError(f"pipeline.mapping cannot convert to {hint!r} (at {where})")  # a programming error
 
 
 def _name(hint: Any) -> str:

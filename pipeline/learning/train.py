@@ -1,21 +1,22 @@
 """Training loop for the fusion network on a SampleBatch (CPU by default, seeded), in one
-process or as one rank of a data-parallel process group (`pipeline.distributed`)."""
+process or as one rank of a data-parallel process group (`pipeline.learning.distributed`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from pipeline import distributed
 from pipeline.config import FusionConfig, Loss, Modalities, TrainParams
 from pipeline.dataset import SampleBatch
-from pipeline.distributed import ONE_PROCESS, World
 from pipeline.errors import InputError
-from pipeline.model import FusionNet, has_evidence
+from pipeline.learning import distributed
+from pipeline.learning.distributed import ONE_PROCESS, ProcessRank
+from pipeline.learning.model import FusionNet, has_evidence
 from pipeline.records import EpochRecord
 
 
@@ -69,15 +70,15 @@ def predict(model: FusionNet, batch: SampleBatch, batch_size: int = 256) -> np.n
     return predict_distribution(model, batch, batch_size)[0]
 
 
-def yaw_turns(count: int, generator: torch.Generator, world: World = ONE_PROCESS
+def yaw_turns(count: int, generator: torch.Generator, process: ProcessRank = ONE_PROCESS
               ) -> Callable[[torch.Tensor], torch.Tensor]:
     """A function turning (B, ..., 3) vectors about the vertical axis through the rig, each
     of the B samples by its own random angle (zero padding stays zero; Doppler and repeat
     ages do not change under such a turn). In a process group every rank draws the angles of
     the whole step (its generator stays in step with the others') and takes its own samples'
-    (dealt round-robin, as `distributed.shard` deals samples): a sample gets the angle one
-    process would give it at the same place of a world.size times larger batch."""
-    theta = torch.rand(count * world.size, generator=generator)[world.rank :: world.size] * (2 * np.pi)
+    (dealt round-robin, as `distributed.rank_slice` deals samples): a sample gets the angle one
+    process would give it at the same place of a process.size times larger batch."""
+    theta = torch.rand(count * process.size, generator=generator)[process.rank :: process.size] * (2 * np.pi)
     c, s = torch.cos(theta), torch.sin(theta)
     rot = torch.zeros(count, 3, 3)
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
@@ -116,9 +117,14 @@ class BestEpoch:
         return self.best_epoch
 
 
+M = TypeVar("M", bound=torch.nn.Module)
+
+
 @dataclass(frozen=True)
-class Trained:
-    model: FusionNet  # with the weights of `best_epoch`
+class TrainingRun(Generic[M]):
+    """A finished training of any of the models: the kept weights, the curve, the kept epoch."""
+
+    model: M  # with the weights of `best_epoch`
     curve: list[EpochRecord]
     best_epoch: int  # lowest validation RMSE (the last epoch when there is no validation split)
 
@@ -130,11 +136,11 @@ def _rmse(model: FusionNet, batch: SampleBatch) -> float:
     return float(np.sqrt(((pred - batch.target.numpy()) ** 2).sum(1).mean()))
 
 
-def _validation_rmse(model: FusionNet, validation: SampleBatch | None, world: World) -> float:
+def _validation_rmse(model: FusionNet, validation: SampleBatch | None, process: ProcessRank) -> float:
     """RMSE over the whole validation set, scored by rank 0 and sent to every rank, so that all
     ranks keep the same epoch (NaN without validation)."""
-    rmse = _rmse(model, validation) if validation is not None and world.is_main else float("nan")
-    return distributed.broadcast_object(rmse, world)
+    rmse = _rmse(model, validation) if validation is not None and process.is_main else float("nan")
+    return distributed.broadcast_object(rmse, process)
 
 
 class _Distribution(torch.nn.Module):
@@ -150,19 +156,20 @@ class _Distribution(torch.nn.Module):
 
 
 def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConfig, params: TrainParams,
-          on_epoch: Callable[[int, float, float], None] | None = None, *, world: World = ONE_PROCESS) -> Trained:
+          on_epoch: Callable[[int, float, float], None] | None = None, *, process: ProcessRank = ONE_PROCESS
+          ) -> TrainingRun[FusionNet]:
     """Adam on the trainable samples of `batch`; after every epoch the RMSE on the held-out
     validation flights, and the weights of the best epoch are kept (early stopping).
 
-    As one rank of a process group (`world`, the group already started: see
+    As one rank of a process group (`process`, the group already started: see
     `distributed.process_group`) each rank steps through its share of every epoch's order and
-    the gradients are averaged over the ranks: the effective batch is world.size x
+    the gradients are averaged over the ranks: the effective batch is process.size x
     params.batch_size, the learning rate is not scaled. Every rank returns the same weights;
     only rank 0 calls `on_epoch`."""
     torch.manual_seed(params.seed)
     torch.set_num_threads(params.threads)
     torch.use_deterministic_algorithms(True)
-    device = distributed.rank_device(params.device, world)
+    device = distributed.rank_device(params.device, process)
     rng = np.random.default_rng(params.seed)
     train_idx = rng.permutation(trainable(batch, config.modalities))
     if len(train_idx) == 0:
@@ -170,24 +177,24 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
                          "cluster.splits and that the training sequences have ground truth")
     val = validation.select(trainable(validation, config.modalities)) if validation is not None else None
     model = FusionNet(config).to(device)  # the same seed: the same initial weights on every rank
-    net = distributed.data_parallel(_Distribution(model), world, device)
-    if world.distributed:
-        torch.manual_seed(params.seed + world.rank)  # each rank its own dropout masks
+    net = distributed.data_parallel(_Distribution(model), process, device)
+    if process.distributed:
+        torch.manual_seed(params.seed + process.rank)  # each rank its own dropout masks
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
     # shuffles (and turns): seeded alike and drawn alike on every rank, so all see one order
     generator = torch.Generator().manual_seed(params.seed)
     data = batch.select(train_idx)
-    keeper = BestEpoch(model, val is not None, on_epoch if world.is_main else None)
+    keeper = BestEpoch(model, val is not None, on_epoch if process.is_main else None)
     for _ in range(params.epochs):
         net.train()
-        order = distributed.shard(torch.randperm(len(train_idx), generator=generator), world)
+        order = distributed.rank_slice(torch.randperm(len(train_idx), generator=generator), process)
         total, count = 0.0, 0
         for start in range(0, len(order), params.batch_size):
             idx = order[start : start + params.batch_size]
             args = network_inputs(data, idx)
             target = data.target[idx]
             if params.augment_yaw:
-                turn = yaw_turns(len(target), generator, world)
+                turn = yaw_turns(len(target), generator, process)
                 lidar, lidar_mask, radar, radar_mask, *rest = args
                 args, target = (turn(lidar), lidar_mask, turn(radar), radar_mask, *rest), turn(target)
             pred, std = net(*(a.to(device) for a in args))
@@ -200,7 +207,7 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
             optimiser.step()
             total += float(loss.detach()) * len(idx)
             count += len(idx)
-        loss_sum, samples = distributed.sum_floats((total, float(count)), world)  # over every rank's samples
-        keeper.end_epoch(loss_sum / samples, _validation_rmse(model, val, world))
+        loss_sum, samples = distributed.sum_floats((total, float(count)), process)  # over every rank's samples
+        keeper.end_epoch(loss_sum / samples, _validation_rmse(model, val, process))
     best_epoch = keeper.finish()
-    return Trained(model, keeper.curve, best_epoch)
+    return TrainingRun(model, keeper.curve, best_epoch)

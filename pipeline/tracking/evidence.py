@@ -7,7 +7,7 @@ import numpy as np
 
 from pipeline.config import SmootherParams
 from pipeline.dataset import SampleBatch
-from pipeline.smoother import FrameEvidence, Smoothed, filter_causal, smooth
+from pipeline.tracking.smoother import FrameEvidence, Smoothed, smooth, track_causal
 
 
 def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
@@ -49,16 +49,16 @@ def network_evidence(position_m: np.ndarray, known: np.ndarray, std_m: np.ndarra
 def candidate_track(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray, params: SmootherParams,
                     causal: bool, own: list[FrameEvidence] | None = None) -> Smoothed:
     """The track of one sequence (rows `idx`, in time order) from its candidates: the offline
-    smoother or the causal filter. With `own` (a per-frame estimator's measurements) that
-    estimate is one more candidate offline, and the causal filter seeds on it and keeps it
+    smoother or the causal tracker. With `own` (a per-frame estimator's measurements) that
+    estimate is one more candidate offline, and the causal tracker seeds on it and keeps it
     every frame (weighted by its innovation); without, the track is classical."""
     cands = [candidate_evidence(batch, int(i), params) for i in idx]
     stamps = batch.stamp_ns[idx]
     if own is None:
         if causal:
-            return filter_causal(stamps, cands, cands, prior_m, params, keep_primary=False)
+            return track_causal(stamps, cands, cands, prior_m, params, keep_primary=False)
         return smooth(stamps, cands, cands, prior_m, params, keep_primary=False)
     if causal:
-        return filter_causal(stamps, own, cands, prior_m, params)
+        return track_causal(stamps, own, cands, prior_m, params)
     pooled = [o.extended(c) for o, c in zip(own, cands, strict=True)]
     return smooth(stamps, pooled, pooled, prior_m, params, keep_primary=False)

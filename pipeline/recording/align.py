@@ -1,5 +1,6 @@
-"""Stream clean-up and nearest-timestamp association, and the alignment policy of a
-sequence (int64 nanoseconds throughout)."""
+"""The alignment policy of a sequence, whole: stream clean-up, nearest-timestamp association of
+every modality with the reference frames, and the ground truth at the reference stamps
+(int64 nanoseconds throughout)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.config import GtMode
+from pipeline.config import ExtractParams, GtMode
 from pipeline.errors import InputError
 from pipeline.records import AlignmentStats, StreamStats
 
@@ -186,3 +187,13 @@ def truth_at_stamps(reference_ns: np.ndarray, gt_ns: np.ndarray, gt_xyz_m: np.nd
     vel[j] = np.where(np.isfinite(blended), blended, segment)
     valid = on_sample | inside
     return TruthAtStamps(xyz, vel, valid, int(inside.sum()))
+
+
+def truth_of_stream(reference_ns: np.ndarray, gt_stamps_ns: np.ndarray, gt_xyz_m: np.ndarray,
+                    params: ExtractParams) -> TruthAtStamps:
+    """The ground truth at every reference stamp (`extract.gt_mode`), from the ground-truth stream
+    as decoded (arrival order, repeated stamps and all)."""
+    order = order_stream(gt_stamps_ns)
+    return truth_at_stamps(reference_ns, np.asarray(gt_stamps_ns, np.int64)[order.keep],
+                           np.asarray(gt_xyz_m, np.float64)[order.keep], params.gt_mode,
+                           int(params.gt_max_gap_ms * 1e6), int(params.tolerance_ms.get("gt", 100.0) * 1e6))

@@ -3,8 +3,8 @@
 The state of each axis is [position, velocity] with white-acceleration process noise;
 the three axes are independent (diagonal measurement noise), so every step works on
 (3, 2) states and (3, 2, 2) covariances at once. Used by the LiDAR-only baseline
-(`pipeline.baseline`); the smoother over richer evidence (Doppler couples the axes) has its
-own full-state form (`pipeline.smoother`).
+(`pipeline.tracking.baseline`); the smoother over richer evidence (Doppler couples the axes) has its
+own full-state form (`pipeline.tracking.smoother`).
 
 Why hand-written rather than filterpy or Stone Soup: filterpy's `KalmanFilter` is one dense
 6-D filter stepped by Python calls, and is no longer maintained; Stone Soup has gating,

@@ -1,7 +1,7 @@
 """Data-parallel training across processes: which rank this process is, the process group's
 lifetime, each rank's share of an epoch, and the few collectives training needs.
 
-A world of one (no `RANK` / `WORLD_SIZE` in the environment, or a world size of 1) starts no
+A single process (no `RANK` / `WORLD_SIZE` in the environment, or a WORLD_SIZE of 1) starts no
 process group and runs no collective, so one process trains exactly as it did before any of
 this existed. `torchrun` sets the environment; `spawn` starts the ranks on this machine with
 the same environment, so both launches run the same code.
@@ -32,7 +32,7 @@ JOIN_POLL_S = 0.1  # how often `spawn` collects results while the ranks run
 
 
 @dataclass(frozen=True)
-class World:
+class ProcessRank:
     """This process's place among the processes training one model."""
 
     rank: int = 0
@@ -49,11 +49,11 @@ class World:
         return self.rank == 0
 
 
-ONE_PROCESS = World()
+ONE_PROCESS = ProcessRank()
 
 
-def world_from_env(env: Mapping[str, str] = os.environ) -> World:
-    """The world torchrun (or `spawn`) describes in the environment; a world of one without it."""
+def rank_from_env(env: Mapping[str, str] = os.environ) -> ProcessRank:
+    """The process torchrun (or `spawn`) describes in the environment; a single process without it."""
     present = [name for name in RANK_VARIABLES if name in env]
     if not present:
         return ONE_PROCESS
@@ -69,31 +69,31 @@ def world_from_env(env: Mapping[str, str] = os.environ) -> World:
         raise ConfigError(f"{where}: needs WORLD_SIZE >= 1, 0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0")
     if size > 1 and not {"MASTER_ADDR", "MASTER_PORT"} <= env.keys():
         raise ConfigError(f"{where}: MASTER_ADDR and MASTER_PORT are not set; launch with torchrun, which sets them")
-    return World(rank, size, local_rank)
+    return ProcessRank(rank, size, local_rank)
 
 
-def rank_device(device: str, world: World) -> torch.device:
+def rank_device(device: str, process: ProcessRank) -> torch.device:
     """The device this rank trains on: with CUDA in a process group, the GPU of its local rank."""
     chosen = torch.device(device)
-    return torch.device("cuda", world.local_rank) if chosen.type == "cuda" and world.distributed else chosen
+    return torch.device("cuda", process.local_rank) if chosen.type == "cuda" and process.distributed else chosen
 
 
 @contextmanager
-def process_group(world: World, device: str) -> Iterator[None]:
-    """The default process group for the body (nothing for a world of one): NCCL between GPUs,
+def process_group(process: ProcessRank, device: str) -> Iterator[None]:
+    """The default process group for the body (nothing for a single process): NCCL between GPUs,
     gloo on CPU. Rendezvous reads MASTER_ADDR / MASTER_PORT from the environment."""
-    if not world.distributed:
+    if not process.distributed:
         yield
         return
-    where = rank_device(device, world)
+    where = rank_device(device, process)
     backend = "nccl" if where.type == "cuda" else "gloo"
     try:
         if where.type == "cuda":
             torch.cuda.set_device(where)  # before NCCL starts, or every rank talks through GPU 0
-        dist.init_process_group(backend, rank=world.rank, world_size=world.size)
+        dist.init_process_group(backend, rank=process.rank, world_size=process.size)
     except (RuntimeError, ValueError, AssertionError) as err:  # no such GPU, no CUDA build, rendezvous failed
         first = (str(err).splitlines() or [""])[0]
-        raise ConfigError(f"rank {world.rank} of {world.size}: cannot start the {backend} process group on {where} "
+        raise ConfigError(f"rank {process.rank} of {process.size}: cannot start the {backend} process group on {where} "
                           f"({type(err).__name__}: {first}); check --device, the GPUs and MASTER_ADDR/PORT") from err
     try:
         yield
@@ -101,29 +101,29 @@ def process_group(world: World, device: str) -> Iterator[None]:
         dist.destroy_process_group()
 
 
-def data_parallel(module: nn.Module, world: World, device: torch.device) -> nn.Module:
+def data_parallel(module: nn.Module, process: ProcessRank, device: torch.device) -> nn.Module:
     """`module` whose gradients are averaged over the ranks in backward (`module` itself in a
-    world of one). Every parameter of the fusion network takes part in every step (empty clouds
+    process of one). Every parameter of the fusion network takes part in every step (empty clouds
     are masked, not skipped: radar-less steps still run the radar branch), so the reducer never
     waits on a parameter without a gradient and `find_unused_parameters` (an extra graph walk
     per step) stays off."""
-    if not world.distributed:
+    if not process.distributed:
         return module
     if device.type == "cuda":  # SyncBatchNorm has no CPU kernels: convert only where it can run
         module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
     return nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
 
 
-def shard(order: torch.Tensor, world: World) -> torch.Tensor:
+def rank_slice(order: torch.Tensor, process: ProcessRank) -> torch.Tensor:
     """This rank's share of an epoch's sample order, dealt as DistributedSampler(drop_last=False)
-    deals it: the order is repeated from its start up to a multiple of the world size (every
+    deals it: the order is repeated from its start up to a multiple of the process size (every
     rank takes the same number of steps; uneven step counts hang the collectives), then rank r
-    takes positions r, r + size, ... A world of one gets the order itself."""
-    if not world.distributed or len(order) == 0:
+    takes positions r, r + size, ... A single process gets the order itself."""
+    if not process.distributed or len(order) == 0:
         return order
-    per_rank = -(-len(order) // world.size)
-    padded = order.repeat(-(-per_rank * world.size // len(order)))[: per_rank * world.size]
-    return padded[world.rank :: world.size]
+    per_rank = -(-len(order) // process.size)
+    padded = order.repeat(-(-per_rank * process.size // len(order)))[: per_rank * process.size]
+    return padded[process.rank :: process.size]
 
 
 def _collective_device() -> torch.device:
@@ -131,18 +131,18 @@ def _collective_device() -> torch.device:
     return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
 
 
-def sum_floats(values: tuple[float, ...], world: World) -> tuple[float, ...]:
+def sum_floats(values: tuple[float, ...], process: ProcessRank) -> tuple[float, ...]:
     """Each value summed over the ranks (float64), the same on every rank."""
-    if not world.distributed:
+    if not process.distributed:
         return values
     summed = torch.tensor(values, dtype=torch.float64, device=_collective_device())
     dist.all_reduce(summed)
     return tuple(summed.tolist())
 
 
-def broadcast_object(value: T, world: World) -> T:
+def broadcast_object(value: T, process: ProcessRank) -> T:
     """Rank 0's picklable `value` on every rank. Every rank waits here until rank 0 sends it."""
-    if not world.distributed:
+    if not process.distributed:
         return value
     box: list[Any] = [value]
     dist.broadcast_object_list(box, src=0)
@@ -159,7 +159,7 @@ def free_port() -> int:
 
 
 def spawn(fn: Callable[..., T], nproc: int, device: str, *args: Any) -> list[T]:
-    """`fn(*args, world=...)` in `nproc` new processes on this machine, ranks 0..nproc-1 of one
+    """`fn(*args, process=...)` in `nproc` new processes on this machine, ranks 0..nproc-1 of one
     process group on `device`; their results in rank order. A PipelineError raised by any rank
     is raised here (the lowest rank's), so the caller reports it as one line.
 
@@ -208,11 +208,11 @@ def _rank_main(index: int, nproc: int, port: int, device: str, outcomes: Any, fn
     """One spawned rank: the environment torchrun would give it, the process group, `fn`."""
     os.environ.update(RANK=str(index), LOCAL_RANK=str(index), WORLD_SIZE=str(nproc), MASTER_ADDR=LOCALHOST,
                       MASTER_PORT=str(port))
-    world = world_from_env()
+    process = rank_from_env()
     try:
-        with process_group(world, device):
+        with process_group(process, device):
             try:
-                result = fn(*args, world=world)
+                result = fn(*args, process=process)
             except PipelineError as err:
                 # sent before the group closes: the other ranks then fail in a collective, and
                 # `spawn` must already hold this typed error, not only their crash

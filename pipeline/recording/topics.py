@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from pipeline.errors import TopicError
-from pipeline.rosmsg import GROUND_TRUTH_TYPES, LIVOX_CUSTOM_TYPES, POINTCLOUD, POINTCLOUD2
+from pipeline.recording.rosmsg import GROUND_TRUTH_TYPES, LIVOX_CUSTOM_TYPES, POINTCLOUD, POINTCLOUD2
 from pipeline.schema import MODALITIES
 
 ACCEPTED_TYPES: dict[str, tuple[str, ...]] = {

@@ -20,21 +20,15 @@ from enum import StrEnum
 
 import numpy as np
 
-from pipeline import typed
-from pipeline.baseline import FrameCandidates, track
+from pipeline import mapping
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
-from pipeline.evidence import candidate_track, kept_clusters, network_evidence
-from pipeline.metrics import Resampler, errors, figures, track_velocity
-from pipeline.model import has_evidence, masked_median, reference_point
-from pipeline.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average
-from pipeline.records import Coverage, Figures, MethodResult, Verdict
-
-
-class Kind(StrEnum):
-    sanity = "sanity"
-    baseline = "baseline"
-    learned = "learned"
+from pipeline.evaluation.metrics import Resampler, errors, figures
+from pipeline.learning.model import has_evidence, masked_median, reference_point
+from pipeline.records import Causality, Coverage, MethodKind, MethodResult, TrajectoryFigures, Verdict
+from pipeline.tracking.baseline import FrameCandidates, track
+from pipeline.tracking.evidence import candidate_track, kept_clusters, network_evidence
+from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
 
 
 class VelocitySource(StrEnum):
@@ -50,16 +44,18 @@ class Post(StrEnum):
     none = "none"  # gaps interpolated, nothing else
     smoothing = "smoothing"
     outlier_fix = "outlier_fix"
-    both = "both"
+    outlier_fix_and_smoothing = "both"
 
 
 CAUSAL = "causal"  # the name suffix of a per-frame estimator's causal form
+CONSTANT = "constant"  # the sanity row every method must beat by far
+KALMAN = "kalman"  # the paper's LiDAR-only baseline, in its forms kalman:causal, :rts and :both
 
 
 @dataclass(frozen=True)
 class Method:
     name: str
-    kind: Kind
+    kind: MethodKind
     causal: bool  # the estimator uses no frame after the one it estimates
     velocity_source: VelocitySource
     description: str
@@ -76,7 +72,7 @@ class PerFrame:
     """Per-frame estimates of one estimator; frames where `known` is False have no evidence."""
 
     name: str
-    kind: Kind
+    kind: MethodKind
     description: str
     position_m: np.ndarray  # (N, 3)
     known: np.ndarray  # (N,) bool
@@ -84,9 +80,9 @@ class PerFrame:
 
 
 def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
-    if post in (Post.outlier_fix, Post.both):
+    if post in (Post.outlier_fix, Post.outlier_fix_and_smoothing):
         positions, _ = fix_outliers(positions, params.outlier_jump_m)
-    if post in (Post.smoothing, Post.both):
+    if post in (Post.smoothing, Post.outlier_fix_and_smoothing):
         positions = moving_average(positions, params.smoothing_window)
     return positions
 
@@ -134,9 +130,9 @@ def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
     """The network's anchor with no network: what it would predict with a zero offset."""
     anchor = reference_point(batch.lidar, batch.lidar_mask, batch.radar, batch.radar_mask, modalities)
     known = has_evidence(batch.lidar_mask, batch.radar_mask, modalities)
-    return PerFrame("reference_only", Kind.sanity, f"the {modalities.value} network's anchor (median of its points), "
-                    "no network", anchor.numpy().astype(np.float64), known.numpy(),
-                    reads_clusters=modalities != Modalities.radar)
+    return PerFrame("reference_only", MethodKind.sanity,
+                    f"the {modalities.value} network's anchor (median of its points), no network",
+                    anchor.numpy().astype(np.float64), known.numpy(), reads_clusters=modalities != Modalities.radar)
 
 
 def radar_median(batch: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +158,7 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
                    main_modalities: Modalities, params: ScoreParams) -> list[Method]:
     n = len(batch)
     stamps = batch.stamp_ns
-    constant = Method("constant", Kind.sanity, True, VelocitySource.zero,
+    constant = Method(CONSTANT, MethodKind.sanity, True, VelocitySource.zero,
                       "the training flights' mean ground-truth position, velocity 0",
                       np.tile(prior_m, (n, 1)), np.zeros((n, 3)), reads_clusters=False)
 
@@ -178,14 +174,14 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
 
     methods = [constant]
     pos, vel = _per_sequence(batch, sequences, cluster)
-    methods.append(Method("hold_last_cluster", Kind.sanity, True, VelocitySource.backward_difference,
+    methods.append(Method("hold_last_cluster", MethodKind.sanity, True, VelocitySource.backward_difference,
                           "nearest-to-previous kept Mid-360 cluster, held through misses", pos, vel))
     pos, vel = _per_sequence(batch, sequences, radar)
-    methods.append(Method("hold_last_radar", Kind.sanity, True, VelocitySource.backward_difference,
+    methods.append(Method("hold_last_radar", MethodKind.sanity, True, VelocitySource.backward_difference,
                           "median of the radar points, held through empty frames", pos, vel, reads_clusters=False))
     anchor = reference_only(batch, main_modalities)
     methods += [m for m in per_frame_forms(anchor, batch, sequences, prior_m, params)
-                if m.name.endswith((f":{CAUSAL}", f":{Post.both.value}"))]
+                if m.name.endswith((f":{CAUSAL}", f":{Post.outlier_fix_and_smoothing.value}"))]
     return methods
 
 
@@ -220,26 +216,27 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
         causal, offline = track(batch.stamp_ns[idx], candidates, prior_m, params.kalman)
         causal_pos[idx], causal_vel[idx] = causal.position_m, causal.velocity_mps
         rts_pos[idx], rts_vel[idx] = offline.position_m, offline.velocity_mps
-        both_pos[idx] = post_process(causal.position_m, Post.both, params)
+        both_pos[idx] = post_process(causal.position_m, Post.outlier_fix_and_smoothing, params)
         both_vel[idx] = track_velocity(batch.stamp_ns[idx], both_pos[idx], causal=False)
     what = "LiDAR-only constant-velocity Kalman with M-of-N confirmation and re-seeding"
     return [
-        Method("kalman:causal", Kind.baseline, True, VelocitySource.state, f"{what}; filter", causal_pos,
+        Method(f"{KALMAN}:{CAUSAL}", MethodKind.baseline, True, VelocitySource.state, f"{what}; filter", causal_pos,
                causal_vel),
-        Method("kalman:rts", Kind.baseline, False, VelocitySource.state, f"{what}; RTS smoother over each track",
-               rts_pos, rts_vel),
-        Method(f"kalman:{Post.both.value}", Kind.baseline, False, VelocitySource.central_difference,
-               f"{what}; filter track + outlier fix and smoothing", both_pos, both_vel),
+        Method(f"{KALMAN}:rts", MethodKind.baseline, False, VelocitySource.state,
+               f"{what}; RTS smoother over each track", rts_pos, rts_vel),
+        Method(f"{KALMAN}:{Post.outlier_fix_and_smoothing}", MethodKind.baseline, False,
+               VelocitySource.central_difference, f"{what}; filter track + outlier fix and smoothing", both_pos,
+               both_vel),
     ]
 
 
 # --- smoothers over per-frame evidence ---------------------------------------------------------
 
 
-def smoother_methods(name: str, kind: Kind, description: str, batch: SampleBatch, sequences: dict[str, np.ndarray],
-                     prior_m: np.ndarray, params: ScoreParams, est: PerFrame | None = None,
-                     std_m: np.ndarray | None = None) -> list[Method]:
-    """The offline smoother and the causal filter over the frames' candidates, with a per-frame
+def smoother_methods(name: str, kind: MethodKind, description: str, batch: SampleBatch,
+                     sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
+                     est: PerFrame | None = None, std_m: np.ndarray | None = None) -> list[Method]:
+    """The offline smoother and the causal tracker over the frames' candidates, with a per-frame
     estimator's output (and its uncertainty) as one more candidate when `est` is given."""
     sp = params.smoother
     n = len(batch)
@@ -262,7 +259,7 @@ def smoother_methods(name: str, kind: Kind, description: str, batch: SampleBatch
 @dataclass(frozen=True)
 class Scores:
     methods: dict[str, MethodResult]
-    per_sequence: dict[str, dict[str, Figures]]
+    per_sequence: dict[str, dict[str, TrajectoryFigures]]
     verdict: Verdict
     coverage: Coverage
 
@@ -274,7 +271,7 @@ def _block_frames(stamps_ns: np.ndarray, block_s: float) -> int:
 
 def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams
           ) -> Scores:
-    """Figures of every method, per flight and pooled, with the block-bootstrap intervals."""
+    """TrajectoryFigures of every method, per flight and pooled, with the block-bootstrap intervals."""
     truth = batch.target.numpy().astype(np.float64)
     truth[~batch.gt_valid.numpy()] = np.nan
     truth_vel = batch.target_velocity.numpy().astype(np.float64)
@@ -291,12 +288,12 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
                   Resampler([vel_lengths[k]], [blocks[k]], boot.replicates, boot.seed + 3 + 2 * k))
               for k, s in enumerate(names)}
     results: dict[str, MethodResult] = {}
-    per_sequence: dict[str, dict[str, Figures]] = {}
+    per_sequence: dict[str, dict[str, TrajectoryFigures]] = {}
     for m in methods:
         pos_err = [errors(m.position_m[sequences[s]], seq_truth[s]) for s in names]
         vel_err = [errors(m.velocity_mps[sequences[s]], seq_truth_vel[s]) for s in names]
         pooled = figures(pos_err, vel_err, pooled_pos, pooled_vel, params.track_loss_m)
-        results[m.name] = MethodResult(**typed.plain(pooled), kind=m.kind.value,
+        results[m.name] = MethodResult(**mapping.plain(pooled), kind=m.kind,
                                        causal=m.causal and not m.reads_clusters, estimator_causal=m.causal,
                                        velocity_source=m.velocity_source.value, description=m.description)
         per_sequence[m.name] = {s: figures([pos_err[k]], [vel_err[k]], *single[s], params.track_loss_m)
@@ -309,15 +306,29 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     return Scores(results, per_sequence, verdict(results), coverage)
 
 
+def beats(a: TrajectoryFigures, b: TrajectoryFigures, velocity: bool = False) -> bool:
+    """`a` beats `b` when the whole 95 % interval of its RMSE lies below `b`'s interval."""
+    if velocity:
+        return a.velocity_rmse_ci95_hi_mps < b.velocity_rmse_ci95_lo_mps
+    return a.position_rmse_ci95_hi_m < b.position_rmse_ci95_lo_m
+
+
+def best(results: dict[str, MethodResult], kind: MethodKind, family: Causality, fallback: str | None = None
+         ) -> str | None:
+    """The method of `kind` in the causal `family` (`MethodResult.in_family`) with the lowest
+    pooled position RMSE; `fallback` when there is none. The one place "best" is decided."""
+    pool = [n for n, r in results.items() if r.kind == kind and r.in_family(family)]
+    return min(pool, key=lambda n: results[n].position_rmse_m) if pool else fallback
+
+
 def verdict(results: dict[str, MethodResult]) -> Verdict:
     """A method beats the best sanity row only when its whole interval lies below that row's."""
-    sanity = {n: r for n, r in results.items() if r.kind == Kind.sanity}
-    others = [n for n, r in results.items() if r.kind != Kind.sanity]
+    sanity = {n: r for n, r in results.items() if r.kind == MethodKind.sanity}
+    others = [n for n, r in results.items() if r.kind != MethodKind.sanity]
     best_pos = min(sanity, key=lambda n: sanity[n].position_rmse_m)
     best_vel = min(sanity, key=lambda n: sanity[n].velocity_rmse_mps)
-    beat_pos = [n for n in others if results[n].position_rmse_ci95_hi_m < sanity[best_pos].position_rmse_ci95_lo_m]
-    beat_vel = [n for n in others
-                if results[n].velocity_rmse_ci95_hi_mps < sanity[best_vel].velocity_rmse_ci95_lo_mps]
+    beat_pos = [n for n in others if beats(results[n], sanity[best_pos])]
+    beat_vel = [n for n in others if beats(results[n], sanity[best_vel], velocity=True)]
     return Verdict(best_sanity_position=best_pos, best_sanity_velocity=best_vel, beat_sanity_position=beat_pos,
                    beat_sanity_velocity=beat_vel, not_beating_sanity_position=[n for n in others if n not in beat_pos],
                    not_beating_sanity_velocity=[n for n in others if n not in beat_vel])

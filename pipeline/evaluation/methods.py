@@ -1,0 +1,99 @@
+"""Every trajectory estimator over a batch of flights: the methods built from the trained
+variants, the sanity predictors and the baselines. `score` builds them all; `predict` builds
+the one it is asked for, with the same code, so a flight gets the same trajectory with or
+without ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.config import Modalities, ScoreParams
+from pipeline.dataset import SampleBatch
+from pipeline.errors import ConfigError, FormatError
+from pipeline.evaluation.evaluate import (
+    Method,
+    PerFrame,
+    VelocitySource,
+    baseline_methods,
+    per_frame_forms,
+    sanity_methods,
+    smoother_methods,
+)
+from pipeline.learning.model import FusionNet, has_evidence
+from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
+from pipeline.learning.train import predict_distribution
+from pipeline.learning.variant import TrainedVariant
+from pipeline.records import MethodKind, ModelRecord
+
+
+def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                       variants: list[TrainedVariant], params: ScoreParams, wanted: str | None = None) -> list[Method]:
+    """The methods of the evaluation (docs/EVALUATION.md); only `wanted` (a method name) when given."""
+    def needed(estimator: str) -> bool:
+        return wanted is None or wanted.split(":")[0] == estimator
+
+    methods: list[Method] = []
+    main_modalities = Modalities.fusion
+    for v in variants:
+        if isinstance(v.model, TemporalNet):
+            if needed(v.name):
+                methods.append(_temporal_method(v.name, v.model, v.record, batch, sequences))
+            continue
+        if not isinstance(v.model, FusionNet):
+            continue  # the classifier
+        if v.name == params.main:
+            main_modalities = v.model.config.modalities
+        if not needed(v.name):
+            continue
+        config = v.model.config
+        known = has_evidence(batch.lidar_mask, batch.radar_mask, config.modalities).numpy()
+        what = f"fusion network {v.name} ({config.modalities.value}, {v.record.train['loss']}), per frame"
+        mean, std = predict_distribution(v.model, batch)
+        est = PerFrame(v.name, MethodKind.learned, what, mean.astype(np.float64), known,
+                       reads_clusters=config.modalities != Modalities.radar)
+        methods += per_frame_forms(est, batch, sequences, prior_m, params)
+        if v.name == params.main or std is not None:  # the smoothers: for the main variant and uncertainty heads
+            methods += smoother_methods(v.name, MethodKind.learned, what + (" with its predicted std" if std is not None
+                                                                      else ""), batch, sequences, prior_m, params,
+                                        est, std)
+    classical = []
+    if needed("constant") or needed("hold_last_cluster") or needed("hold_last_radar") or needed("reference_only"):
+        classical += sanity_methods(batch, sequences, prior_m, main_modalities, params)
+    if needed("kalman"):
+        classical += baseline_methods(batch, sequences, prior_m, params)
+    if needed("candidates"):
+        classical += smoother_methods("candidates", MethodKind.baseline,
+                                      "classical: LiDAR clusters, Avia median and radar points (Doppler, repeat age) "
+                                      "as candidates, no network", batch, sequences, prior_m, params)
+    methods = classical + methods
+    if wanted is not None:
+        methods = [m for m in methods if m.name == wanted]
+        if not methods:
+            raise ConfigError(f"no estimator {wanted!r} among the trained variants {[v.name for v in variants]} "
+                              "and the classical methods; see the method names in metrics/score.json")
+    return methods
+
+
+def training_prior(variants: list[TrainedVariant], main: str) -> np.ndarray:
+    """The training flights' mean position, as the main variant's training recorded it (the
+    constant predictor, and where tracks start before any evidence)."""
+    ordered = sorted(variants, key=lambda v: v.name != main)
+    for v in ordered:
+        if v.record.prior_m is not None:
+            return np.asarray(v.record.prior_m, np.float64)
+    raise FormatError("no trained model records the training flights' mean position; retrain with "
+                      "`mmaud-pipe train` (or `dvc repro train`)")
+
+
+def _temporal_method(name: str, model: TemporalNet, record: ModelRecord, batch: SampleBatch,
+                     sequences: dict[str, np.ndarray]) -> Method:
+    """A sequence model over each whole flight."""
+    n = len(batch)
+    pos, vel = np.zeros((n, 3)), np.zeros((n, 3))
+    prior = np.asarray(record.prior_m if record.prior_m is not None else np.zeros(3), np.float64)
+    for rows in sequences.values():
+        pos[rows], vel[rows] = predict_flight(model, batch, flight_inputs(batch, rows, prior, model.temporal))
+    form = "bidirectional GRU over the offline smoother's track" if model.temporal.bidirectional else \
+        "forward GRU over the causal filter's track"
+    return Method(f"{name}:gru", MethodKind.learned, not model.temporal.bidirectional, VelocitySource.state,
+                  f"learned temporal model {name}: {form}", pos, vel)

@@ -1,0 +1,57 @@
+"""Which methods each part of the report shows. The report (`stages/report.py`) renders; the
+choice of rows, and the comparisons its sentences state, are made here from the scores."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.config import ScoreParams
+from pipeline.evaluation.evaluate import CAUSAL, CONSTANT, KALMAN, Post, beats, best
+from pipeline.records import Causality, MethodKind, ScoreSummary
+
+ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2}
+# the report's "best of" lines: each causal family, classical then learned
+FAMILIES = ((Causality.live, "causal end to end"), (Causality.estimator, "causal estimator"),
+            (Causality.offline, "offline"))
+
+
+@dataclass(frozen=True)
+class BaselineCheck:
+    """Whether the classical (Kalman) baseline beats the constant predictor: a baseline that does
+    not is broken, not beaten (docs/EVALUATION.md)."""
+
+    constant: str
+    beating: list[str]  # the baseline's forms whose interval lies wholly below the constant's
+    best: str | None  # the best of them
+
+
+@dataclass(frozen=True)
+class ReportTables:
+    every_method: list[str]  # sanity rows, then baselines, then learned methods, by name
+    per_flight: list[str]
+    paper: list[str]  # Table 2 and Table 3 of the paper, in form
+    ablations: list[str]  # attention form and modalities
+    baseline_check: BaselineCheck
+    best_by_family: list[tuple[str, MethodKind, str]]  # (family label, kind, method)
+
+
+def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
+    m, main = summary.methods, summary.main
+    both = Post.outlier_fix_and_smoothing
+    baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
+    kalman = [n for n in baseline if n.startswith(f"{KALMAN}:")] or baseline
+    beating = [n for n in kalman if beats(m[n], m[CONSTANT])]
+    best_beating = min(beating, key=lambda n: m[n].position_rmse_m) if beating else None
+    kinds = (MethodKind.baseline, MethodKind.learned)
+    families = [(label, kind, chosen) for family, label in FAMILIES for kind in kinds
+                if (chosen := best(m, kind, family)) is not None]
+    return ReportTables(
+        every_method=sorted(m, key=lambda n: (ORDER[m[n].kind], n)),
+        per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, CONSTANT, f"{KALMAN}:{CAUSAL}",
+                                       f"{KALMAN}:rts", f"{main}:{CAUSAL}", f"{main}:{both}"])),
+        paper=[f"{KALMAN}:{CAUSAL}", f"{KALMAN}:rts", f"{KALMAN}:{both}", f"{main}:{both}",
+               f"{params.loss_ablation}:{Post.none}", f"{main}:{Post.none}", f"{main}:{Post.smoothing}",
+               f"{main}:{Post.outlier_fix}"],
+        ablations=[f"{v}:{form}" for v in params.ablations for form in (CAUSAL, both)],
+        baseline_check=BaselineCheck(CONSTANT, beating, best_beating),
+        best_by_family=families)
