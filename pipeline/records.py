@@ -174,17 +174,8 @@ class SequenceSummary(Record):
     drone: str | None
     class_id: int
     sources: list[str]
-    rows: int
-    streams: dict[str, StreamStats]
-    matched_rows: dict[str, int]
-    unmatched_rows: dict[str, int]
-    offset_abs_ms: dict[str, dict[str, float]]
-    messages: dict[str, int]
-    rows_total: dict[str, int]
-    dropped_zero_rows: dict[str, int]
-    dropped_nonfinite_rows: dict[str, int]
-    bad_messages_skipped: dict[str, int]
-    stamp_from_bag_time: dict[str, int]
+    alignment: AlignmentStats  # rows, streams, matched / unmatched rows, |offset| percentiles
+    decoded: DecodeCounts  # messages, rows, dropped zero / non-finite rows, skipped messages per modality
     truth: TruthStats
     inputs: list[InputFile]  # names and sizes: a rerun skips the sequence when they are unchanged
     params: str  # fingerprint of the extract params

@@ -104,13 +104,9 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
         finally:
             for stream in streams.values():
                 stream.close()
-    stats = alignment_stats(alignment)
     return SequenceSummary(
-        sequence=seq.name, drone=drone, class_id=class_id, sources=sources, rows=stats.rows, streams=stats.streams,
-        matched_rows=stats.matched_rows, unmatched_rows=stats.unmatched_rows, offset_abs_ms=stats.offset_abs_ms,
-        messages=counts.messages, rows_total=counts.rows_total, dropped_zero_rows=counts.rows_zero,
-        dropped_nonfinite_rows=counts.rows_nonfinite, bad_messages_skipped=counts.bad_messages,
-        stamp_from_bag_time=counts.stamp_from_bag_time,
+        sequence=seq.name, drone=drone, class_id=class_id, sources=sources, alignment=alignment_stats(alignment),
+        decoded=counts,
         truth=TruthStats(mode=params.gt_mode.value, rows=int(truth.valid.sum()),
                          interpolated_rows=truth.interpolated_rows,
                          velocity_rows=int(np.isfinite(truth.velocity_mps).all(axis=1).sum())),
@@ -157,10 +153,10 @@ def _run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: boo
         write_sequence_summary(out_dir, summary)
         summaries.append(summary)
     run_summary = ExtractRunSummary(
-        sequences=[s.sequence for s in summaries], rows=sum(s.rows for s in summaries),
-        per_sequence={s.sequence: SequenceBrief(rows=s.rows, matched_rows=s.matched_rows,
-                                                offset_abs_ms=s.offset_abs_ms, streams=s.streams,
-                                                bad_messages_skipped=s.bad_messages_skipped) for s in summaries})
+        sequences=[s.sequence for s in summaries], rows=sum(s.alignment.rows for s in summaries),
+        per_sequence={s.sequence: SequenceBrief(rows=s.alignment.rows, matched_rows=s.alignment.matched_rows,
+                                                offset_abs_ms=s.alignment.offset_abs_ms, streams=s.alignment.streams,
+                                                bad_messages_skipped=s.decoded.bad_messages) for s in summaries})
     # Written last: `cluster` reads only the sequences it lists, so a killed run never looks complete.
     write_run_summary(out_dir, run_summary)
     return ExtractSummary(run_summary, skipped, {s.sequence: s.salvaged for s in summaries if s.salvaged})

@@ -266,11 +266,11 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int, salvage:
             return {**base, "outcome": "failure", "why": f"output unreadable: {err}"}
         if not files:
             return {**base, "outcome": "failure", "why": "exit 0 without output"}
-        damage = sum(sum(s.get("bad_messages_skipped", {}).values()) + sum(
-            v["duplicate_stamps"] + v["out_of_order"] for v in s["streams"].values()) for s in summaries)
+        damage = sum(sum(s["decoded"].get("bad_messages", {}).values()) + sum(
+            v["duplicate_stamps"] + v["out_of_order"] for v in s["alignment"]["streams"].values()) for s in summaries)
         salvaged = any(s.get("salvaged") for s in summaries)
         if frames:
-            recovered = sum(s["messages"].get(m, 0) for s in summaries for m in ("mid360", "avia", "radar"))
+            recovered = sum(s["decoded"]["messages"].get(m, 0) for s in summaries for m in ("mid360", "avia", "radar"))
             base["frames_recovered"] = recovered
             if not frames["frames_undamaged"] <= recovered <= frames["frames_total"]:
                 return {**base, "outcome": "failure", "why": f"recovered {recovered} frames, the undamaged chunks "

@@ -149,7 +149,7 @@ def test_odd_pointcloud2_layouts_round_trip(tmp_path, layout, height):
     write_ros1(tmp_path / "odd.bag", records)
     summary = extract.run(ExtractParams(), [tmp_path / "odd.bag"], tmp_path / "out", quiet=True)
     stats = json.loads((tmp_path / "out" / "odd.summary.json").read_text())
-    assert stats["dropped_zero_rows"] == {"mid360": 3} and stats["dropped_nonfinite_rows"] == {"mid360": 3}
+    assert stats["decoded"]["rows_zero"] == {"mid360": 3} and stats["decoded"]["rows_nonfinite"] == {"mid360": 3}
     for row in pq.read_table(tmp_path / "out" / "odd.parquet").to_pylist():
         np.testing.assert_array_equal(_points(row, "mid360"), expected[row["stamp_ns"]])
     assert summary.run.rows == 3
@@ -251,7 +251,7 @@ def test_bag_with_duplicate_and_out_of_order_stamps_is_cleaned_and_counted(tmp_p
     write_ros1(tmp_path / "dup.bag", records)
     extract.run(ExtractParams(gt_mode=GtMode.nearest), [tmp_path / "dup.bag"], tmp_path / "out", quiet=True)
     summary = json.loads((tmp_path / "out" / "dup.summary.json").read_text())
-    assert summary["streams"]["mid360"] == {"frames": 6, "out_of_order": 1, "duplicate_stamps": 1}
+    assert summary["alignment"]["streams"]["mid360"] == {"frames": 6, "out_of_order": 1, "duplicate_stamps": 1}
     rows = pq.read_table(tmp_path / "out" / "dup.parquet").to_pylist()
     assert [(r["stamp_ns"] - t0) // 1_000_000 for r in rows] == [0, 100, 200, 300, 400]
     assert [r["mid360_xyz"][0] for r in rows] == [1.0, 2.0, 4.0, 3.0, 6.0]  # first copy of 300 kept
@@ -352,7 +352,7 @@ def test_skip_mode_counts_bad_messages_instead(tmp_path):
     write_ros1(tmp_path / "mixed.bag", [*good, ("/livox/lidar", "sensor_msgs/msg/PointCloud2", t0 + 5 * 10**8, broken)])
     extract.run(ExtractParams(on_bad_message="skip"), [tmp_path / "mixed.bag"], tmp_path / "out", quiet=True)
     summary = json.loads((tmp_path / "out" / "mixed.summary.json").read_text())
-    assert summary["bad_messages_skipped"] == {"mid360": 1} and summary["rows"] == 3
+    assert summary["decoded"]["bad_messages"] == {"mid360": 1} and summary["alignment"]["rows"] == 3
 
 
 def test_sequence_names_from_files_stay_inside_the_output(tmp_path):

@@ -99,7 +99,7 @@ def _check_frames(out: Path, name: str, frames: int) -> None:
         np.testing.assert_array_equal(np.asarray(row["mid360_xyz"], np.float32).reshape(-1, 3),
                                       np.array([(k + 0.5, 1.25 * i, -1.5) for i in range(4)], np.float32))
     summary = json.loads((out / f"{name}.summary.json").read_text())
-    assert summary["messages"] == {"mid360": frames, "radar": frames, "gt": frames}
+    assert summary["decoded"]["messages"] == {"mid360": frames, "radar": frames, "gt": frames}
 
 
 @needs_rosbag
