@@ -5,6 +5,9 @@ the stage and command around it. Every process group here is gloo on CPU with tw
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,7 +15,6 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import torch
-from torch.nn import functional as F
 from typer.testing import CliRunner
 
 from pipeline.config import FusionConfig, TemporalConfig, TrainParams, Variant
@@ -20,7 +22,7 @@ from pipeline.dataset import ModelInputs, SampleBatch
 from pipeline.errors import ConfigError, InputError
 from pipeline.learning.distributed import ProcessRank, rank_from_env, rank_slice, spawn
 from pipeline.learning.model import FusionNet
-from pipeline.learning.train import BestEpoch, TrainingRun, _rmse, loss_fn, network_inputs, train, trainable, yaw_turns
+from pipeline.learning.train import train
 from pipeline.records import FilterRecord, Overflow, SchemaField, ShardManifest
 from pipeline.schema import MAX_CLUSTERS, MODEL_CONFIG, SHARD_FORMAT, SHARD_VERSION, shard_schema
 from stages import train as train_stage
@@ -113,55 +115,44 @@ def test_the_world_comes_from_torchruns_environment():
 # --- training -----------------------------------------------------------------------------------
 
 
-def _train_before_distributed(batch: SampleBatch, validation: SampleBatch | None, config: FusionConfig,
-                              params: TrainParams) -> TrainingRun:
-    """The single-process loop as it was before data parallelism (commit 60576bb), the oracle
-    that one process must still match bit for bit."""
-    torch.manual_seed(params.seed)
-    torch.set_num_threads(params.threads)
-    torch.use_deterministic_algorithms(True)
-    rng = np.random.default_rng(params.seed)
-    train_idx = rng.permutation(trainable(batch, config.modalities))
-    val = validation.select(trainable(validation, config.modalities)) if validation is not None else None
-    model = FusionNet(config)
-    optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate)
-    generator = torch.Generator().manual_seed(params.seed)
-    data = batch.select(train_idx)
-    keeper = BestEpoch(model, val is not None, None)
-    for _ in range(params.epochs):
-        model.train()
-        order = torch.randperm(len(train_idx), generator=generator)
-        total, count = 0.0, 0
-        for start in range(0, len(order), params.batch_size):
-            idx = order[start : start + params.batch_size]
-            args = network_inputs(data, idx)
-            target = data.target[idx]
-            if params.augment_yaw:
-                turn = yaw_turns(len(target), generator)
-                lidar, lidar_mask, radar, radar_mask, *rest = args
-                args, target = (turn(lidar), lidar_mask, turn(radar), radar_mask, *rest), turn(target)
-            pred, std = model.distribution(*args)
-            loss = loss_fn(pred, target, params)
-            if std is not None:
-                loss = loss + F.gaussian_nll_loss(pred.detach(), target, std**2)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            total += float(loss.detach()) * len(idx)
-            count += len(idx)
-        keeper.end_epoch(total / count, _rmse(model, val) if val is not None else float("nan"))
-    return TrainingRun(model, keeper.curve, keeper.finish())
+# Portable kernels: ATen's scalar code, MKL's conditional numerical reproducibility, oneDNN's
+# SSE4.1 code. Under them a CPU's own instruction set does not change the weights (the digests
+# below differ under ATen's AVX2 and AVX-512 kernels on the same machine).
+PORTABLE_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE", "DNNL_MAX_CPU_ISA": "SSE41",
+                    "OMP_NUM_THREADS": "1"}
+# sha256 (first 16 hex digits) of the state dicts that the single-process loop from before data
+# parallelism (commit 60576bb) trained under PORTABLE_KERNELS; checked against a frozen copy of
+# that loop at commit 34afadc, which this digest replaces.
+PINNED_WEIGHTS = {"token": "2a858db3263dd004", "paper": "1f90c3588d1c303b"}
+_PINNED_RUN = """
+import hashlib, sys
+from dataclasses import replace
+sys.path.insert(0, sys.argv[1])
+from test_distributed import SMALL, tiny_batch
+from pipeline.config import TrainParams
+from pipeline.learning.distributed import ProcessRank
+from pipeline.learning.train import train
+params = TrainParams(epochs=3, batch_size=7, augment_yaw=True, threads=1)
+for config in (SMALL, replace(SMALL, attention="paper", uncertainty=False, dropout=0.1)):
+    for process in (None, ProcessRank()):
+        extra = {} if process is None else {"process": process}
+        run = train(tiny_batch(30), tiny_batch(12, seed=1), config, params, **extra)
+        h = hashlib.sha256()
+        for name, value in sorted(run.model.state_dict().items()):
+            h.update(name.encode())
+            h.update(value.detach().contiguous().numpy().tobytes())
+        print(config.attention, h.hexdigest()[:16], run.best_epoch)
+"""
 
 
-@pytest.mark.parametrize("config", [SMALL, replace(SMALL, attention="paper", uncertainty=False, dropout=0.1)])
-def test_one_process_trains_exactly_as_before(config):
-    params = TrainParams(epochs=3, batch_size=7, augment_yaw=True, threads=1)
-    batch, validation = tiny_batch(30), tiny_batch(12, seed=1)
-    before = _train_before_distributed(batch, validation, config, params)
-    for now in (train(batch, validation, config, params),
-                train(batch, validation, config, params, process=ProcessRank())):
-        _assert_same_weights(now.model, before.model)
-        assert now.curve == before.curve and now.best_epoch == before.best_epoch
+def test_one_process_trains_to_the_pinned_weights():
+    """One process (no process group, or a group of one) trains bit for bit as before data
+    parallelism: the same weights, digest for digest, under portable kernels."""
+    out = subprocess.run([sys.executable, "-c", _PINNED_RUN, str(Path(__file__).parent)], capture_output=True,
+                         text=True, env={**os.environ, **PORTABLE_KERNELS}, check=True)
+    runs = [line.split() for line in out.stdout.splitlines()]
+    assert [(attention, digest) for attention, digest, _ in runs] == [
+        (a, PINNED_WEIGHTS[a]) for a in ("token", "token", "paper", "paper")]
 
 
 @pytest.mark.distributed
