@@ -21,7 +21,8 @@ class ModelInputs:
     lidar_count: np.ndarray  # (N,) int16
     lidar_avia_count: np.ndarray  # (N,) int16
     radar_points: np.ndarray  # (N, radar_pad, 3) float32
-    radar_doppler: np.ndarray  # (N, radar_pad) float32
+    radar_doppler: np.ndarray  # (N, radar_pad) float32, zeros where unknown
+    radar_doppler_known: np.ndarray  # (N,) bool: the frame's radar carries Doppler (challenge folders do not)
     radar_age_s: np.ndarray  # (N, radar_pad) float32: time since the point first appeared (repeats)
     radar_count: np.ndarray  # (N,) int16
     clusters: np.ndarray  # (N, MAX_CLUSTERS, 4) kept centroids + drone probability, most drone-like first
@@ -37,7 +38,8 @@ class SampleBatch:
     lidar_avia_count: torch.Tensor  # (N,) how many of the real LiDAR points are Avia points
     radar: torch.Tensor
     radar_mask: torch.Tensor
-    radar_doppler: torch.Tensor
+    radar_doppler: torch.Tensor  # (N, radar_pad), zeros where `radar_doppler_known` is False
+    radar_doppler_known: torch.Tensor  # (N,) bool
     radar_age_s: torch.Tensor  # (N, radar_pad) seconds since the point first appeared (0: fresh)
     target: torch.Tensor  # (N, 3) ground-truth xyz at the frame stamp, zeros where gt_valid is False
     gt_valid: torch.Tensor  # (N,) bool

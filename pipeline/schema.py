@@ -14,29 +14,44 @@ CLOUD_MODALITIES = ("mid360", "avia", "radar")
 # --- synth: the recordings it writes ------------------------------------------------------
 SYNTH_MANIFEST = "manifest.json"
 GT_BAG_SUFFIX = "_gt"  # each flight's ground truth is a separate bag, as in MMAUD
+# The world's exact truth beside the recordings, for scoring only (no estimator or training reads it):
+# the Leica prism's position and velocity at every Mid-360 frame stamp, as extract will see the stamp.
+WORLD_TRUTH_FORMAT = "mmaud-pipe/world-truth"
+WORLD_TRUTH_VERSION = 1
+WORLD_TRUTH_FILE = "{sequence}.parquet"
+WORLD_TRUTH_SCHEMA = pa.schema([
+    pa.field("stamp_ns", pa.int64()),
+    *(pa.field(f"{a}_m", pa.float64()) for a in "xyz"),
+    *(pa.field(f"v{a}_mps", pa.float64()) for a in "xyz"),
+])
 
 # --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
 EXTRACT_FORMAT = "mmaud-pipe/extracted"
-EXTRACT_VERSION = 2  # 2: ground truth interpolated to the row stamp, with its velocity; radar point ages
+EXTRACT_VERSION = 3  # 3: per-point LiDAR times; a field the source lacks is null; 2: interpolated truth, ages
 EXTRACT_FILE = "{sequence}.parquet"
 EXTRACT_SUMMARY_FILE = "{sequence}.summary.json"
 EXTRACT_RUN_SUMMARY = "extract_summary.json"
 EXTRACT_ROW_GROUP_ROWS = 64
 
 _POINTS = pa.list_(pa.float32())  # flat x0 y0 z0 x1 ... metres; variable length
+_TIMES = pa.list_(pa.int32())  # per point, ns after the frame's stamp (a 100 ms scan)
 
 
-def _cloud_fields(modality: str, doppler: bool) -> list[pa.Field]:
+def _cloud_fields(modality: str, doppler: bool, timed: bool) -> list[pa.Field]:
+    """A cloud's columns. Lists of a field the source does not carry (intensity, Doppler, point
+    times) are null, not empty and never zeros."""
     fields = [
         pa.field(f"{modality}_stamp_ns", pa.int64(), nullable=True),
         pa.field(f"{modality}_offset_ns", pa.int64()),
         pa.field(f"{modality}_valid", pa.bool_()),
         pa.field(f"{modality}_num_points", pa.int32()),
         pa.field(f"{modality}_xyz", _POINTS),
-        pa.field(f"{modality}_intensity", pa.list_(pa.float32())),
+        pa.field(f"{modality}_intensity", pa.list_(pa.float32()), nullable=True),
     ]
+    if timed:
+        fields.append(pa.field(f"{modality}_time_offset_ns", _TIMES, nullable=True))
     if doppler:
-        fields.append(pa.field(f"{modality}_doppler", pa.list_(pa.float32())))
+        fields.append(pa.field(f"{modality}_doppler", pa.list_(pa.float32()), nullable=True))
         fields.append(pa.field(f"{modality}_age_ns", pa.list_(pa.int64())))  # time since the point first appeared
     return fields
 
@@ -48,9 +63,9 @@ EXTRACT_SCHEMA = pa.schema(
         pa.field("stamp_ns", pa.int64()),
         pa.field("drone", pa.string()),
         pa.field("class_id", pa.int16()),
-        *_cloud_fields("mid360", doppler=False),
-        *_cloud_fields("avia", doppler=False),
-        *_cloud_fields("radar", doppler=True),
+        *_cloud_fields("mid360", doppler=False, timed=True),
+        *_cloud_fields("avia", doppler=False, timed=True),
+        *_cloud_fields("radar", doppler=True, timed=False),
         pa.field("gt_stamp_ns", pa.int64(), nullable=True),
         pa.field("gt_offset_ns", pa.int64()),
         pa.field("gt_valid", pa.bool_()),
@@ -71,8 +86,9 @@ SPILL_CLOUD_SCHEMA = pa.schema(
         pa.field("stamp_ns", pa.int64()),
         pa.field("bag_ns", pa.int64()),
         pa.field("xyz", _POINTS),
-        pa.field("intensity", pa.list_(pa.float32())),
-        pa.field("doppler", pa.list_(pa.float32())),
+        pa.field("intensity", pa.list_(pa.float32()), nullable=True),
+        pa.field("doppler", pa.list_(pa.float32()), nullable=True),
+        pa.field("time_offset_ns", _TIMES, nullable=True),
     ]
 )
 SPILL_GT_SCHEMA = pa.schema(
@@ -99,7 +115,7 @@ def check_format(metadata: dict[bytes, bytes] | None, fmt: str, version: int, wh
 
 # --- shards: zero-padded training samples ------------------------------------------------
 SHARD_FORMAT = "mmaud-pipe/shards"
-SHARD_VERSION = 2  # 2: ground truth interpolated to the frame stamp, truth velocity
+SHARD_VERSION = 3  # 3: radar_doppler_known (a source without Doppler); 2: interpolated truth
 SHARD_FILE = "{split}/{sequence}-{index:05d}.parquet"
 SHARD_MANIFEST = "manifest.json"
 SHARD_MAX_ROWS = 4096
@@ -174,7 +190,8 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         points("lidar_points"),
         pa.field("radar_count", pa.int16()),
         points("radar_points"),
-        points("radar_doppler"),
+        points("radar_doppler"),  # zeros where radar_doppler_known is false
+        pa.field("radar_doppler_known", pa.bool_()),
         points("radar_age_s"),
         pa.field("cluster_count", pa.int8()),
         points("clusters"),

@@ -96,7 +96,8 @@ def _write_sequence_shards(seq: SequenceTracks, split: str, keep_probability: li
     try:
         inputs = model_inputs(spill.frames("avia_xyz", 3), spill.frames("foreground_xyz", 3), spill.labels(),
                               seq.centroids, keep_probability, spill.frames("radar_xyz", 3),
-                              spill.frames("radar_doppler", 1), spill.integers("radar_age_ns"), params, overflow)
+                              spill.optional_frames("radar_doppler", 1), spill.integers("radar_age_ns"), params,
+                              overflow)
         rows = shard_rows(spill.table, split, inputs, params.lidar_pad, params.radar_pad)
         return write_shards(rows, seq.name, split, shards_dir, params.lidar_pad, params.radar_pad,
                             fingerprint(params))

@@ -52,6 +52,7 @@ def tiny_batch(n: int, seed: int = 0, radar_every: int = 3) -> SampleBatch:
         radar=torch.from_numpy(radar.astype(np.float32)), radar_mask=torch.from_numpy(radar_mask),
         radar_doppler=torch.from_numpy((rng.normal(0, 2, (n, RADAR_PAD)) * radar_mask).astype(np.float32)),
         radar_age_s=torch.from_numpy((rng.uniform(0, 0.5, (n, RADAR_PAD)) * radar_mask).astype(np.float32)),
+        radar_doppler_known=torch.ones(n, dtype=torch.bool),
         target=torch.from_numpy(target), gt_valid=torch.ones(n, dtype=torch.bool),
         target_velocity=torch.zeros(n, 3), clusters=torch.zeros(n, MAX_CLUSTERS, 4),
         cluster_count=torch.zeros(n, dtype=torch.int64), stamp_ns=stamps, gt_stamp_ns=stamps.copy(),
@@ -120,10 +121,11 @@ def test_the_world_comes_from_torchruns_environment():
 # below differ under ATen's AVX2 and AVX-512 kernels on the same machine).
 PORTABLE_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE", "DNNL_MAX_CPU_ISA": "SSE41",
                     "OMP_NUM_THREADS": "1"}
-# sha256 (first 16 hex digits) of the state dicts that the single-process loop from before data
-# parallelism (commit 60576bb) trained under PORTABLE_KERNELS; checked against a frozen copy of
-# that loop at commit 34afadc, which this digest replaces.
-PINNED_WEIGHTS = {"token": "2a858db3263dd004", "paper": "1f90c3588d1c303b"}
+# sha256 (first 16 hex digits) of the state dicts that one process trains under PORTABLE_KERNELS.
+# They were checked against a frozen copy of the loop from before data parallelism (commit 60576bb)
+# at commit 34afadc, which these digests replaced; re-pinned once since, when the radar features
+# gained the Doppler-known channel (a wider first layer: other initial weights), no other change.
+PINNED_WEIGHTS = {"token": "1f54c52145d4bed3", "paper": "d1ae3865de47ae63"}
 _PINNED_RUN = """
 import hashlib, sys
 from dataclasses import replace
@@ -215,6 +217,7 @@ def _write_shards(batch: SampleBatch, shards_dir: Path, split_of: dict[str, slic
             lidar_points=part.lidar.numpy(), lidar_count=part.lidar_mask.sum(1).numpy().astype(np.int16),
             lidar_avia_count=part.lidar_avia_count.numpy().astype(np.int16), radar_points=part.radar.numpy(),
             radar_doppler=part.radar_doppler.numpy(), radar_age_s=part.radar_age_s.numpy(),
+            radar_doppler_known=part.radar_doppler_known.numpy(),
             radar_count=part.radar_mask.sum(1).numpy().astype(np.int16), clusters=part.clusters.numpy(),
             cluster_count=part.cluster_count.numpy().astype(np.int8))
         rows_table = shard_rows(carried, split, inputs, LIDAR_PAD, RADAR_PAD)

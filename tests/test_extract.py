@@ -66,6 +66,8 @@ def test_synth_bags_extract_to_exactly_what_was_written(tiny_bags, tmp_path, key
             keep = frame.xyz.any(axis=1)
             np.testing.assert_array_equal(_points(row, modality), frame.xyz[keep])
             assert row[f"{modality}_num_points"] == keep.sum()
+            if modality != "radar":  # per-point scan times kept (a float64 of absolute ns: 256 ns steps)
+                np.testing.assert_allclose(row[f"{modality}_time_offset_ns"], frame.time_offset_ns[keep], atol=256)
             assert row[f"{modality}_offset_ns"] == row[f"{modality}_stamp_ns"] - row["stamp_ns"]
         np.testing.assert_array_equal(np.asarray(row["radar_doppler"], np.float32),
                                       truth["radar"][row["radar_stamp_ns"]].doppler if row["radar_valid"] else [])

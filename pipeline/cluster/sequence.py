@@ -141,15 +141,15 @@ def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], sp
 
 def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],
                  centroids: list[np.ndarray], keep_probability: list[np.ndarray], radar: list[np.ndarray],
-                 doppler: list[np.ndarray], age_ns: list[np.ndarray], params: ClusterParams, overflow: Overflow
-                 ) -> ModelInputs:
-    """Avia + kept Mid-360 cluster points, range-gated radar (with Doppler and age), kept
-    centroids; counts overflow."""
+                 doppler: list[np.ndarray | None], age_ns: list[np.ndarray], params: ClusterParams,
+                 overflow: Overflow) -> ModelInputs:
+    """Avia + kept Mid-360 cluster points, range-gated radar (with Doppler, where the source
+    carries it, and age), kept centroids; counts overflow."""
     n = len(avia)
     out = ModelInputs(
         lidar_points=np.zeros((n, params.lidar_pad, 3), np.float32), lidar_count=np.zeros(n, np.int16),
         lidar_avia_count=np.zeros(n, np.int16), radar_points=np.zeros((n, params.radar_pad, 3), np.float32),
-        radar_doppler=np.zeros((n, params.radar_pad), np.float32),
+        radar_doppler=np.zeros((n, params.radar_pad), np.float32), radar_doppler_known=np.zeros(n, bool),
         radar_age_s=np.zeros((n, params.radar_pad), np.float32), radar_count=np.zeros(n, np.int16),
         clusters=np.zeros((n, MAX_CLUSTERS, 4), np.float32), cluster_count=np.zeros(n, np.int8))
     threshold = params.filter.keep_threshold
@@ -165,7 +165,10 @@ def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: l
         in_range = (radar[f] ** 2).sum(axis=1) <= params.radar_max_range_m**2
         overflow.radar_range_gated += int((~in_range).sum())
         age_s = (np.asarray(age_ns[f], np.float64) / 1e9).reshape(-1, 1)
-        radar_in = np.concatenate([radar[f], doppler[f], age_s], axis=1)[in_range]
+        known = doppler[f] is not None
+        out.radar_doppler_known[f] = known
+        dop = doppler[f] if known else np.zeros((len(radar[f]), 1), np.float32)
+        radar_in = np.concatenate([radar[f], dop, age_s], axis=1)[in_range]
         padded, out.radar_count[f], over = pad(radar_in, params.radar_pad)
         out.radar_points[f], out.radar_doppler[f], out.radar_age_s[f] = padded[:, :3], padded[:, 3], padded[:, 4]
         overflow.radar += int(over)

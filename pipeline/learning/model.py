@@ -27,6 +27,8 @@ from torch.nn import functional as F
 
 from pipeline.config import Attention, FusionConfig, Modalities, ReferenceInput
 
+RADAR_FEATURES = 3  # per radar point beside xyz: Doppler (0 where unknown), whether it is known, repeat age
+
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     # x (B, N, C), mask (B, N) -> (B, C); zeros where a cloud is empty
@@ -113,7 +115,7 @@ class FusionNet(nn.Module):
         self.config = config
         w = config.width
         self.lidar = PointEncoder(w, config.reduction) if config.modalities != Modalities.radar else None
-        radar_in = 5 if config.radar_motion else 3
+        radar_in = 3 + RADAR_FEATURES if config.radar_motion else 3  # xyz (+ Doppler, Doppler known, repeat age)
         self.radar = PointEncoder(w, config.reduction, radar_in) if config.modalities != Modalities.lidar else None
         if config.modalities == Modalities.fusion:
             self.lidar_to_radar = CrossAttention(w)
@@ -135,8 +137,8 @@ class FusionNet(nn.Module):
 
     def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
                 radar_features: torch.Tensor | None = None) -> torch.Tensor:
-        # lidar (B, NL, 3), radar (B, NR, 3), masks True for real points, radar_features (B, NR, 2)
-        # [Doppler m/s, age s] -> xyz (B, 3) metres
+        # lidar (B, NL, 3), radar (B, NR, 3), masks True for real points, radar_features (B, NR, 3)
+        # [Doppler m/s, Doppler known, age s] -> xyz (B, 3) metres
         return self.distribution(lidar, lidar_mask, radar, radar_mask, radar_features)[0]
 
     def distribution(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor,
@@ -153,8 +155,9 @@ class FusionNet(nn.Module):
             radar_in = (radar - ref.unsqueeze(1)) / s
             if self.config.radar_motion:
                 assert radar_features is not None, "this network reads radar Doppler and age: pass radar_features"
-                motion = radar_features * radar_features.new_tensor([1.0 / self.config.doppler_scale_mps, 1.0])
-                radar_in = torch.cat([radar_in, motion], dim=-1)  # (B, NR, 5)
+                # [Doppler, known, age]: Doppler scaled, the rest as they are
+                motion = radar_features * radar_features.new_tensor([1.0 / self.config.doppler_scale_mps, 1.0, 1.0])
+                radar_in = torch.cat([radar_in, motion], dim=-1)  # (B, NR, 6)
             f_r, tok_r = self.radar(radar_in * radar_mask.unsqueeze(-1), radar_mask)
             parts.append(f_r)
         if self.config.modalities == Modalities.fusion:

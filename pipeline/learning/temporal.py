@@ -23,8 +23,8 @@ from torch.nn import functional as F
 from pipeline.config import FusionConfig, TemporalConfig, TrainParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
-from pipeline.learning.model import PointEncoder
-from pipeline.learning.train import BestEpoch, TrainingRun, yaw_turns
+from pipeline.learning.model import RADAR_FEATURES, PointEncoder
+from pipeline.learning.train import BestEpoch, TrainingRun, radar_features, yaw_turns
 from pipeline.tracking.evidence import candidate_track
 
 FRAME_FEATURES = 3 + 2 + 4  # track velocity, log horizontal / vertical track std, [has lidar, has radar, dt, start]
@@ -36,7 +36,7 @@ class TemporalNet(nn.Module):
         self.config, self.temporal = frame, config  # config: the per-frame encoders' shape, as in FusionNet
         w = frame.width
         self.lidar = PointEncoder(w, frame.reduction)
-        self.radar = PointEncoder(w, frame.reduction, 5 if frame.radar_motion else 3)
+        self.radar = PointEncoder(w, frame.reduction, 3 + RADAR_FEATURES if frame.radar_motion else 3)
         self.inp = nn.Linear(2 * w + FRAME_FEATURES, config.hidden_size)
         self.gru = nn.GRU(config.hidden_size, config.hidden_size, num_layers=config.num_layers, batch_first=True,
                           bidirectional=config.bidirectional)
@@ -46,7 +46,7 @@ class TemporalNet(nn.Module):
     def forward(self, lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
                 radar_features: torch.Tensor, track: torch.Tensor, frame_features: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        # lidar (B, T, NL, 3), radar (B, T, NR, 3), masks (B, T, N), radar_features (B, T, NR, 2),
+        # lidar (B, T, NL, 3), radar (B, T, NR, 3), masks (B, T, N), radar_features (B, T, NR, RADAR_FEATURES),
         # track (B, T, 6) reference position and velocity, frame_features (B, T, FRAME_FEATURES)
         b, t = track.shape[:2]
         s = self.config.scale_m
@@ -55,7 +55,7 @@ class TemporalNet(nn.Module):
         lidar_in = ((lidar - centre) / s).reshape(b * t, -1, 3) * lm.unsqueeze(-1)
         radar_in = (radar - centre) / s
         if self.config.radar_motion:
-            motion = radar_features * radar_features.new_tensor([1.0 / self.config.doppler_scale_mps, 1.0])
+            motion = radar_features * radar_features.new_tensor([1.0 / self.config.doppler_scale_mps, 1.0, 1.0])
             radar_in = torch.cat([radar_in, motion], dim=-1)
         radar_in = radar_in.reshape(b * t, radar.shape[2], -1) * rm.unsqueeze(-1)
         f_l, _ = self.lidar(lidar_in, lm)  # (B*T, W)
@@ -102,7 +102,7 @@ def _tensors(batch: SampleBatch, flights: list[FlightInputs], spans: list[tuple[
              ) -> tuple[torch.Tensor, ...]:
     """Stacked windows (flight, start, stop) of equal length: model inputs and targets."""
     rows = torch.as_tensor(np.stack([flights[f].rows[a:b] for f, a, b in spans]))  # (B, T)
-    radar_features = torch.stack([batch.radar_doppler[rows], batch.radar_age_s[rows]], dim=-1)
+    features = radar_features(batch, rows)
     nl = max(int(batch.lidar_mask[rows].sum(-1).max()), 1)
     nr = max(int(batch.radar_mask[rows].sum(-1).max()), 1)
 
@@ -110,7 +110,7 @@ def _tensors(batch: SampleBatch, flights: list[FlightInputs], spans: list[tuple[
         return torch.as_tensor(np.stack([getattr(flights[f], name)[a:b] for f, a, b in spans]), dtype=torch.float32)
 
     return (batch.lidar[rows][:, :, :nl], batch.lidar_mask[rows][:, :, :nl], batch.radar[rows][:, :, :nr],
-            batch.radar_mask[rows][:, :, :nr], radar_features[:, :, :nr], pick("track"), pick("frame_features"),
+            batch.radar_mask[rows][:, :, :nr], features[:, :, :nr], pick("track"), pick("frame_features"),
             pick("target"), pick("target_velocity"))
 
 

@@ -34,10 +34,18 @@ def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, rad
     return out if radar_features is None else (*out, radar_features[:, :nr])
 
 
+def radar_features(batch: SampleBatch, rows: slice | torch.Tensor) -> torch.Tensor:
+    """(..., NR, RADAR_FEATURES) of `rows`: [Doppler m/s, 1 if the source carries Doppler else 0,
+    age s]. A frame without Doppler says so; its zeros are never read as "stationary"."""
+    doppler = batch.radar_doppler[rows]
+    known = batch.radar_doppler_known[rows].to(doppler.dtype).unsqueeze(-1).expand_as(doppler)
+    return torch.stack([doppler * known, known, batch.radar_age_s[rows]], dim=-1)
+
+
 def network_inputs(batch: SampleBatch, rows: slice | torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The trimmed input tensors of `rows`: lidar, its mask, radar, its mask, radar [Doppler, age]."""
-    features = torch.stack([batch.radar_doppler[rows], batch.radar_age_s[rows]], dim=-1)
-    return trim(batch.lidar[rows], batch.lidar_mask[rows], batch.radar[rows], batch.radar_mask[rows], features)
+    """The trimmed input tensors of `rows`: lidar, its mask, radar, its mask, radar features."""
+    return trim(batch.lidar[rows], batch.lidar_mask[rows], batch.radar[rows], batch.radar_mask[rows],
+                radar_features(batch, rows))
 
 
 def loss_fn(pred: torch.Tensor, target: torch.Tensor, params: TrainParams) -> torch.Tensor:

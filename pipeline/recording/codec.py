@@ -31,6 +31,8 @@ POINTFIELD_CODES: dict[str, int] = {v: k for k, v in POINTFIELD_DTYPES.items()}
 
 INTENSITY_FIELDS = ("intensity", "reflectivity", "i")
 DOPPLER_CHANNELS = ("doppler", "velocity", "radial_velocity")
+# per-point time fields: relative integer nanoseconds, or (by magnitude) absolute ns / s or relative s
+POINT_TIME_FIELDS = ("offset_time", "t", "timestamp", "time")
 
 # Livox CustomPoint: offset_time u32, x y z f32, reflectivity u8, tag u8, line u8.
 _LIVOX_NAMES = ["offset_time", "x", "y", "z", "reflectivity", "tag", "line"]
@@ -51,12 +53,14 @@ LIVOX2_POINT_STEP = 26
 
 
 class Cloud(NamedTuple):
-    """One decoded point-cloud message. Invalid rows are already removed (and counted)."""
+    """One decoded point-cloud message. Invalid rows are already removed (and counted). A field
+    the message does not carry is None, never zeros a reader would take for a measurement."""
 
     stamp_ns: int
     xyz: np.ndarray  # (N, 3) float32, metres, sensor frame
-    intensity: np.ndarray  # (N,) float32 (intensity / reflectivity; zeros when absent)
-    doppler: np.ndarray  # (N,) float32 m/s (zeros when absent)
+    intensity: np.ndarray | None  # (N,) float32 intensity / reflectivity / power
+    doppler: np.ndarray | None  # (N,) float32 m/s
+    time_offset_ns: np.ndarray | None  # (N,) int64: each point's time after `stamp_ns`
     rows_total: int
     rows_zero: int  # (0,0,0) rows: Livox's "no return"
     rows_nonfinite: int
@@ -71,8 +75,9 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
     return int(sec) * 1_000_000_000 + int(nanosec)
 
 
-def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: np.ndarray) -> Cloud:
-    """Drop non-finite and all-zero rows, count both, return writable float32 arrays.
+def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray | None, doppler: np.ndarray | None,
+                time_offset_ns: np.ndarray | None = None) -> Cloud:
+    """Drop non-finite and all-zero rows, count both, return writable arrays (None stays None).
 
     sum |xyz| over a row is 0 exactly for (0, 0, 0) rows and non-finite exactly when an axis is.
     """
@@ -85,8 +90,9 @@ def clean_cloud(stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, doppler: 
     kept_xyz = xyz.take(keep, axis=0).astype(np.float32, copy=False)
     return Cloud(
         stamp_ns, kept_xyz,
-        np.asarray(intensity, dtype=np.float32).take(keep),
-        np.asarray(doppler, dtype=np.float32).take(keep) if len(doppler) else np.zeros(len(keep), np.float32),
+        None if intensity is None else np.asarray(intensity, dtype=np.float32).take(keep),
+        None if doppler is None else np.asarray(doppler, dtype=np.float32).take(keep),
+        None if time_offset_ns is None else np.asarray(time_offset_ns, dtype=np.int64).take(keep),
         rows_total=len(magnitude),
         rows_zero=int(zero.sum()),
         rows_nonfinite=int(len(magnitude) - finite.sum()),
@@ -149,9 +155,11 @@ def decode_pointcloud2(msg: Any) -> Cloud:
     packed = rows if row_step == width * point_step else np.ascontiguousarray(rows)
     points = np.frombuffer(packed.reshape(-1).data, dtype=dtype, count=height * width)
     intensity_name = next((n for n in INTENSITY_FIELDS if n in names), None)
-    intensity = points[intensity_name] if intensity_name else np.zeros(len(points), np.float32)
+    intensity = points[intensity_name] if intensity_name else None
     doppler_name = next((n for n in DOPPLER_CHANNELS if n in names), None)
-    doppler = points[doppler_name] if doppler_name else np.zeros(0, np.float32)
+    doppler = points[doppler_name] if doppler_name else None
+    time_name = next((n for n in POINT_TIME_FIELDS if n in names), None)
+    times = _point_time_offsets_ns(points[time_name], time_name, stamp_ns) if time_name else None
     layout = dtype.fields
     assert layout is not None  # a structured dtype from `fields`
     x_off = layout["x"][1]
@@ -160,7 +168,22 @@ def decode_pointcloud2(msg: Any) -> Cloud:
         xyz = _xyz_block(packed.reshape(height * width, point_step), x_off)  # the common layout
     else:
         xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
-    return clean_cloud(stamp_ns, xyz, intensity, doppler)
+    return clean_cloud(stamp_ns, xyz, intensity, doppler, times)
+
+
+def _point_time_offsets_ns(values: np.ndarray, name: str, stamp_ns: int) -> np.ndarray:
+    """A PointCloud2 time field as nanoseconds after the header stamp. Integer fields are
+    relative nanoseconds (Livox `offset_time`, Ouster `t`); float ones are told apart by their
+    size: absolute nanoseconds (livox_ros_driver2 `timestamp`), absolute seconds, or seconds
+    after the stamp (Velodyne `time`)."""
+    if np.issubdtype(values.dtype, np.integer):
+        return values.astype(np.int64)
+    v = values.astype(np.float64)
+    if name == "timestamp" and len(v) and np.nanmedian(v) > 1e15:  # absolute ns (float64: 256 ns steps)
+        return np.round(v - float(stamp_ns)).astype(np.int64)
+    if len(v) and np.nanmedian(v) > 1e8:  # absolute seconds
+        return np.round((v - stamp_ns / 1e9) * 1e9).astype(np.int64)
+    return np.round(v * 1e9).astype(np.int64)
 
 
 def livox2_pointcloud2_data(xyz: np.ndarray, intensity: np.ndarray, tag: np.ndarray,
@@ -191,7 +214,7 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
         if serialization == "ros1":
             _seq, sec, nsec, frame_len = struct.unpack_from("<IIII", buf, 0)
             pos = 16 + frame_len
-            _timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
+            timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
             pos += 8 + 4 + 1 + 3
             (count,) = _U32.unpack_from(buf, pos)
             pos += 4
@@ -201,7 +224,7 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
             sec, nsec, frame_len = struct.unpack_from("<iII", buf, 4)
             pos = 4 + 12 + frame_len  # frame_id includes its NUL
             pos = 4 + _align(pos - 4, 8)
-            _timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
+            timebase, _point_num = struct.unpack_from("<QI", buf, pos)  # the array length is truth
             pos += 8 + 4 + 1 + 3
             pos = 4 + _align(pos - 4, 4)
             (count,) = _U32.unpack_from(buf, pos)
@@ -222,13 +245,17 @@ def decode_livox_custom(raw: bytes | memoryview, serialization: Serialization) -
         raw_rows = np.frombuffer(buf, np.uint8, count * dtype.itemsize, pos)
     points = raw_rows.view(dtype)
     xyz = _xyz_block(raw_rows.reshape(count, dtype.itemsize), 4)
-    cloud = clean_cloud(stamp_to_ns(sec, nsec), xyz, points["reflectivity"], np.zeros(0, np.float32))
-    return cloud
+    stamp_ns = stamp_to_ns(sec, nsec)
+    # offset_time counts from the timebase (the first point's time; drivers stamp the header with it too)
+    times = points["offset_time"].astype(np.int64) + (int(timebase) - stamp_ns)
+    return clean_cloud(stamp_ns, xyz, points["reflectivity"], None, times)
 
 
 def encode_livox_custom(stamp_ns: int, frame_id: str, xyz: np.ndarray, reflectivity: np.ndarray,
-                        serialization: Serialization, *, seq: int = 0, lidar_id: int = 0) -> bytes:
-    """Serialize a CustomMsg without per-point objects (line = 0, tag = 0, offset_time = 0)."""
+                        serialization: Serialization, *, seq: int = 0, lidar_id: int = 0,
+                        offset_time_ns: np.ndarray | None = None) -> bytes:
+    """Serialize a CustomMsg without per-point objects (line = 0, tag = 0; offset_time: each
+    point's time after the timebase, the frame's stamp, 0 when not given)."""
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     count = len(xyz)
     frame = frame_id.encode()
@@ -246,6 +273,8 @@ def encode_livox_custom(stamp_ns: int, frame_id: str, xyz: np.ndarray, reflectiv
         tail_trim = 1 if count else 0
     points["x"], points["y"], points["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     points["reflectivity"] = reflectivity
+    if offset_time_ns is not None:
+        points["offset_time"] = offset_time_ns
     body = points.tobytes()
     return head + (body[:-tail_trim] if tail_trim else body)
 
@@ -262,9 +291,8 @@ def decode_pointcloud(msg: Any) -> Cloud:
     for name, values in channels.items():
         if len(values) != count:
             raise DecodeError(f"PointCloud channel {name!r} has {len(values)} values for {count} points")
-    doppler = next((channels[n] for n in DOPPLER_CHANNELS if n in channels), np.zeros(count, np.float32))
-    intensity = next((channels[n] for n in ("power", "intensity", "snr") if n in channels),
-                     np.zeros(count, np.float32))
+    doppler = next((channels[n] for n in DOPPLER_CHANNELS if n in channels), None)
+    intensity = next((channels[n] for n in ("power", "intensity", "snr") if n in channels), None)
     return clean_cloud(stamp_ns, xyz, intensity, doppler)
 
 

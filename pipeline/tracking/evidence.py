@@ -16,8 +16,8 @@ def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
 
 
 def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams) -> FrameEvidence:
-    """Frame i's raw candidates: radar points (with Doppler and repeat age) first, then the
-    kept Mid-360 cluster centroids and the Avia points' median."""
+    """Frame i's raw candidates: radar points (with repeat age, and Doppler where the source
+    carries it) first, then the kept Mid-360 cluster centroids and the Avia points' median."""
     n = int(batch.radar_mask[i].sum())
     radar = batch.radar[i, :n].numpy().astype(np.float64)
     doppler = batch.radar_doppler[i, :n].numpy().astype(np.float64)
@@ -31,6 +31,8 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams) -> Fr
                           np.full((len(clusters), 3), params.cluster_noise_m**2),
                           np.full((len(avia), 3), params.avia_noise_m**2)])
     ages = np.concatenate([age, np.zeros(len(clusters) + len(avia))])
+    if not bool(batch.radar_doppler_known[i]):  # no Doppler in the recording: no velocity reading
+        return FrameEvidence(positions, var, ages)
     direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
     return FrameEvidence(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2))
 

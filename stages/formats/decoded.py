@@ -29,12 +29,18 @@ def spill_schema(modality: str) -> pa.Schema:
     return SPILL_GT_SCHEMA if modality == "gt" else SPILL_CLOUD_SCHEMA
 
 
-def list_array(chunks: list[np.ndarray]) -> pa.ListArray:
-    """list<float32> of flat per-frame arrays."""
-    lengths = np.array([len(c) for c in chunks], np.int32)
+def list_array(chunks: list[np.ndarray | None], value_type: pa.DataType | None = None) -> pa.ListArray:
+    """A list column (of float32 unless `value_type` says) of flat per-frame arrays; None is a
+    null list (the frame lacks the field)."""
+    value_type = value_type or pa.float32()
+    lengths = np.array([0 if c is None else len(c) for c in chunks], np.int32)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-    values = np.concatenate(chunks).astype(np.float32) if chunks else np.empty(0, np.float32)
-    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, pa.float32()))
+    dtype = value_type.to_pandas_dtype()
+    present = [np.asarray(c).reshape(-1) for c in chunks if c is not None]
+    values = np.concatenate(present).astype(dtype) if present else np.empty(0, dtype)
+    missing = np.array([c is None for c in chunks], bool)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, value_type),
+                                    mask=pa.array(missing) if missing.any() else None)
 
 
 class DecodedWriter:
@@ -51,7 +57,7 @@ class DecodedWriter:
             row: dict[str, Any] = {"stamp_ns": frame.stamp_ns, "bag_ns": bag_ns, "x_m": x, "y_m": y, "z_m": z}
         else:
             row = {"stamp_ns": frame.stamp_ns, "bag_ns": bag_ns, "xyz": frame.xyz.reshape(-1),
-                   "intensity": frame.intensity, "doppler": frame.doppler}
+                   "intensity": frame.intensity, "doppler": frame.doppler, "time_offset_ns": frame.time_offset_ns}
         self.rows[modality].append(row)
         if len(self.rows[modality]) >= SPILL_BATCH_FRAMES:
             self._flush(modality)
@@ -65,7 +71,8 @@ class DecodedWriter:
             arrays = [pa.array([r[n] for r in rows], schema.field(n).type) for n in schema.names]
         else:
             arrays = [pa.array([r[n] for r in rows], pa.int64()) for n in ("stamp_ns", "bag_ns")]
-            arrays += [list_array([r[n] for r in rows]) for n in ("xyz", "intensity", "doppler")]
+            arrays += [list_array([r[n] for r in rows], schema.field(n).type.value_type)
+                       for n in ("xyz", "intensity", "doppler", "time_offset_ns")]
         if modality not in self.writers:
             self.writers[modality] = pa.ipc.new_file(str(spill_file(self.directory, self.part, modality)), schema)
         self.writers[modality].write_batch(pa.record_batch(arrays, schema=schema))
@@ -129,9 +136,10 @@ class DecodedStream:
         return column[np.maximum(rows, 0)] if len(column) else np.zeros(len(rows), column.dtype)
 
     def lists(self, name: str, rows: np.ndarray) -> pa.ListArray:
-        """Rows of a list column; -1 gives an empty list."""
+        """Rows of a list column; -1 gives an empty list, a frame without the field a null one."""
         valid = rows >= 0
         lengths = np.zeros(len(rows), np.int32)
+        missing = np.zeros(len(rows), bool)
         pieces = []
         if valid.any():
             wanted = rows[valid]
@@ -141,8 +149,9 @@ class DecodedStream:
             base = np.concatenate([[0], np.cumsum([len(a) for a in arrays])])
             local = base[np.searchsorted(needed, batch_of)] + (wanted - self.starts[batch_of])
             taken = pa.concat_arrays(arrays).take(pa.array(local))
+            missing[valid] = taken.is_null().to_numpy(zero_copy_only=False)
             lengths[valid] = np.diff(np.asarray(taken.offsets))
             pieces.append(taken.flatten())
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-        values = pieces[0] if pieces else pa.array([], pa.float32())
-        return pa.ListArray.from_arrays(pa.array(offsets), values)
+        values = pieces[0] if pieces else pa.array([], self.schema.field(name).type.value_type)
+        return pa.ListArray.from_arrays(pa.array(offsets), values, mask=pa.array(missing) if missing.any() else None)

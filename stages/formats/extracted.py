@@ -97,6 +97,8 @@ def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int
         cols[f"{modality}_num_points"] = pa.array((np.diff(np.asarray(xyz.offsets)) // 3).astype(np.int32))
         cols[f"{modality}_xyz"] = xyz
         cols[f"{modality}_intensity"] = stream.lists("intensity", picked)
+        if f"{modality}_time_offset_ns" in schema.names:
+            cols[f"{modality}_time_offset_ns"] = stream.lists("time_offset_ns", picked)
         if f"{modality}_doppler" in schema.names:
             cols[f"{modality}_doppler"] = stream.lists("doppler", picked)
             ages = [radar_age_ns[r] if r >= 0 else np.zeros(0, np.int64) for r in picked]

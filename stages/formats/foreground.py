@@ -46,6 +46,11 @@ class Foreground:
     def frames(self, column: str, width: int) -> list[np.ndarray]:
         return list_column_frames(self.table.column(column), width)
 
+    def optional_frames(self, column: str, width: int) -> list[np.ndarray | None]:
+        """As `frames`, None for a frame whose list is null (its source lacks the field)."""
+        missing = self.table.column(column).is_null().to_numpy(zero_copy_only=False)
+        return [None if gone else f for f, gone in zip(self.frames(column, width), missing, strict=True)]
+
     def labels(self) -> list[np.ndarray]:
         return self.integers("foreground_label")
 

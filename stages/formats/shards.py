@@ -98,6 +98,7 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         lidar_avia_count=torch.from_numpy(ints("lidar_avia_count")),
         radar=points["radar_points"], radar_mask=torch.from_numpy(mask(ints("radar_count"), radar_pad)),
         radar_doppler=points["radar_doppler"], radar_age_s=points["radar_age_s"],
+        radar_doppler_known=torch.from_numpy(table.column("radar_doppler_known").to_numpy(zero_copy_only=False).copy()),
         target=floats("gt_x_m", "gt_y_m", "gt_z_m"),
         gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
         target_velocity=floats("gt_vx_mps", "gt_vy_mps", "gt_vz_mps"),
