@@ -116,12 +116,11 @@ def extract_sequence(seq: SequenceInput, out_dir: Path, params: ExtractParams, q
 def _radar_ages(radar: DecodedStream, params: ExtractParams) -> list[np.ndarray]:
     """Age of every radar point (by stream row), from repeats in stamp order."""
     rows = np.arange(len(radar))
-    xyz, doppler = radar.lists("xyz", rows), radar.lists("doppler", rows)
-    xyz_off, dop_off = np.asarray(xyz.offsets), np.asarray(doppler.offsets)
-    xyz_v, dop_v = xyz.values.to_numpy(), doppler.values.to_numpy()
-    frames = [np.concatenate([xyz_v[xyz_off[r]:xyz_off[r + 1]].reshape(-1, 3),
-                              dop_v[dop_off[r]:dop_off[r + 1]].reshape(-1, 1)], axis=1) for r in rows]
-    return stream_repeat_ages_ns(radar.columns["stamp_ns"], frames, int(params.radar_repeat_window_ms * 1e6))
+    xyz = radar.lists("xyz", rows)
+    offsets, values = np.asarray(xyz.offsets), xyz.values.to_numpy()
+    frames = [values[offsets[r]:offsets[r + 1]].reshape(-1, 3) for r in rows]
+    return stream_repeat_ages_ns(radar.columns["stamp_ns"], frames, int(params.radar_repeat_window_ms * 1e6),
+                                 params.radar_repeat_match_m)
 
 
 def run(params: ExtractParams, inputs: list[Path], out_dir: Path, *, quiet: bool = False,

@@ -73,11 +73,28 @@ def test_a_repeated_radar_point_of_known_age_is_where_the_drone_was():
 
 
 def test_repeat_ages_of_exact_copies_within_the_window():
-    a, b = np.array([[1.0, 2, 3, 0.5]], np.float32), np.array([[4.0, 5, 6, -1.0]], np.float32)
+    a, b = np.array([[1.0, 2, 3]], np.float32), np.array([[4.0, 5, 6]], np.float32)
     frames = [a, np.concatenate([a, b]), b, a]
     stamps = np.array([0, 100, 200, 2000]) * 1_000_000
-    ages = repeat_ages_ns(stamps, frames, window_ns=1_500_000_000)
+    ages = repeat_ages_ns(stamps, frames, window_ns=1_500_000_000, match_m=0.0)
     assert [x.tolist() for x in ages] == [[0], [100_000_000, 0], [100_000_000], [0]]  # the last: beyond 1.5 s
+
+
+def test_repeat_ages_of_jittered_repeats_chain_to_the_first_appearance():
+    """The vendor repeats past points jittered: within the match radius a point is a repeat, and a
+    cluster that stays for seconds ages with it, past the window (each repeat is within it of the
+    one before); a point farther than the radius is fresh."""
+    rng = np.random.default_rng(0)
+    centre = np.array([2.0, 0.5, 8.0])
+    stamps = np.arange(0, 40) * 100_000_000  # 4 s at 10 Hz
+    frames = [(centre + rng.normal(0, 0.03, (3, 3))).astype(np.float32) for _ in stamps]
+    frames[20] = np.concatenate([frames[20], [[9.0, 9.0, 9.0]]]).astype(np.float32)
+    ages = repeat_ages_ns(stamps, frames, window_ns=1_500_000_000, match_m=0.2)
+    assert ages[0].tolist() == [0, 0, 0]
+    assert (ages[39] == 3_900_000_000).all()  # the cluster has shown here for 3.9 s
+    assert ages[20][-1] == 0  # the stray point is fresh
+    none = repeat_ages_ns(stamps, frames, window_ns=1_500_000_000, match_m=0.0)
+    assert all((x == 0).all() for x in none)  # no exact copies: with match 0 every point is fresh
 
 
 def _perturbed(evidence: list[FrameEvidence], k: int) -> list[FrameEvidence]:
