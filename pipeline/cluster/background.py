@@ -4,8 +4,12 @@ A voxel is static when its points appear in at least `static_min_fraction` of th
 windows (`window_frames` frames each) of the sequence: the scan is non-repetitive, so walls
 fill their voxels in almost every window, while a drone, even one that lingers for a few
 seconds, occupies a voxel in few windows. Counting windows rather than frames keeps a
-hovering drone out of the background. Points in a static voxel or its 26 neighbours are
-removed. A height crop drops the ground and a range crop drops far sky noise.
+drone that hovers for a part of the sequence out of the background; one that hovers for most
+of it (real flights hover 13-47 % of the time, the challenge's val/seq1 for all of its 8.8 s)
+fills its voxels in every window, so a static structure no larger than a drone in every axis
+(`compact_m`, an airframe drifting about its spot) and touching no other is not background: a wall, a tree or a roof is larger. Points
+in a static voxel or its 26 neighbours are removed. A height crop drops the ground and a range
+crop drops far sky noise.
 """
 
 from __future__ import annotations
@@ -45,8 +49,27 @@ def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndar
         return static
     parts = [(static >> 42) & 0x1FFFFF, (static >> 21) & 0x1FFFFF, static & 0x1FFFFF]
     v = np.stack(parts, axis=1)
+    v = v[~_compact_components(v, params.compact_m / params.voxel_m)]
     dilated = (v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)
     return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
+
+
+def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
+    """(V,) whether each voxel (integer coordinates) belongs to a 26-connected component whose
+    extent is at most `max_extent_voxels` in every axis."""
+    from scipy import ndimage
+
+    if max_extent_voxels <= 0 or not len(voxels):
+        return np.zeros(len(voxels), bool)
+    lo = voxels.min(axis=0)
+    grid = np.zeros(tuple(voxels.max(axis=0) - lo + 1), bool)
+    local = voxels - lo
+    grid[local[:, 0], local[:, 1], local[:, 2]] = True
+    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    compact = np.zeros(labels.max() + 1, bool)
+    for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        compact[k] = box is not None and all(s.stop - s.start <= max_extent_voxels for s in box)
+    return compact[labels[local[:, 0], local[:, 1], local[:, 2]]]
 
 
 def foreground_mask(xyz: np.ndarray, static_keys: np.ndarray, params: BackgroundParams) -> np.ndarray:
