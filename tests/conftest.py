@@ -11,6 +11,7 @@ import pytest
 
 from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams, Preset
 from pipeline.synth.config import preset_config
+from pipeline.synth.flight import Pattern
 
 SYSTEM_PYTHON = "/usr/bin/python3"
 
@@ -28,8 +29,10 @@ needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),
 
 
 def _one_flight_per_type(world):
-    """The demo's first four flights: mavic2 (far), mavic3 and phantom4 (near), m300 (mid)."""
-    return replace(world, flights=world.flights[:4])
+    """The demo's first four flights (mavic2, mavic3, phantom4 for training, m300 for testing),
+    each a close hover 2-3 m from the rig: the drone forms Mid-360 clusters in a few seconds."""
+    return replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0)
+                                        for f in world.flights[:4]))
 
 
 def tiny_world(seed: int = 0, duration_s: float = 6.0):

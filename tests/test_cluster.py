@@ -14,6 +14,7 @@ from pipeline.cluster.tracks import build_tracks, track_features
 from pipeline.config import BackgroundParams, ClusterFilterParams, HdbscanParams, Preset, TrackParams
 from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
+from pipeline.synth.flight import Pattern
 from pipeline.synth.world import FlightSim, Source
 
 
@@ -59,9 +60,8 @@ def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, 
 @pytest.fixture(scope="module")
 def labelled():
     world = preset_config(Preset.demo, seed=0, duration_s=25.0)
-    # close flights, so that enough frames carry a drone cluster to measure rates on
-    world = replace(world, flights=tuple(replace(f, distance_m=(3.0, 12.0), height_m=(2.0, 8.0))
-                                         for f in world.flights))
+    # close hovers, so that enough frames carry a drone cluster to measure rates on
+    world = replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0) for f in world.flights))
     bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackParams()
     return {name: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i, name in ((1, "mavic3"), (3, "m300"))}
 

@@ -27,7 +27,8 @@ from pipeline.evaluation.classification import classifier_test_flights, score_cl
 from pipeline.evaluation.methods import training_prior, trajectory_methods
 from pipeline.learning.classify import flight_drones
 from pipeline.learning.variant import classifier_params, classify
-from pipeline.synth.config import NEAR, preset_config
+from pipeline.synth.config import preset_config
+from pipeline.synth.flight import Pattern
 from stages import cluster, extract, predict, synth
 from stages import score as score_stage
 from stages import train as train_stage
@@ -113,7 +114,7 @@ def two_types(tmp_path_factory) -> Path:
     world = preset_config(Preset.demo, duration_s=10.0)
     template = world.flights[0]
     flights = tuple(replace(template, name=f"2023-08-24-1{i}-00-00_{d}", drone=d, split="train",
-                            start_ns=template.start_ns + i * 3_600_000_000_000, distance_m=NEAR[0], height_m=NEAR[1])
+                            start_ns=template.start_ns + i * 3_600_000_000_000, pattern=Pattern.close_hover)
                     for i, d in enumerate(("mavic3", "m300", "mavic3", "m300")))
     world = replace(world, flights=flights, gt=replace(world.gt, start_delay_s=0.5, end_early_s=0.5, gap_s=0.5))
     synth.run_world(world, root / "bags", fmt=BagFormat.ros1, compression=Compression.none, workers=2, quiet=True)

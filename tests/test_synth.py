@@ -1,17 +1,25 @@
-"""synth: determinism, the manifest, genuine-rosbag interop, and that the world is hard."""
+"""synth: determinism on any CPU, the manifest, genuine-rosbag interop, the challenge layout, and
+that the world is MMAUD as the real data shows it (known answers, MMAUD.md)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 import textwrap
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pipeline.config import BagFormat, Compression, Preset, SynthParams
-from pipeline.synth.config import DRONE_TYPES, preset_config
+from pipeline.synth import exactmath as xm
+from pipeline.synth.airframe import directions_to_body, intersect, to_body
+from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, FlightConfig, preset_config
+from pipeline.synth.flight import Pattern
+from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
 from stages import synth
 from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
@@ -65,8 +73,8 @@ def test_class_map_and_topics_are_settings(tmp_path):
                          topics={"mid360": "/mid360/points"})
     world = synth.world_from_params(params)
     assert world.class_ids["m300"] == 2 and world.topics.mid360 == "/mid360/points"
-    assert DRONE_TYPES["m300"].cross_section_m2 > 3 * DRONE_TYPES["mavic3"].cross_section_m2
-    assert DRONE_TYPES["m300"].max_speed_mps < DRONE_TYPES["mavic3"].max_speed_mps
+    assert DRONE_TYPES["m300"].airframe.bounding_radius_m > 2 * DRONE_TYPES["mavic3"].airframe.bounding_radius_m
+    assert DRONE_TYPES["m300"].dynamics.max_speed_mps < DRONE_TYPES["mavic3"].dynamics.max_speed_mps
 
 
 @needs_rosbag
@@ -114,7 +122,7 @@ def test_genuine_rosbag_reads_synth_bags(tiny_bags):
         np.testing.assert_array_equal(np.asarray(points, np.float32).reshape(-1, 3), expected)
 
 
-# --- the world is hard in the intended ways -----------------------------------------------------
+# --- the scene and the LiDARs' frames ------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def demo_sim():
@@ -151,46 +159,6 @@ def test_lidar_points_are_integer_millimetres_and_reflectivity_integer_like_a_li
     assert len(np.unique(mid360_frames[0].xyz)) > 100  # quantized, not collapsed
 
 
-def test_drone_is_often_missed_and_hits_follow_density_over_range_squared(demo_sim, mid360_frames):
-    hits = np.array([(f.source == Source.drone).sum() for f in mid360_frames])
-    ranges = np.array([f.drone_range_m for f in mid360_frames])
-    lid = demo_sim.world.lidar
-    lo, hi = np.radians(lid.mid360_elevation_deg)
-    density = lid.mid360_rows / (2 * np.pi * (np.sin(hi) - np.sin(lo)))
-    positions = demo_sim.drone_position(np.array([f.stamp_ns for f in mid360_frames]))
-    elevation = np.arctan2(positions[:, 2], np.linalg.norm(positions[:, :2], axis=1))
-    in_fov = (elevation >= lo) & (elevation <= hi)
-    expected = np.where(in_fov, density * demo_sim.drone.cross_section_m2 / ranges**2, 0.0)
-    assert (hits == 0).mean() > 0.2  # the drone is often missed
-    # Poisson model: total hits within 4 sigma of the expectation (occlusion/FOV only remove hits).
-    assert hits.sum() <= expected.sum() + 4 * np.sqrt(expected.sum())
-    assert hits.sum() >= 0.5 * expected.sum()
-    near, far = ranges < np.median(ranges), ranges >= np.median(ranges)
-    assert hits[near].mean() > hits[far].mean()
-
-
-def test_radar_has_clutter_ghosts_doppler_and_lag(demo_sim):
-    frames = list(demo_sim.frames("radar"))
-    sources = np.concatenate([f.source for f in frames])
-    assert (sources == Source.clutter).mean() > 0.02
-    assert (sources == Source.ghost).mean() > 0.01
-    ghosts = np.concatenate([np.linalg.norm(f.xyz[f.source == Source.ghost], axis=1) for f in frames])
-    assert ghosts.min() >= 100
-    empty = np.mean([len(f.xyz) == 0 for f in frames])
-    assert 0.05 < empty < 0.9
-    # Doppler of drone points tracks the radial velocity; repeated (accumulated) points lag.
-    errors, lags = [], []
-    for f in frames:
-        drone = f.source == Source.drone
-        if not drone.any():
-            continue
-        t_s = (f.stamp_ns - demo_sim.flight.start_ns) / NS
-        truth = demo_sim.trajectory.position(t_s)[0]
-        errors.append(np.linalg.norm(f.xyz[drone].mean(axis=0) - truth))
-        lags.append(len(f.xyz[drone]))
-    assert 0.3 < np.median(errors) < 2.0  # noisy (~0.5 m per axis) and lagging
-
-
 def test_ground_truth_starts_late_ends_early_and_has_a_gap(demo_sim):
     t_gt, _, _ = demo_sim.schedule("gt")
     t_lidar, _stamp, _receive = demo_sim.schedule("mid360")
@@ -216,35 +184,235 @@ def test_each_sensor_has_its_own_clock_and_bag_time_is_later(demo_sim):
     assert len(set(phases.values())) == 4  # every sensor its own offset
 
 
-def test_m300_is_larger_and_slower_in_flight():
-    world = preset_config(Preset.demo, seed=0, duration_s=60.0)
-    speeds = {}
-    for i, flight in enumerate(world.flights):
-        sim = FlightSim(world, i)
-        v = np.linalg.norm(sim.trajectory.velocity(np.linspace(0, flight.duration_s, 600)), axis=1)
-        speeds[flight.drone] = max(speeds.get(flight.drone, 0.0), v.max())
-        assert v.max() <= DRONE_TYPES[flight.drone].max_speed_mps + 1e-6
-    assert speeds["m300"] < min(speeds["mavic2"], speeds["mavic3"])
-
-
-def test_the_short_flights_leave_the_long_ones_as_they_were_and_cover_every_range_per_type():
-    """Appending flights must not move the earlier ones (their seeds go by flight index), so the
-    trajectory figures stay comparable across world versions; each type is flown near, mid, far."""
-    world = preset_config(Preset.demo, seed=0)
-    long_only = replace(world, flights=world.flights[:9])
-    for i in (0, 8):
-        a, b = FlightSim(world, i), FlightSim(long_only, i)
-        first_a, first_b = next(a.frames("avia")), next(b.frames("avia"))
-        assert np.array_equal(first_a.xyz, first_b.xyz)
-        t_s = np.linspace(0, 40, 50)
-        assert np.array_equal(a.trajectory.position(t_s), b.trajectory.position(t_s))
-    short = [f for f in world.flights if f.split == "types"]
-    assert {f.duration_s for f in short} == {12.0}
-    for drone in ("mavic2", "mavic3", "phantom4", "m300"):
-        assert len({f.distance_m for f in short if f.drone == drone}) == 3
-
-
 def test_full_preset_has_real_density():
     world = preset_config(Preset.full)
     assert world.lidar.mid360_rows == 19968 and world.lidar.avia_rows == 24000
     assert replace(world.lidar).mid360_rows % 96 == 0
+
+
+def test_the_short_flights_fly_every_type_near_mid_and_far():
+    world = preset_config(Preset.demo, seed=0)
+    short = [f for f in world.flights if f.split == "types"]
+    assert {f.duration_s for f in short} == {12.0}
+    for drone in ("mavic2", "mavic3", "phantom4", "m300"):
+        assert {f.pattern for f in short if f.drone == drone} == {Pattern.close_hover, Pattern.rooftop,
+                                                                   Pattern.carpark}
+
+
+# --- the same bytes on any CPU -------------------------------------------------------------------
+
+# numpy's SIMD dispatch above its x86-64-v2 baseline, and glibc's AVX / FMA variants of libm:
+# the instructions a CPU may lack. Under them numpy's own exp, log, sin and arctan2 give other
+# bits on this machine (the control below); the world must not.
+RESTRICTED_ISA = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR",
+                  "GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F,-AVX"}
+_SYNTH_DIGEST = """
+import hashlib, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from tests.conftest import tiny_world
+from pipeline.config import BagFormat, Compression
+from stages import synth
+out = Path(sys.argv[2])
+synth.run_world(tiny_world(duration_s=1.5), out, fmt=BagFormat.ros1, compression=Compression.none, workers=1,
+                quiet=True)
+for path in sorted(p for p in out.rglob("*") if p.is_file()):
+    print(path.relative_to(out), hashlib.sha256(path.read_bytes()).hexdigest())
+"""
+_NUMPY_CONTROL = ("import hashlib, numpy as np; x = np.linspace(-50, 50, 100001); "
+                  "print(hashlib.sha256((np.exp(x / 10) + np.log(x * x + 1) + np.sin(x)).tobytes()).hexdigest())")
+
+
+def test_synth_writes_the_same_bytes_under_a_restricted_instruction_set(tmp_path):
+    repo = str(Path(__file__).resolve().parents[1])
+    runs = {}
+    for name, env in (("native", {}), ("restricted", RESTRICTED_ISA)):
+        result = subprocess.run([sys.executable, "-c", _SYNTH_DIGEST, repo, str(tmp_path / name)], check=True,
+                                capture_output=True, text=True, env={**os.environ, **env}, cwd=repo)
+        runs[name] = result.stdout
+    assert runs["native"] == runs["restricted"] and runs["native"].count(".bag") == 8
+    controls = {subprocess.run([sys.executable, "-c", _NUMPY_CONTROL], check=True, capture_output=True, text=True,
+                               env={**os.environ, **env}).stdout for env in ({}, RESTRICTED_ISA)}
+    assert len(controls) == 2, "the restriction changes nothing here: the test above would prove nothing"
+
+
+def test_exact_functions_match_numpys_to_the_last_few_bits():
+    x = np.random.default_rng(0).uniform(-60, 60, 20000)
+    sin, cos = xm.sin_cos(x)
+    assert np.abs(sin - np.sin(x)).max() < 1e-14 and np.abs(cos - np.cos(x)).max() < 1e-14
+    y = np.abs(x) + 1e-3
+    assert np.abs(xm.log(y) - np.log(y)).max() < 1e-14
+    assert np.abs(xm.exp(x / 10) / np.exp(x / 10) - 1).max() < 1e-14
+    order = np.argsort(xm.pseudo_angle(x[:-1], x[1:]), kind="stable")
+    assert np.array_equal(order, np.argsort(np.mod(np.arctan2(x[1:], x[:-1]), 2 * np.pi), kind="stable"))
+
+
+# --- flights as MMAUD's V1 flights fly ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("drone", sorted(REAL_V1_DYNAMICS))
+def test_whole_flights_have_the_dynamics_of_real_v1_flights(drone):
+    """Speed, acceleration, hover share, range and height of whole rooftop flights, computed as
+    MMAUD.md computed them on the real V1 ground truth, against that type's real figures; the
+    ranges and heights against the span of all five real flights (the pilots flew one pattern)."""
+    ours, real = whole_flight_statistics(drone, seed=0, flights=5), REAL_V1_DYNAMICS[drone]
+    assert abs(ours.speed_median_mps - real.speed_median_mps) <= 0.15
+    assert abs(ours.speed_p90_mps - real.speed_p90_mps) <= 0.35
+    assert abs(ours.speed_max_mps - real.speed_max_mps) <= 1.0
+    assert abs(ours.accel_median_mps2 - real.accel_median_mps2) <= 0.1
+    assert abs(ours.accel_p90_mps2 - real.accel_p90_mps2) <= 0.6  # ours is lower: see docs/WORLD.md
+    assert abs(ours.accel_p99_mps2 - real.accel_p99_mps2) <= 0.4
+    assert abs(ours.hover_share - real.hover_share) <= 0.06
+    every = list(REAL_V1_DYNAMICS.values())
+    for name, slack in (("range_min_m", 0.5), ("range_median_m", 1.0), ("range_p90_m", 1.0), ("range_max_m", 1.0),
+                        ("height_median_m", 0.5), ("height_max_m", 0.5)):
+        values = [getattr(r, name) for r in every]
+        assert min(values) - slack <= getattr(ours, name) <= max(values) + slack, name
+
+
+def test_a_rooftop_flight_takes_off_passes_at_three_tiers_and_lands():
+    sim = FlightSim(preset_config(Preset.demo), 3)  # an M300
+    plan = sim.plan
+    t = np.arange(0, plan.duration_s, 0.5)
+    p = plan.position(t)
+    ground = sim.world.scene.ground_z_m
+    assert abs(p[0, 2] - ground) < 0.2 and abs(p[-1, 2] - ground) < 0.2  # on the ground at both ends
+    assert 9.0 < float(np.hypot(*p[0, :2])) < 14.0  # take-off about 12 m from the rig
+    heights = p[:, 2] - ground
+    for lo, hi in ((3.0, 4.0), (8.0, 9.5), (17.5, 19.5)):
+        assert ((heights > lo - 0.3) & (heights < hi + 0.3)).mean() > 0.05  # time spent at each tier
+    assert float(np.min(xm.norm3(p))) < 5.5  # one pass within ~5 m of the rig
+
+
+# --- LiDAR returns from the airframe's surface ----------------------------------------------------
+
+
+def _hits(airframe, centre, rays=300_000, seed=0, heading=(1.0, 0.0)):
+    """Dense beams from the rig around the direction of `centre`: their first hits, and the solid
+    angle the beams cover (so the hit count gives the airframe's projected area)."""
+    rng = np.random.default_rng(seed)
+    u = centre / np.linalg.norm(centre)
+    g = rng.normal(size=(rays, 3))
+    g -= (g @ u)[:, None] * u
+    g /= np.linalg.norm(g, axis=1)[:, None]
+    half = 0.07
+    angle = np.sqrt(rng.uniform(0, 1, rays)) * half
+    d = np.cos(angle)[:, None] * u + np.sin(angle)[:, None] * g
+    nose = np.asarray(heading)
+    t = intersect(airframe, to_body(np.zeros((rays, 3)), np.tile(centre, (rays, 1)), nose),
+                  directions_to_body(d, nose), rng)
+    hit = np.isfinite(t)
+    return d[hit] * t[hit, None], np.pi * half**2, rays
+
+
+def test_an_m300_at_10_m_returns_from_its_near_surface():
+    """The issue's known answer: seen from the side (as the Mid-360 sees a drone near its height),
+    the centroid of an M300's hits lies 0.1-0.3 m nearer the sensor than its body centre, whichever
+    way its nose points (the centre itself is hit by no beam)."""
+    for elevation in (0.05, 0.2):
+        centre = 10.0 * np.array([np.cos(elevation), 0.0, np.sin(elevation)])
+        bias = [10.0 - float(np.linalg.norm(_hits(DRONE_TYPES["m300"].airframe, centre, heading=(np.cos(a),
+                                                                                             np.sin(a)))[0]
+                                            .mean(axis=0))) for a in (0.0, 0.5, 1.0, 1.5)]
+        assert 0.1 <= np.mean(bias) <= 0.3 and min(bias) > 0.05
+
+
+def test_hits_follow_beam_density_times_projected_area_over_range_squared():
+    """At Mid-360 density, the expected hits on a Mavic 3 are density x projected area / r^2: the
+    demo flight's frames that see the drone hold about that many, and it is often missed."""
+    area = {}
+    for r in (5.0, 10.0):
+        points, solid, rays = _hits(DRONE_TYPES["mavic3"].airframe, np.array([r, 0.0, 1.0]))
+        area[r] = len(points) / rays * solid * r * r
+    assert 0.02 < area[5.0] < 0.06 and abs(area[5.0] - area[10.0]) < 0.01  # an area: range-free
+    world = preset_config(Preset.demo, seed=3, duration_s=20.0)
+    sim = FlightSim(world, 1)
+    lid = world.lidar
+    lo, hi = np.radians(lid.mid360_elevation_deg)
+    density = lid.mid360_rows / (2 * np.pi * (np.sin(hi) - np.sin(lo)))
+    frames = list(sim.frames("mid360"))
+    hits = np.array([(f.source == Source.drone).sum() for f in frames])
+    ranges = np.array([f.drone_range_m for f in frames])
+    expected = density * area[5.0] / ranges**2
+    assert (hits == 0).mean() > 0.2  # often missed
+    assert hits.sum() <= expected.sum() + 4 * np.sqrt(expected.sum())  # occlusion and the FOV only remove
+    assert hits.sum() >= 0.4 * expected.sum()
+
+
+def test_hits_of_one_frame_span_the_scan_and_sit_on_the_moving_body():
+    world = replace(preset_config(Preset.demo), flights=(FlightConfig("2023-08-24-11-31-05_mavic3", "m300", "train",
+                                                                     4.0, 0, Pattern.close_hover),))
+    sim = FlightSim(world, 0)
+    checked = 0
+    for frame in sim.frames("mid360"):
+        drone = frame.source == Source.drone
+        if drone.sum() < 5:
+            continue
+        offsets = frame.time_offset_ns[drone]
+        assert offsets.min() >= 0 and offsets.max() < world.lidar.scan_s * NS
+        assert offsets.max() - offsets.min() > 0.2 * world.lidar.scan_s * NS  # spread over the scan
+        body = sim.body_state((frame.stamp_ns + offsets) / NS - sim.flight.start_ns / NS)[0]
+        distance = np.linalg.norm(frame.xyz[drone] - body, axis=1)
+        assert distance.max() <= DRONE_TYPES["m300"].airframe.bounding_radius_m + 0.1
+        checked += 1
+    assert checked > 10
+
+
+def test_ground_truth_is_the_prism_not_the_body_centre():
+    sim = FlightSim(preset_config(Preset.demo, duration_s=10.0), 3)
+    prism = np.asarray(DRONE_TYPES["m300"].airframe.prism_m)
+    for frame in list(sim.frames("gt"))[:40]:
+        t_s = (frame.stamp_ns - sim.flight.start_ns) / NS
+        offset = frame.xyz[0].astype(np.float64) - sim.body_state(t_s)[0][0]
+        assert np.linalg.norm(offset[:2] - (sim.plan.heading[0] * prism[0], sim.plan.heading[1] * prism[0])) < 0.03
+        assert abs(offset[2] - prism[2]) < 0.03  # 14 cm above the body centre, Leica noise < 1 cm
+
+
+# --- the radar as the challenge files show it -----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def radar_frames():
+    world = preset_config(Preset.demo, seed=3, duration_s=40.0)
+    sim = FlightSim(world, 8)  # an M300 carpark flight with two stationary episodes
+    return sim, list(sim.frames("radar"))
+
+
+def test_radar_is_sparse_with_clutter_ghosts_and_jittered_repeats(radar_frames):
+    _, frames = radar_frames
+    sources = np.concatenate([f.source for f in frames])
+    assert (sources == Source.clutter).any() and (sources == Source.ghost).any()
+    ghosts = np.concatenate([np.linalg.norm(f.xyz[f.source == Source.ghost], axis=1) for f in frames])
+    assert ghosts.min() >= 100
+    assert np.mean([len(f.xyz) == 0 for f in frames]) > 0.3  # many scans are empty (85 % in the challenge)
+    points = np.concatenate([f.xyz for f in frames])
+    assert len(np.unique(points, axis=0)) == len(points)  # repeats are jittered, never exact copies
+
+
+def test_a_stationary_cluster_sits_near_the_rig_for_seconds(radar_frames):
+    sim, frames = radar_frames
+    (episode, *_) = sim.stationary
+    inside = [f for f in frames if episode.start_s <= (f.stamp_ns - sim.flight.start_ns) / NS < episode.end_s]
+    near = [f.xyz[(f.source == Source.stationary) & (np.linalg.norm(f.xyz - episode.centre_m, axis=1) < 1.0)]
+            for f in inside]  # (another episode may overlap it)
+    shown = [pts for pts in near if len(pts)]
+    assert len(shown) >= 0.4 * len(inside) and 2.0 <= episode.end_s - episode.start_s <= 4.0
+    assert 1.5 <= float(np.hypot(*episode.centre_m[:2])) <= 3.0
+    assert 8 <= np.median([len(pts) for pts in shown]) <= 20  # ~16 points a scan, repeats included
+    for pts in shown:
+        assert np.median(np.abs(pts - episode.centre_m)) < 0.2  # spread 0.06-0.10 m per axis
+
+
+def test_drone_doppler_is_the_radial_velocity(radar_frames):
+    sim, frames = radar_frames
+    errors = []
+    for f in frames:
+        drone = f.source == Source.drone
+        if drone.any():
+            t_s = (f.stamp_ns - sim.flight.start_ns) / NS
+            velocity = sim.body_state(t_s)[1][0]
+            u = f.xyz[drone] / np.linalg.norm(f.xyz[drone], axis=1)[:, None]
+            errors += list(np.abs(f.doppler[drone] - u @ velocity))
+    assert errors and np.median(errors) < 0.3
+
+

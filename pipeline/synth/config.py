@@ -1,28 +1,57 @@
-"""Settings of the synthetic world. Every fact MMAUD.md tags [I] or [U] is a field here."""
+"""Settings of the synthetic world. Every fact MMAUD.md tags [I] or [U] is a field here; the
+real figures the world is built to match sit beside the settings (docs/WORLD.md compares them)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from pipeline.config import DEFAULT_CLASS_IDS, DEFAULT_TOPICS, Preset
+from pipeline.config import CHALLENGE_CLASS_IDS, DEFAULT_CLASS_IDS, DEFAULT_TOPICS, Preset
+from pipeline.synth.airframe import Airframe, quadcopter
+from pipeline.synth.flight import Dynamics, Pattern
+from pipeline.synth.stats import FlightStatistics
 
 
 @dataclass(frozen=True)
 class DroneType:
     name: str
-    cross_section_m2: float  # what the beam-density hit model sees
-    size_m: tuple[float, float, float]  # body box (x, y, z) the hits are drawn in
-    typical_speed_mps: float
-    max_speed_mps: float
+    airframe: Airframe  # what the beams meet, where the prism and the radar reflectors are
+    dynamics: Dynamics  # how it flies
 
 
+# Airframes from the makers' spec sheets (size without propellers, diagonal wheelbase, propeller
+# diameter); the fuselage's share of the size and the prism's mount are assumed: a Leica mini
+# prism on a short mount on top of the fuselage (MMAUD publishes neither). Dynamics are drawn so
+# that whole flights give MMAUD.md's V1 statistics per type (`REAL_V1_DYNAMICS`; docs/WORLD.md).
 DRONE_TYPES: dict[str, DroneType] = {
-    "mavic2": DroneType("mavic2", 0.08, (0.32, 0.24, 0.10), 3.0, 9.0),
-    "mavic3": DroneType("mavic3", 0.10, (0.35, 0.29, 0.11), 3.5, 10.0),
-    "phantom4": DroneType("phantom4", 0.12, (0.35, 0.35, 0.20), 3.0, 8.0),
-    "avata": DroneType("avata", 0.06, (0.18, 0.18, 0.08), 4.0, 10.0),
-    "m300": DroneType("m300", 0.45, (0.81, 0.67, 0.43), 2.5, 5.0),
+    # Mavic 2 Pro: 322 x 242 x 84 mm, diagonal 354 mm, 8.7" propellers
+    "mavic2": DroneType("mavic2", quadcopter((0.21, 0.09, 0.08), 0.354, 0.022, 0.032, 0.221, (-0.02, 0.0, 0.07)),
+                        Dynamics(1.00, 0.65, 8.0, 1.5, 2.4, (8.0, 26.0), 0.04, 0.008)),
+    # Mavic 3: 347.5 x 283 x 107.7 mm, diagonal 380.1 mm, 9.4" propellers
+    "mavic3": DroneType("mavic3", quadcopter((0.22, 0.10, 0.09), 0.380, 0.025, 0.035, 0.239, (-0.02, 0.0, 0.08)),
+                        Dynamics(1.00, 0.35, 8.0, 1.5, 2.3, (1.0, 3.5), 0.06, 0.012)),
+    # Phantom 4 Pro: diagonal 350 mm, 196 mm tall with its landing gear, 9.45" propellers
+    "phantom4": DroneType("phantom4", quadcopter((0.20, 0.20, 0.12), 0.350, 0.040, 0.040, 0.240, (0.0, 0.0, 0.09),
+                                                 legs_m=0.10),
+                          Dynamics(0.92, 0.40, 7.0, 1.3, 2.1, (2.0, 8.0), 0.06, 0.012)),
+    # Avata: 180 x 180 x 80 mm, ducted 2.9" propellers (the ducts as wide arms)
+    "avata": DroneType("avata", quadcopter((0.12, 0.10, 0.06), 0.180, 0.040, 0.030, 0.074, (0.0, 0.0, 0.06)),
+                       Dynamics(0.80, 0.55, 8.0, 1.2, 2.6, (5.0, 16.0), 0.04, 0.010)),
+    # Matrice 300 RTK: 810 x 670 x 430 mm, diagonal 895 mm, 21" propellers, landing gear
+    "m300": DroneType("m300", quadcopter((0.42, 0.34, 0.20), 0.895, 0.045, 0.080, 0.533, (0.0, 0.0, 0.14),
+                                         legs_m=0.25),
+                      Dynamics(0.95, 0.50, 5.0, 1.2, 2.6, (2.0, 9.0), 0.06, 0.012)),
 }
+
+# MMAUD.md, "Real flight dynamics": one V1 rooftop flight per type, 10 Hz Leica ground truth,
+# speeds and accelerations from central differences after a 5-sample moving average.
+REAL_V1_DYNAMICS: dict[str, FlightStatistics] = {
+    "m300": FlightStatistics(0.69, 1.50, 2.46, 0.32, 1.07, 1.98, 4.2, 13.8, 21.9, 27.1, 9.2, 18.9, 0.25),
+    "mavic2": FlightStatistics(0.35, 1.50, 3.87, 0.17, 0.66, 1.83, 3.7, 15.1, 21.4, 24.7, 8.4, 17.5, 0.47),
+    "mavic3": FlightStatistics(0.83, 1.50, 2.07, 0.32, 0.87, 1.76, 4.2, 15.3, 21.6, 25.2, 8.9, 19.2, 0.13),
+    "phantom4": FlightStatistics(0.71, 1.38, 2.14, 0.31, 0.93, 1.59, 4.5, 14.4, 19.5, 24.0, 8.0, 18.9, 0.22),
+    "avata": FlightStatistics(0.41, 1.14, 2.18, 0.22, 0.58, 2.01, 3.1, 12.1, 18.7, 20.3, 8.2, 18.5, 0.37),
+}
+
 
 @dataclass(frozen=True)
 class Topics:
@@ -59,7 +88,7 @@ class SceneConfig:
     open_sector_rad: float = 0.75
     open_sector_depth_m: float = 35.0
     n_birds: int = 2
-    bird_cross_section_m2: float = 0.04
+    bird_size_m: tuple[float, float, float] = (0.3, 0.3, 0.15)
     bird_visit_s: tuple[float, float] = (8.0, 20.0)  # each bird is around for one such stretch
     person_speed_mps: float = 1.4
     car_speed_mps: float = 5.0
@@ -69,7 +98,8 @@ class SceneConfig:
 @dataclass(frozen=True)
 class LidarConfig:
     """Beam density (points per steradian per frame) follows from rows / field of view:
-    19,968 rows over the Mid-360's 5.7 sr give ~3.5k/sr, 24,000 Avia rows over 1.37 sr ~17.5k/sr."""
+    19,968 rows over the Mid-360's 5.7 sr give ~3.5k/sr, 24,000 Avia rows over 1.37 sr ~17.5k/sr.
+    Each row has its own time in the 100 ms scan (rows in scan order)."""
 
     mid360_rows: int = 19968  # 208 packets of 96 rows
     mid360_elevation_deg: tuple[float, float] = (-7.0, 52.0)
@@ -78,7 +108,8 @@ class LidarConfig:
     avia_rows: int = 24000
     avia_half_angle_deg: float = 38.6
     avia_max_range_m: float = 190.0
-    range_noise_m: float = 0.02
+    range_noise_m: float = 0.02  # every return, drone hits included (<= 2 cm at 10 m, MMAUD.md)
+    scan_s: float = 0.1  # one frame's rows are spread over this
     # The Livox SDK reports points as integer millimetres and reflectivity as an integer
     # 0-255; the ROS drivers turn them into floats, so real frames hold these quanta (MMAUD.md).
     point_resolution_m: float = 0.001  # 0: full precision
@@ -86,18 +117,35 @@ class LidarConfig:
 
 @dataclass(frozen=True)
 class RadarConfig:
+    """The Oculii radar's "enhanced" cloud as the challenge files show it (MMAUD.md): sparse
+    (most scans empty), drone returns from a few reflectors on the airframe with range-accurate,
+    angle-poor noise, static clutter, far ghosts, a stationary cluster near the rig that lasts
+    seconds, and past points repeated, jittered, for about a second."""
+
     azimuth_half_fov_deg: float = 60.0
     elevation_fov_deg: tuple[float, float] = (10.0, 80.0)  # looks up
     max_range_m: float = 120.0
-    detection_probability: float = 0.3  # per scan, drone inside the FOV
-    points_per_detection: tuple[int, int] = (1, 3)
-    position_noise_m: float = 0.5
+    detection_probability: float = 0.2  # per scan, the drone near and inside the FOV ...
+    detection_half_range_m: float = 25.0  # ... halved at this range (falls as 1 / (1 + (r / r50)^4))
+    points_per_detection: tuple[int, int] = (1, 3)  # reflectors seen in one scan
+    range_noise_m: float = 0.05
+    azimuth_noise_deg: float = 1.0
+    elevation_noise_deg: float = 2.0
     doppler_noise_mps: float = 0.15
     clutter_per_scan: float = 0.12  # static-scene returns, Doppler ~ 0
     ghost_per_scan: float = 0.05  # far phantoms, 100-400 m
     multipath_probability: float = 0.08  # a mirror image of the drone below the ground
-    accumulation_s: float = 1.0  # the vendor's "enhanced" cloud repeats past points
-    repeat_probability: float = 0.06  # each past point reappears with this chance
+    # a stationary cluster near the rig at the drone's height (val/seq1: ~16 points, 2.2 m out,
+    # per-axis spread 0.06-0.10 m, ~3 s, jittering from scan to scan)
+    stationary_per_s: float = 1 / 40  # episodes start at this rate
+    stationary_duration_s: tuple[float, float] = (2.0, 4.0)
+    stationary_range_m: tuple[float, float] = (1.5, 3.0)  # horizontal, from the rig
+    stationary_points: tuple[int, int] = (6, 12)  # fresh per scan; with the repeats ~16, as seen
+    stationary_spread_m: tuple[float, float] = (0.06, 0.10)
+    stationary_presence: float = 0.6  # share of the episode's scans that show it
+    accumulation_s: float = 1.0  # the vendor's "enhanced" cloud repeats past points ...
+    repeat_probability: float = 0.06  # ... each with this chance per scan ...
+    repeat_jitter_m: float = 0.03  # ... jittered, not exact copies
 
 
 @dataclass(frozen=True)
@@ -105,7 +153,7 @@ class GroundTruthConfig:
     start_delay_s: float = 2.0
     end_early_s: float = 1.5
     gap_s: float = 2.0
-    noise_m: float = 0.005
+    noise_m: float = 0.005  # the Leica's, per axis (< 1 cm)
 
 
 @dataclass(frozen=True)
@@ -113,10 +161,10 @@ class FlightConfig:
     name: str  # also the sequence name, e.g. 2023-08-24-11-14-40_mavic3
     drone: str
     split: str
-    duration_s: float
-    start_ns: int
-    distance_m: tuple[float, float] = (6.0, 24.0)  # horizontal distance of the flight centre
-    height_m: tuple[float, float] = (4.0, 14.0)  # above the sensor
+    duration_s: float  # the recording's length
+    start_ns: int  # the recording's first instant
+    pattern: Pattern = Pattern.rooftop
+    window: float = 0.0  # where in the whole flight the recording starts, as a share of what is left
 
 
 @dataclass(frozen=True)
@@ -134,59 +182,54 @@ class WorldConfig:
         "mid360": Clock(10.0, 0.0005, (0.015, 0.030)),
         "avia": Clock(10.0, 0.0005, (0.012, 0.025)),
         "radar": Clock(15.0, 0.004, (0.030, 0.080)),
-        "gt": Clock(10.0, 0.003, (0.005, 0.020)),
+        "gt": Clock(10.0, 0.003, (0.005, 0.020)),  # V1's Leica track at ~10 Hz (MMAUD.md)
     })
+    doppler: bool = True  # bags carry the radar's Doppler; challenge folders do not
 
 
 _DAY0_NS = 1_692_846_880 * 1_000_000_000  # 2023-08-24, the MMAUD V1 recording day
+_HOUR_NS = 3_600_000_000_000
 
 
-def _flights(duration_s: float, distance_m: tuple[float, float], height_m: tuple[float, float]
-             ) -> tuple[FlightConfig, ...]:
-    """One flight per drone type, all in the same range band (the `full` benchmark preset)."""
+def _flights(duration_s: float) -> tuple[FlightConfig, ...]:
+    """One flight per drone type (the `full` benchmark preset)."""
     plan = [("11-14-40", "mavic2", "train"), ("11-31-05", "mavic3", "train"),
             ("11-52-17", "phantom4", "train"), ("12-20-44", "m300", "test")]
     return tuple(
         FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split,
-                     duration_s=duration_s, start_ns=_DAY0_NS + i * 3_600_000_000_000,
-                     distance_m=distance_m, height_m=height_m)
+                     duration_s=duration_s, start_ns=_DAY0_NS + i * _HOUR_NS, window=0.3)
         for i, (clock, drone, split) in enumerate(plan)
     )
 
 
-# Range bands (horizontal distance of the flight centre, height above the sensor), after
-# MMAUD.md: drones 2 m to ~100 m away, V1 flights mostly below 30 m, challenge labels 5-19 m
-# out and 8-16 m up. The near band puts the drone above the Mid-360's 52 deg ceiling at
-# times (only the upward-looking Avia and radar see it there).
-NEAR = ((3.0, 8.0), (2.0, 8.0))
-MID = ((8.0, 20.0), (4.0, 12.0))
-FAR = ((14.0, 30.0), (6.0, 16.0))
-
-# The demo: every training type flown near and far, one held-out validation flight, and
-# three held-out M300 test flights (near, mid, far). The first four keep their names.
+# The demo: rooftop flights of every training type, a held-out validation flight, and held-out
+# M300 test flights; each recording a window of a whole flight (take-off, passes, hovers,
+# landing), with a close hover and a Carpark flight among them. The first four keep their names.
 DEMO_PLAN = (
-    ("11-14-40", "mavic2", "train", FAR), ("11-31-05", "mavic3", "train", NEAR),
-    ("11-52-17", "phantom4", "train", NEAR), ("12-20-44", "m300", "test", MID),
-    ("13-05-12", "mavic2", "train", NEAR), ("13-26-37", "mavic3", "val", MID),
-    ("13-48-03", "phantom4", "train", FAR), ("14-10-55", "m300", "test", NEAR),
-    ("14-33-21", "m300", "test", FAR),
+    ("11-14-40", "mavic2", "train", Pattern.rooftop, 0.2), ("11-31-05", "mavic3", "train", Pattern.rooftop, 0.5),
+    ("11-52-17", "phantom4", "train", Pattern.rooftop, 0.0), ("12-20-44", "m300", "test", Pattern.rooftop, 0.3),
+    ("13-05-12", "mavic2", "train", Pattern.close_hover, 0.0), ("13-26-37", "mavic3", "val", Pattern.rooftop, 0.7),
+    ("13-48-03", "phantom4", "train", Pattern.carpark, 0.4), ("14-10-55", "m300", "test", Pattern.close_hover, 0.0),
+    ("14-33-21", "m300", "test", Pattern.carpark, 0.5),
 )
 
 
 def demo_flights(duration_s: float) -> tuple[FlightConfig, ...]:
     return tuple(
         FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split, duration_s=duration_s,
-                     start_ns=_DAY0_NS + i * 3_600_000_000_000, distance_m=distance, height_m=height)
-        for i, (clock, drone, split, (distance, height)) in enumerate(DEMO_PLAN)
+                     start_ns=_DAY0_NS + i * _HOUR_NS, pattern=pattern, window=window)
+        for i, (clock, drone, split, pattern, window) in enumerate(DEMO_PLAN)
     )
 
 
 # Short sequences as the UG2+ challenge release has them (MMAUD.md: 102 training sequences of
-# about 20 s over four drone types, validation ones of 5-9 s): every type flown near, mid and
-# far on a second day, so that a drone-type classifier meets each type at every range. They
-# sit in a split of their own (`types`), outside the trajectories' held-out-type split.
+# about 20 s over four drone types, validation ones of 5-9 s): every type near (a close hover),
+# mid (a rooftop pass) and far (a Carpark pass) on a second day, so that a drone-type classifier
+# meets each type at every range. They sit in a split of their own (`types`).
 SHORT_FLIGHT_S = 12.0
-SHORT_PLAN = tuple((drone, band) for drone in ("mavic2", "mavic3", "phantom4", "m300") for band in (NEAR, MID, FAR))
+SHORT_PLAN = tuple((drone, pattern, window) for drone in ("mavic2", "mavic3", "phantom4", "m300")
+                   for pattern, window in ((Pattern.close_hover, 0.0), (Pattern.rooftop, 0.45),
+                                           (Pattern.carpark, 0.55)))
 _DAY1_NS = _DAY0_NS + 86_400 * 1_000_000_000
 
 
@@ -194,25 +237,50 @@ def short_flights(duration_s: float) -> tuple[FlightConfig, ...]:
     """`SHORT_PLAN` as 2023-08-25 flights ten minutes apart from 09:00, each `duration_s` long."""
     return tuple(
         FlightConfig(name=f"2023-08-25-{9 + i // 6:02d}-{i % 6 * 10:02d}-00_{drone}", drone=drone, split="types",
-                     duration_s=duration_s, start_ns=_DAY1_NS + i * 600_000_000_000, distance_m=distance,
-                     height_m=height)
-        for i, (drone, (distance, height)) in enumerate(SHORT_PLAN)
+                     duration_s=duration_s, start_ns=_DAY1_NS + i * 600_000_000_000, pattern=pattern, window=window)
+        for i, (drone, pattern, window) in enumerate(SHORT_PLAN)
     )
+
+
+# The UG2+ challenge release (MMAUD.md): training sequences of about 20 s with ground truth and
+# class, validation ones of 5-9 s without, of Mavic 3, M300 and Phantom 4 (the world has no M30);
+# the challenge folders carry the Leica track at ~20 Hz. Sequence names are the folders'.
+CHALLENGE_PLAN = (("train", "mavic3", Pattern.rooftop, 0.3, 20.0), ("train", "m300", Pattern.rooftop, 0.5, 20.0),
+                  ("train", "phantom4", Pattern.close_hover, 0.0, 20.0), ("train", "mavic3", Pattern.close_hover, 0.0,
+                                                                            20.0),
+                  ("val", "m300", Pattern.close_hover, 0.0, 8.8), ("val", "phantom4", Pattern.rooftop, 0.6, 6.0))
+_DAY2_NS = _DAY0_NS + 2 * 86_400 * 1_000_000_000
+
+
+def challenge_flights(duration_s: float | None = None) -> tuple[FlightConfig, ...]:
+    counts: dict[str, int] = {}
+    flights = []
+    for i, (split, drone, pattern, window, length_s) in enumerate(CHALLENGE_PLAN):
+        counts[split] = counts.get(split, 0) + 1
+        flights.append(FlightConfig(name=f"{split}-seq{counts[split]:04d}", drone=drone, split=split,
+                                    duration_s=min(duration_s or length_s, length_s),
+                                    start_ns=_DAY2_NS + i * 600_000_000_000, pattern=pattern, window=window))
+    return tuple(flights)
 
 
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
     """`demo`: nine 40 s flights (`DEMO_PLAN`), then twelve 12 s ones (`SHORT_PLAN`, no longer
     than `duration_s`), at half Mid-360 / quarter Avia row density, so the whole demo pipeline
-    runs in minutes. `full`: real density (19,968 / 24,000 rows), four
-    180 s flights, for benchmarks.
+    runs in minutes. `full`: real density (19,968 / 24,000 rows), four 180 s flights, for
+    benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
+    `synth --format challenge`.
 
-    At half density the Mid-360 forms a drone cluster only in the near part (hits ~ density x
-    area / range^2) and mostly misses it farther out, as in MMAUD, so the radar has to carry
-    the far part.
+    At half density the Mid-360 forms a drone cluster mostly in the near part of a flight (hits
+    ~ density x area / range^2) and misses it farther out, as in MMAUD, so the radar has to
+    carry the far part.
     """
+    demo_density = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
     if preset == Preset.demo:
-        lidar = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
         long_s = duration_s or 40.0
         flights = demo_flights(long_s) + short_flights(min(SHORT_FLIGHT_S, long_s))
-        return WorldConfig(flights=flights, seed=seed, lidar=lidar)
-    return WorldConfig(flights=_flights(duration_s or 180.0, (4.0, 24.0), (3.0, 14.0)), seed=seed)
+        return WorldConfig(flights=flights, seed=seed, lidar=demo_density)
+    if preset == Preset.challenge:  # demo density: the release's full rows would be ~1 MB a frame
+        clocks = {**WorldConfig(flights=()).clocks, "gt": Clock(20.0, 0.003, (0.005, 0.020))}
+        return WorldConfig(flights=challenge_flights(duration_s), seed=seed, lidar=demo_density,
+                           class_ids=dict(CHALLENGE_CLASS_IDS), clocks=clocks)
+    return WorldConfig(flights=_flights(duration_s or 180.0), seed=seed)

@@ -22,6 +22,7 @@ from pipeline.recording.rosmsg import (
     Serialization,
     typestore,
 )
+from pipeline.synth import exactmath as xm
 from pipeline.synth.world import Frame
 
 FRAME_IDS = {"mid360": "livox_frame", "avia": "livox_avia", "radar": "radar", "gt": "world"}
@@ -45,14 +46,16 @@ def serialize_frame(frame: Frame, msgtype: str, serialization: Serialization) ->
     if msgtype in LIVOX_CUSTOM_TYPES:
         return encode_livox_custom(frame.stamp_ns, frame_id, frame.xyz,
                                    np.clip(frame.intensity, 0, 255).astype(np.uint8), serialization,
-                                   seq=frame.index)
+                                   seq=frame.index, offset_time_ns=frame.time_offset_ns)
     types = store.types
     if msgtype == POINTCLOUD2:
         rows = len(frame.xyz)
         line = (np.arange(rows) % 4).astype(np.uint8)
         tag = np.zeros(rows, np.uint8)
-        offset_ns = np.arange(rows, dtype=np.float64) * (1e8 / max(rows, 1))
-        data = livox2_pointcloud2_data(frame.xyz, frame.intensity, tag, line, frame.stamp_ns + offset_ns)
+        offsets = frame.time_offset_ns if frame.time_offset_ns is not None else np.zeros(rows, np.int64)
+        # livox_ros_driver2's per-point time: absolute nanoseconds as a float64
+        data = livox2_pointcloud2_data(frame.xyz, frame.intensity, tag, line,
+                                       (frame.stamp_ns + offsets).astype(np.float64))
         fields = [types["sensor_msgs/msg/PointField"](name=name, offset=offset,
                                                       datatype=POINTFIELD_CODES[code], count=1)
                   for name, offset, code in LIVOX2_POINTCLOUD2_FIELDS]
@@ -62,7 +65,7 @@ def serialize_frame(frame: Frame, msgtype: str, serialization: Serialization) ->
     elif msgtype == POINTCLOUD:
         point = types["geometry_msgs/msg/Point32"]
         channel = types["sensor_msgs/msg/ChannelFloat32"]
-        ranges = np.linalg.norm(frame.xyz, axis=1).astype(np.float32)
+        ranges = xm.norm3(frame.xyz.astype(np.float64)).astype(np.float32)
         msg = types[POINTCLOUD](
             header=header,
             points=[point(x=float(x), y=float(y), z=float(z)) for x, y, z in frame.xyz],

@@ -1,4 +1,6 @@
-"""Static scene, movers and ray casting for the synthetic LiDARs (rig frame, z up, metres)."""
+"""Static scene, movers and ray casting for the synthetic LiDARs (rig frame, z up, metres).
+
+Exactly rounded arithmetic only (`exactmath`): the same ranges on every CPU."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.synth import exactmath as xm
 from pipeline.synth.config import SceneConfig
 
 
@@ -31,7 +34,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         half = rng.uniform(2.5, 10.0, size=2)
         # Roofs stay below ~40 degrees elevation: the zenith-pointing Avia sees open sky.
         height = min(rng.uniform(5.0, 25.0), 0.8 * (distance - half.max()) + g)
-        centre = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
+        sin, cos = xm.sin_cos(azimuth)
+        centre = distance * np.array([float(cos), float(sin)])
         boxes.append([[*(centre - half), g], [*(centre + half), g + height]])
     spheres = []
     for _ in range(config.n_trees):
@@ -39,7 +43,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         azimuth = rng.uniform(-np.pi, np.pi)
         if abs(azimuth) < config.open_sector_rad:
             distance = max(distance, config.open_sector_depth_m)
-        xy = distance * np.array([np.cos(azimuth), np.sin(azimuth)])
+        sin, cos = xm.sin_cos(azimuth)
+        xy = distance * np.array([float(cos), float(sin)])
         trunk_m = rng.uniform(1.5, 4.0)
         crown_m = rng.uniform(1.2, 3.0)
         # Crown tops stay below ~40 degrees elevation too (the Avia's cone starts at 51).
@@ -48,8 +53,8 @@ def build_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         spheres.append([*xy, g + trunk_m + crown_m * 0.8, crown_m])
     road_y = rng.choice([-1.0, 1.0]) * rng.uniform(9.0, 16.0)
     car_path = np.array([[-35.0, road_y, g], [35.0, road_y, g]])
-    walk_az = rng.uniform(-np.pi, np.pi)
-    start = rng.uniform(5.0, 9.0) * np.array([np.cos(walk_az), np.sin(walk_az), 0.0])
+    sin, cos = xm.sin_cos(rng.uniform(-np.pi, np.pi))
+    start = rng.uniform(5.0, 9.0) * np.array([float(cos), float(sin), 0.0])
     person_path = np.array([start + np.array([0, 0, g]), start + np.array([6.0, 4.0, g])])
     return Scene(g, np.asarray(boxes, float).reshape(-1, 2, 3),
                  np.asarray(spheres, float).reshape(-1, 4), car_path, person_path)
@@ -60,7 +65,7 @@ def mover_boxes(scene: Scene, config: SceneConfig, t_s: float) -> np.ndarray:
     out = []
     for path, speed, size in ((scene.car_path, config.car_speed_mps, scene.car_size_m),
                               (scene.person_path, config.person_speed_mps, scene.person_size_m)):
-        length = float(np.linalg.norm(path[1] - path[0]))
+        length = float(xm.norm3(path[1] - path[0]))
         phase = (t_s * speed / length) % 2.0
         frac = phase if phase <= 1.0 else 2.0 - phase
         base = path[0] + frac * (path[1] - path[0])
@@ -77,8 +82,8 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
     """Range to the first hit along unit rays from the origin, and which primitive was hit.
 
     Returns (range_m (N,), hit (N,) int16: -1 none, 0 ground, 1..B box, B+1.. sphere).
-    Each primitive is only tested against the rays inside its azimuth sector (rays sorted
-    by azimuth once), which makes a 20k-ray frame a few milliseconds.
+    Each primitive is only tested against the rays inside its azimuth sector (rays sorted by
+    their pseudo-angle once), which makes a 20k-ray frame a few milliseconds.
     """
     n = len(dirs)
     dirs = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
@@ -87,34 +92,44 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
     down = dirs[:, 2] < -1e-6
     best[down] = ground_z_m / dirs[down, 2]
     hit[down] = GROUND
-    azimuth = np.arctan2(dirs[:, 1], dirs[:, 0])
-    order = np.argsort(azimuth, kind="stable")
-    sorted_az = azimuth[order]
+    angle = xm.pseudo_angle(dirs[:, 0], dirs[:, 1])
+    order = np.argsort(angle, kind="stable")
+    sorted_angle = angle[order]
     for b, (lo, hi) in enumerate(boxes):
         corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-        rays = _sector(order, sorted_az, np.arctan2(corners[:, 1], corners[:, 0]))
+        rays = _sector(order, sorted_angle, xm.pseudo_angle(corners[:, 0], corners[:, 1]))
         if not len(rays):
             continue
         d = dirs[rays]
         t0, t1 = lo / d, hi / d
-        t_near = np.minimum(t0, t1).max(axis=1)
-        t_far = np.maximum(t0, t1).min(axis=1)
+        near, far = np.minimum(t0, t1), np.maximum(t0, t1)
+        t_near = np.maximum(np.maximum(near[:, 0], near[:, 1]), near[:, 2])
+        t_far = np.minimum(np.minimum(far[:, 0], far[:, 1]), far[:, 2])
         t = np.where((t_far >= t_near) & (t_near > 0), t_near, np.inf)
         closer = t < best[rays]
         best[rays[closer]] = t[closer]
         hit[rays[closer]] = 1 + b
     for s, (cx, cy, cz, radius) in enumerate(spheres):
         centre = np.array([cx, cy, cz])
-        dist = float(np.linalg.norm(centre))
-        if dist <= radius:
+        dist2 = cx * cx + cy * cy + cz * cz
+        horizontal2 = cx * cx + cy * cy
+        if dist2 <= radius * radius:
             continue
-        half = np.arcsin(min(radius / np.hypot(cx, cy), 1.0)) if np.hypot(cx, cy) > radius else np.pi
-        az0 = np.arctan2(cy, cx)
-        rays = _sector(order, sorted_az, np.array([az0 - half, az0 + half]))
+        if horizontal2 > radius * radius:
+            # the crown's azimuth sector: its centre's direction turned both ways by the half angle
+            h = float(np.sqrt(horizontal2))
+            sin_half = radius / h
+            cos_half = float(np.sqrt(1.0 - sin_half * sin_half))
+            ux, uy = cx / h, cy / h
+            edges = np.array([[ux * cos_half - uy * sin_half, uy * cos_half + ux * sin_half],
+                              [ux * cos_half + uy * sin_half, uy * cos_half - ux * sin_half]])
+            rays = _sector(order, sorted_angle, xm.pseudo_angle(edges[:, 0], edges[:, 1]))
+        else:
+            rays = order
         if not len(rays):
             continue
-        proj = dirs[rays] @ centre
-        inside = radius**2 - (dist**2 - proj**2)
+        proj = xm.dot3(dirs[rays], centre)
+        inside = radius * radius - (dist2 - proj * proj)
         t = np.where((inside >= 0) & (proj > 0), proj - np.sqrt(np.maximum(inside, 0)), np.inf)
         closer = t < best[rays]
         best[rays[closer]] = t[closer]
@@ -122,25 +137,25 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
     return best, hit
 
 
-def _sector(order: np.ndarray, sorted_az: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Indices of rays whose azimuth lies in the smallest arc spanning `angles`."""
-    angles = np.sort(np.mod(angles, 2 * np.pi))
-    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+def _sector(order: np.ndarray, sorted_angle: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Indices of rays whose pseudo-angle lies in the smallest arc spanning `angles` (period 4)."""
+    angles = np.sort(np.mod(angles, 4.0))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 4.0]))
     widest = int(np.argmax(gaps))  # the arc is the complement of the widest gap
     start = angles[(widest + 1) % len(angles)]
-    width = 2 * np.pi - gaps[widest]
-    if width >= np.pi:  # a primitive around the sensor: test every ray
+    width = 4.0 - gaps[widest]
+    if width >= 2.0:  # a primitive around the sensor: test every ray
         return order
-    start = (start + np.pi) % (2 * np.pi) - np.pi
     stop = start + width
-    if stop <= np.pi:
-        i, j = np.searchsorted(sorted_az, [start, stop])
+    if stop <= 4.0:
+        i, j = np.searchsorted(sorted_angle, [start, stop])
         return order[i:j]
-    i = np.searchsorted(sorted_az, start)
-    j = np.searchsorted(sorted_az, stop - 2 * np.pi)
+    i = np.searchsorted(sorted_angle, start)
+    j = np.searchsorted(sorted_angle, stop - 4.0)
     return np.concatenate([order[i:], order[:j]])
 
 
 def unit_vectors(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
-    ce = np.cos(elevation_rad)
-    return np.stack([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad)], axis=1)
+    sin_el, cos_el = xm.sin_cos(elevation_rad)
+    sin_az, cos_az = xm.sin_cos(azimuth_rad)
+    return np.stack([cos_el * cos_az, cos_el * sin_az, sin_el], axis=1)

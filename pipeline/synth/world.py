@@ -1,9 +1,10 @@
-"""One simulated flight: a drone trajectory and what each MMAUD sensor records of it.
+"""One simulated flight: a drone flying a real-looking plan and what each MMAUD sensor records.
 
-Every frame draws from its own generator seeded by (seed, flight, sensor, frame), so a
-frame's content does not depend on which other frames were made (or in which process).
-The Python API returns what the bags do not carry: per-row source labels (which rows are
-drone hits) and the true trajectory.
+Every frame draws from its own generator seeded by (seed, flight, sensor, frame), so a frame's
+content does not depend on which other frames were made (or in which process). Exactly rounded
+arithmetic only (`exactmath`), so the same seed gives the same frames on every CPU. The Python
+API returns what the bags do not carry: per-row source labels (which rows are drone hits), the
+body's and the prism's true trajectories.
 """
 
 from __future__ import annotations
@@ -15,12 +16,16 @@ from enum import IntEnum
 
 import numpy as np
 
-from pipeline.synth.config import DRONE_TYPES, DroneType, FlightConfig, WorldConfig
+from pipeline.synth import exactmath as xm
+from pipeline.synth.airframe import Airframe, Box, directions_to_body, intersect, rotate_heading, to_body
+from pipeline.synth.config import DRONE_TYPES, FlightConfig, WorldConfig
+from pipeline.synth.flight import FlightPlan, make_plan
 from pipeline.synth.scene import Scene, build_scene, mover_boxes, raycast, unit_vectors
 
 NS = 1_000_000_000
 MODALITIES = ("mid360", "avia", "radar", "gt")
 _SENSOR_IDS = {name: i for i, name in enumerate(MODALITIES)}
+_DEG = xm.PI / 180
 
 
 class Source(IntEnum):
@@ -38,82 +43,49 @@ class Source(IntEnum):
     clutter = 9
     ghost = 10
     multipath = 11
+    stationary = 12  # the radar's stationary cluster near the rig
 
 
 @dataclass(frozen=True)
 class Frame:
     modality: str
     index: int
-    stamp_ns: int  # header.stamp, the sensor's own clock
+    stamp_ns: int  # header.stamp, the sensor's own clock (a LiDAR frame's first row)
     receive_ns: int  # bag time, later than the stamp
     xyz: np.ndarray  # (R, 3) float32; lidar rows include (0,0,0) "no return" rows; gt (1, 3)
     intensity: np.ndarray  # (R,) float32 (lidar intensity / reflectivity, radar power)
     doppler: np.ndarray  # (R,) float32 m/s (radar; zeros elsewhere)
     source: np.ndarray  # (R,) int8 Source codes
-    drone_range_m: float  # true sensor-to-drone range at the stamp
+    drone_range_m: float  # true sensor-to-body range at the stamp
+    time_offset_ns: np.ndarray | None = None  # (R,) int64 per LiDAR row: its time in the scan
+
+
+_BIRD = Airframe((Box((0.0, 0.0, 0.0), (0.15, 0.15, 0.075)),), (), (0.0, 0.0, 0.0), ((0.0, 0.0, 0.0),))
 
 
 @dataclass(frozen=True)
-class Trajectory:
-    """Smooth random flight: a centre plus K sinusoids per axis, speed capped."""
-
+class StationaryEpisode:
+    start_s: float
+    end_s: float
     centre_m: np.ndarray  # (3,)
-    amplitude_m: np.ndarray  # (K, 3)
-    omega_rad_s: np.ndarray  # (K, 3)
-    phase_rad: np.ndarray  # (K, 3)
-    ground_z_m: float
-
-    def position(self, t_s: np.ndarray | float) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t_s, float))[:, None, None]
-        offset = (self.amplitude_m * np.sin(self.omega_rad_s * t + self.phase_rad)).sum(axis=1)
-        pos = self.centre_m + offset
-        pos[:, 2] = np.maximum(pos[:, 2], self.ground_z_m + 2.0)
-        return pos
-
-    def velocity(self, t_s: np.ndarray | float) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t_s, float))[:, None, None]
-        return (self.amplitude_m * self.omega_rad_s * np.cos(self.omega_rad_s * t + self.phase_rad)).sum(axis=1)
-
-
-def make_trajectory(flight: FlightConfig, drone: DroneType, ground_z_m: float,
-                    rng: np.random.Generator) -> Trajectory:
-    distance = rng.uniform(*flight.distance_m)
-    azimuth = rng.uniform(-0.6, 0.6)  # mostly in front of the radar
-    centre = np.array([distance * np.cos(azimuth), distance * np.sin(azimuth), rng.uniform(*flight.height_m)])
-    # Two slow sweeps plus a quicker manoeuvre (6-12 s period): turns a constant-velocity
-    # tracker cannot coast through when the LiDAR loses the drone.
-    amplitude = np.stack([rng.uniform(0.25, 0.5, 3), rng.uniform(0.1, 0.25, 3), rng.uniform(0.08, 0.16, 3)])
-    amplitude *= [distance, distance, 4.0]
-    amplitude[:, 2] = np.minimum(amplitude[:, 2], max(centre[2] - ground_z_m - 2.5, 0.5) / 3)
-    omega = drone.typical_speed_mps / np.maximum(amplitude, 0.5) * rng.uniform(0.5, 1.0, (3, 3))
-    omega[2] = 2 * np.pi / rng.uniform(6.0, 12.0, 3)
-    phase = rng.uniform(0, 2 * np.pi, (3, 3))
-    traj = Trajectory(centre, amplitude, omega, phase, ground_z_m)
-    probe = np.linspace(0, flight.duration_s, 2000)
-    top_speed = float(np.linalg.norm(traj.velocity(probe), axis=1).max())
-    if top_speed > drone.max_speed_mps:
-        traj = Trajectory(centre, amplitude, omega * drone.max_speed_mps / top_speed, phase, ground_z_m)
-    return traj
-
-
-def _as_driver_floats(xyz_m: np.ndarray, resolution_m: float) -> np.ndarray:
-    """float32 metres as a Livox ROS driver writes them: integer quanta times the resolution."""
-    if resolution_m <= 0:
-        return xyz_m.astype(np.float32)
-    return (np.round(xyz_m / resolution_m) * resolution_m).astype(np.float32)
+    spread_m: float
+    points: tuple[int, int]
 
 
 class FlightSim:
-    """A flight in the world: its scene, trajectory, birds and the four sensor streams."""
+    """A flight in the world: its scene, plan, birds, the radar's stationary episodes and the
+    four sensor streams. Times `t_s` are seconds since the recording's start."""
 
     def __init__(self, world: WorldConfig, flight_index: int) -> None:
         self.world = world
         self.flight_index = flight_index
-        self.flight = world.flights[flight_index]
+        self.flight: FlightConfig = world.flights[flight_index]
         self.drone = DRONE_TYPES[self.flight.drone]
         setup = np.random.default_rng([world.seed, flight_index, 99])
         self.scene: Scene = build_scene(world.scene, setup)
-        self.trajectory = make_trajectory(self.flight, self.drone, world.scene.ground_z_m, setup)
+        self.plan: FlightPlan = make_plan(self.flight.pattern, self.drone.dynamics, world.scene.ground_z_m,
+                                          np.random.default_rng([world.seed, flight_index, 98]), self.flight.duration_s)
+        self.plan_offset_s = self.flight.window * max(self.plan.duration_s - self.flight.duration_s, 0.0)
         self._birds = []
         for _ in range(world.scene.n_birds):
             visit_s = setup.uniform(*world.scene.bird_visit_s)
@@ -121,6 +93,7 @@ class FlightSim:
             self._birds.append((setup.uniform(8, 30), setup.uniform(-np.pi, np.pi), setup.uniform(3, 20),
                                 setup.uniform(5, 10) / setup.uniform(8, 30), setup.uniform(0, 2 * np.pi),
                                 arrive_s, arrive_s + visit_s))
+        self.stationary = self._stationary_episodes(np.random.default_rng([world.seed, flight_index, 97]))
 
     # --- time base ----------------------------------------------------------------------
     def schedule(self, modality: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,29 +135,38 @@ class FlightSim:
         yield from heapq.merge(*streams, key=lambda f: (f.receive_ns, _SENSOR_IDS[f.modality]))
 
     # --- truth ---------------------------------------------------------------------------
-    def drone_position(self, stamp_ns: np.ndarray | int) -> np.ndarray:
-        t = (np.asarray(stamp_ns, np.int64) - self.flight.start_ns) / NS
-        return self.trajectory.position(t)
+    def body_state(self, t_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) (n, 3) of the body centre at recording times `t_s`."""
+        return self.plan.state(np.asarray(t_s, np.float64) + self.plan_offset_s)
+
+    def prism_position(self, t_s: np.ndarray | float) -> np.ndarray:
+        """(n, 3) the Leica prism: what the ground truth measures."""
+        return self.body_state(t_s)[0] + rotate_heading(np.asarray(self.drone.airframe.prism_m), self.plan.heading)
+
+    def truth_at(self, stamp_ns: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) (n, 3) of the prism at sensor stamps: the world's exact truth."""
+        t = (np.atleast_1d(np.asarray(stamp_ns, np.int64)) - self.flight.start_ns) / NS
+        return self.prism_position(t), self.body_state(t)[1]  # the prism rides the body: same velocity
 
     def bird_positions(self, t_s: float) -> np.ndarray:
         out = []
         for radius, az0, height, omega, phase, arrive_s, leave_s in self._birds:
             if not arrive_s <= t_s < leave_s:
                 continue  # the odd bird: around for a stretch of the flight, then gone
-            az = az0 + omega * t_s
-            out.append([radius * np.cos(az) + 3 * np.sin(phase + 0.3 * t_s), radius * np.sin(az),
-                        height + 1.5 * np.sin(0.5 * t_s + phase)])
+            s_az, c_az = xm.sin_cos(az0 + omega * t_s)
+            s_w = xm.sin(phase + 0.3 * t_s)
+            s_h = xm.sin(0.5 * t_s + phase)
+            out.append([radius * float(c_az) + 3 * float(s_w), radius * float(s_az), height + 1.5 * float(s_h)])
         return np.asarray(out, float).reshape(-1, 3)
 
-    # --- sensors -------------------------------------------------------------------------
-    def _static_and_movers(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    # --- LiDARs --------------------------------------------------------------------------
+    def _static_and_movers(self, t_s: float) -> np.ndarray:
         movers = mover_boxes(self.scene, self.world.scene, t_s)
-        return np.concatenate([self.scene.boxes, movers]), movers
+        return np.concatenate([self.scene.boxes, movers])
 
-    def _cast(self, dirs: np.ndarray, t_s: float, max_range_m: float,
-              rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-        """Ranges (inf = no return) and Source codes for rays from the sensor origin."""
-        boxes, _ = self._static_and_movers(t_s)
+    def _cast(self, dirs: np.ndarray, t_s: float, max_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Ranges (inf = no return) and Source codes of the scene for rays from the sensor origin."""
+        boxes = self._static_and_movers(t_s)
         rng_m, hit = raycast(dirs, boxes, self.scene.spheres, self.scene.ground_z_m)
         n_buildings, n_boxes = self.world.scene.n_buildings, len(boxes)
         codes = np.full(1 + n_boxes + len(self.scene.spheres) + 1, Source.none, np.int8)
@@ -194,49 +176,54 @@ class FlightSim:
         codes[n_boxes - 1], codes[n_boxes] = Source.car, Source.person
         codes[1 + n_boxes : -1] = Source.tree  # crowns
         source = codes[hit]  # hit -1 maps to the trailing Source.none
-        lost = rng_m > max_range_m
-        if rng is not None:
-            lost |= rng.random(len(dirs)) < self.world.lidar.mid360_dropout
-        rng_m = np.where(lost, np.inf, rng_m)
-        source[lost] = Source.none
-        return rng_m, source
+        far = rng_m > max_range_m
+        return np.where(far, np.inf, rng_m), np.where(far, Source.none, source).astype(np.int8)
 
-    def _small_target_hits(self, centre: np.ndarray, size_m: np.ndarray, cross_section_m2: float,
-                           points_per_sr: float, static_range_along: float,
-                           rng: np.random.Generator) -> np.ndarray:
-        """Hits on a drone or bird: Poisson(beam density x cross-section / range^2), unless occluded."""
-        distance = float(np.linalg.norm(centre))
-        if static_range_along < distance:
-            return np.empty((0, 3))
-        n = rng.poisson(points_per_sr * cross_section_m2 / max(distance, 0.5) ** 2)
-        return centre + rng.uniform(-0.5, 0.5, (n, 3)) * size_m
+    def _target_hits(self, airframe: Airframe, centre_at, heading: np.ndarray, dirs: np.ndarray,
+                     row_t_s: np.ndarray, scene_m: np.ndarray, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Rows whose beam meets the target first, and their ranges: each beam cast against the
+        airframe where it is at that row's time (the target moves during the scan)."""
+        mid = centre_at(row_t_s[len(row_t_s) // 2 : len(row_t_s) // 2 + 1])[0]
+        distance = float(xm.norm3(mid))
+        reach = airframe.bounding_radius_m + 0.5  # the body's size and how far it moves in a scan
+        if distance > reach:
+            cos_cone = float(np.sqrt(1.0 - (reach / distance) ** 2))
+            near = np.flatnonzero(xm.dot3(dirs, mid / distance) >= cos_cone)
+        else:
+            near = np.arange(len(dirs))
+        if not len(near):
+            return near, np.zeros(0)
+        centres = centre_at(row_t_s[near])
+        d = dirs[near]
+        t = intersect(airframe, to_body(np.zeros_like(d), centres, heading), directions_to_body(d, heading), rng)
+        first = np.isfinite(t) & (t < scene_m[near])
+        return near[first], t[first]
 
     def _lidar_frame(self, modality: str, k: int, t_s: float, stamp_ns: int, receive_ns: int,
-                     dirs: np.ndarray, fov_sr: float, in_fov, max_range_m: float,
-                     rng: np.random.Generator) -> Frame:
+                     dirs: np.ndarray, max_range_m: float, rng: np.random.Generator) -> Frame:
         lid = self.world.lidar
         rows = len(dirs)
-        points_per_sr = rows / fov_sr
-        ranges, source = self._cast(dirs, t_s, max_range_m, rng)
+        row_offset_ns = (np.arange(rows, dtype=np.int64) * round(lid.scan_s * NS)) // max(rows, 1)
+        row_t_s = t_s + row_offset_ns / NS
+        ranges, source = self._cast(dirs, t_s, max_range_m)
+        hits, along = self._target_hits(self.drone.airframe, lambda t: self.body_state(t)[0], self.plan.heading,
+                                        dirs, row_t_s, ranges, rng)
+        keep = along <= max_range_m
+        ranges[hits[keep]], source[hits[keep]] = along[keep], Source.drone
+        for centre in self.bird_positions(t_s):
+            birds, along = self._target_hits(_BIRD, lambda t, c=centre: np.tile(c, (len(t), 1)), np.array([1.0, 0.0]),
+                                             dirs, row_t_s, ranges, rng)
+            keep = along <= max_range_m
+            ranges[birds[keep]], source[birds[keep]] = along[keep], Source.bird
+        lost = rng.random(rows) < lid.mid360_dropout
+        ranges[lost], source[lost] = np.inf, Source.none
         finite = np.isfinite(ranges)
         ranges = np.where(finite, ranges + rng.normal(0, lid.range_noise_m, rows), 0.0)
         xyz = dirs * ranges[:, None]
         intensity = np.where(finite, rng.uniform(5, 60, rows), 0.0)
-        drone_pos = self.drone_position(stamp_ns)[0]
-        targets = [(drone_pos, np.asarray(self.drone.size_m), self.drone.cross_section_m2, Source.drone)]
-        targets += [(b, np.array([0.3, 0.3, 0.15]), self.world.scene.bird_cross_section_m2, Source.bird)
-                    for b in self.bird_positions(t_s)]
-        for centre, size, sigma, code in targets:
-            if not in_fov(centre[None, :])[0]:
-                continue
-            direction = centre / np.linalg.norm(centre)
-            along, _ = self._cast(direction[None, :], t_s, np.inf, None)
-            hits = self._small_target_hits(centre, size, sigma, points_per_sr, float(along[0]), rng)
-            if len(hits):
-                slots = rng.choice(rows, size=min(len(hits), rows), replace=False)
-                xyz[slots] = hits[: len(slots)]
-                intensity[slots] = rng.uniform(20, 90, len(slots))
-                source[slots] = code
+        targets = (source == Source.drone) | (source == Source.bird)
+        intensity[targets] = rng.uniform(20, 90, int(targets.sum()))
         if modality == "mid360":
             n_sky = rng.poisson(self.world.scene.sky_noise_per_frame)
             slots = rng.choice(rows, size=n_sky, replace=False)
@@ -245,59 +232,93 @@ class FlightSim:
             source[slots] = Source.sky_noise
         xyz[source == Source.none] = 0.0
         intensity[source == Source.none] = 0.0
+        body = self.body_state(t_s)[0][0]
         return Frame(modality, k, stamp_ns, receive_ns, _as_driver_floats(xyz, lid.point_resolution_m),
-                     np.round(intensity).astype(np.float32),
-                     np.zeros(rows, np.float32), source, float(np.linalg.norm(drone_pos)))
+                     np.round(intensity).astype(np.float32), np.zeros(rows, np.float32), source,
+                     float(xm.norm3(body)), row_offset_ns)
 
     def _mid360(self, k: int, t_s: float, stamp_ns: int, receive_ns: int, rng: np.random.Generator) -> Frame:
         lid = self.world.lidar
-        lo, hi = np.radians(lid.mid360_elevation_deg)
+        lo, hi = lid.mid360_elevation_deg
         rows = lid.mid360_rows
-        # Non-repetitive scan: uniform over the sphere band (uniform in sin(elevation)).
-        az = rng.uniform(-np.pi, np.pi, rows)
-        el = np.arcsin(rng.uniform(np.sin(lo), np.sin(hi), rows))
-        fov_sr = 2 * np.pi * (np.sin(hi) - np.sin(lo))
-
-        def in_fov(p: np.ndarray) -> np.ndarray:
-            e = np.arctan2(p[:, 2], np.linalg.norm(p[:, :2], axis=1))
-            return (e >= lo) & (e <= hi)
-
-        return self._lidar_frame("mid360", k, t_s, stamp_ns, receive_ns, unit_vectors(az, el), fov_sr,
-                                 in_fov, lid.mid360_max_range_m, rng)
+        # Non-repetitive scan: uniform over the sphere band (uniform in sin(elevation)); the
+        # azimuth's direction from a normalised Gaussian pair (uniform on the circle, no trig).
+        sin_el = rng.uniform(float(xm.sin(lo * _DEG)), float(xm.sin(hi * _DEG)), rows)
+        cos_el = np.sqrt(1.0 - sin_el * sin_el)
+        g = rng.normal(size=(rows, 2))
+        radius = np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1])
+        dirs = np.stack([cos_el * g[:, 0] / radius, cos_el * g[:, 1] / radius, sin_el], axis=1)
+        return self._lidar_frame("mid360", k, t_s, stamp_ns, receive_ns, dirs, lid.mid360_max_range_m, rng)
 
     def _avia(self, k: int, t_s: float, stamp_ns: int, receive_ns: int, rng: np.random.Generator) -> Frame:
         lid = self.world.lidar
-        half = np.radians(lid.avia_half_angle_deg)
+        half = lid.avia_half_angle_deg * _DEG
         rows = lid.avia_rows
         # Rosette: petals of a rose curve around the zenith, rotating frame to frame.
         s = np.linspace(0, 1, rows, endpoint=False) + rng.uniform(0, 1)
-        petal = np.abs(np.sin(7 * np.pi * s))
+        petal = np.abs(xm.sin(7 * xm.PI * s))
         theta = half * np.sqrt(petal * rng.uniform(0.9, 1.0, rows))
-        phi = 2 * np.pi * s * 1.618 + 0.3 * k
-        dirs = unit_vectors(phi, np.pi / 2 - theta)
-        fov_sr = 2 * np.pi * (1 - np.cos(half))
-
-        def in_fov(p: np.ndarray) -> np.ndarray:
-            return np.arccos(p[:, 2] / np.linalg.norm(p, axis=1)) <= half
-
-        return self._lidar_frame("avia", k, t_s, stamp_ns, receive_ns, dirs, fov_sr, in_fov,
-                                 lid.avia_max_range_m, rng)
+        phi = 2 * xm.PI * s * 1.618 + 0.3 * k
+        dirs = unit_vectors(phi, xm.PI / 2 - theta)
+        return self._lidar_frame("avia", k, t_s, stamp_ns, receive_ns, dirs, lid.avia_max_range_m, rng)
 
     def _gt(self, k: int, t_s: float, stamp_ns: int, receive_ns: int, rng: np.random.Generator) -> Frame:
-        pos = self.trajectory.position(t_s) + rng.normal(0, self.world.gt.noise_m, (1, 3))
+        pos = self.prism_position(t_s) + rng.normal(0, self.world.gt.noise_m, (1, 3))
         return Frame("gt", k, stamp_ns, receive_ns, pos.astype(np.float32), np.zeros(1, np.float32),
-                     np.zeros(1, np.float32), np.full(1, Source.drone, np.int8), float(np.linalg.norm(pos)))
+                     np.zeros(1, np.float32), np.full(1, Source.drone, np.int8), float(xm.norm3(pos[0])))
 
+    # --- radar ---------------------------------------------------------------------------
     def radar_in_fov(self, p: np.ndarray) -> np.ndarray:
         r = self.world.radar
-        az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
-        el = np.degrees(np.arctan2(p[:, 2], np.linalg.norm(p[:, :2], axis=1)))
-        rng_m = np.linalg.norm(p, axis=1)
-        return (np.abs(az) <= r.azimuth_half_fov_deg) & (el >= r.elevation_fov_deg[0]) & (
-            el <= r.elevation_fov_deg[1]) & (rng_m <= r.max_range_m)
+        s_az, c_az = xm.sin_cos(r.azimuth_half_fov_deg * _DEG)
+        s_lo, c_lo = xm.sin_cos(r.elevation_fov_deg[0] * _DEG)
+        s_hi, c_hi = xm.sin_cos(r.elevation_fov_deg[1] * _DEG)
+        horizontal = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
+        azimuth_ok = (p[:, 0] > 0) & (np.abs(p[:, 1]) * c_az <= p[:, 0] * s_az)
+        elevation_ok = (p[:, 2] * c_lo >= horizontal * s_lo) & (p[:, 2] * c_hi <= horizontal * s_hi)
+        return azimuth_ok & elevation_ok & (xm.norm3(p) <= r.max_range_m)
+
+    def _reflector_returns(self, t_s: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Points and Doppler of one detection: a few reflectors of the airframe, measured with
+        the radar's noise (range accurate, angles poor)."""
+        r = self.world.radar
+        body, velocity = (a[0] for a in self.body_state(t_s))
+        reflectors = np.asarray(self.drone.airframe.scatterers_m)
+        n = int(rng.integers(r.points_per_detection[0], r.points_per_detection[1] + 1))
+        picked = reflectors[rng.choice(len(reflectors), size=min(n, len(reflectors)), replace=False)]
+        points = body + rotate_heading(picked, self.plan.heading)
+        distance = xm.norm3(points)
+        u = points / distance[:, None]
+        across = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+        e1 = np.stack([-u[:, 1], u[:, 0], np.zeros(len(u))], axis=1) / np.maximum(across, 1e-9)[:, None]
+        e2 = np.stack([u[:, 1] * e1[:, 2] - u[:, 2] * e1[:, 1], u[:, 2] * e1[:, 0] - u[:, 0] * e1[:, 2],
+                       u[:, 0] * e1[:, 1] - u[:, 1] * e1[:, 0]], axis=1)
+        noisy = (points + u * rng.normal(0, r.range_noise_m, (len(u), 1))
+                 + e1 * (distance * rng.normal(0, r.azimuth_noise_deg * _DEG, len(u)))[:, None]
+                 + e2 * (distance * rng.normal(0, r.elevation_noise_deg * _DEG, len(u)))[:, None])
+        doppler = xm.dot3(u, velocity[None]) + rng.normal(0, r.doppler_noise_mps, len(u))
+        return noisy, doppler
+
+    def _stationary_episodes(self, rng: np.random.Generator) -> list[StationaryEpisode]:
+        r = self.world.radar
+        episodes, t = [], 0.0
+        s_lo, c_lo = xm.sin_cos((r.elevation_fov_deg[0] + 2.0) * _DEG)
+        s_hi, c_hi = xm.sin_cos((r.elevation_fov_deg[1] - 2.0) * _DEG)
+        while r.stationary_per_s > 0:
+            t += float(rng.exponential(1.0 / r.stationary_per_s))
+            if t >= self.flight.duration_s:
+                break
+            s_az, c_az = xm.sin_cos(rng.uniform(-0.8, 0.8) * r.azimuth_half_fov_deg * _DEG)
+            horizontal = rng.uniform(*r.stationary_range_m)
+            height = float(self.body_state(t)[0][0, 2])  # at the drone's height, inside the FOV
+            height = min(max(height, horizontal * float(s_lo / c_lo)), horizontal * float(s_hi / c_hi))
+            centre = np.array([horizontal * float(c_az), horizontal * float(s_az), height])
+            episodes.append(StationaryEpisode(t, t + rng.uniform(*r.stationary_duration_s), centre,
+                                              rng.uniform(*r.stationary_spread_m), r.stationary_points))
+        return episodes
 
     def _radar_frames(self, t: np.ndarray, stamp: np.ndarray, receive: np.ndarray) -> Iterator[Frame]:
-        """Raw scans, then the vendor's accumulation: past points reappear for ~1 s (lag)."""
+        """Raw scans, then the vendor's accumulation: past points reappear, jittered, for ~1 s."""
         r = self.world.radar
         history: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         static_points = self._radar_static_points()
@@ -305,46 +326,55 @@ class FlightSim:
             rng = np.random.default_rng([self.world.seed, self.flight_index, _SENSOR_IDS["radar"], k])
             t_s = float(t[k])
             pts, dop, src = [], [], []
-            drone = self.trajectory.position(t_s)[0]
-            vel = self.trajectory.velocity(t_s)[0]
-            if self.radar_in_fov(drone[None])[0] and rng.random() < r.detection_probability:
-                n = rng.integers(r.points_per_detection[0], r.points_per_detection[1] + 1)
-                radial = float(vel @ drone / np.linalg.norm(drone))
-                pts.append(drone + rng.normal(0, r.position_noise_m, (n, 3)))
-                dop.append(radial + rng.normal(0, r.doppler_noise_mps, n))
-                src.append(np.full(n, Source.drone))
+            body = self.body_state(t_s)[0][0]
+            distance = float(xm.norm3(body))
+            detect = r.detection_probability / (1.0 + (distance / r.detection_half_range_m) ** 4)
+            if self.radar_in_fov(body[None])[0] and rng.random() < detect:
+                points, doppler = self._reflector_returns(t_s, rng)
+                pts.append(points)
+                dop.append(doppler)
+                src.append(np.full(len(points), Source.drone))
                 if rng.random() < r.multipath_probability:
-                    mirror = drone * [1, 1, -1] + [0, 0, 2 * self.scene.ground_z_m]
-                    pts.append(mirror[None] + rng.normal(0, r.position_noise_m, (1, 3)))
-                    dop.append(np.array([radial]))
+                    mirror = body * [1, 1, -1] + [0, 0, 2 * self.scene.ground_z_m]
+                    pts.append(mirror[None] + rng.normal(0, 0.3, (1, 3)))
+                    dop.append(doppler[:1])
                     src.append(np.full(1, Source.multipath))
+            for episode in self.stationary:
+                if episode.start_s <= t_s < episode.end_s and rng.random() < r.stationary_presence:
+                    n = int(rng.integers(episode.points[0], episode.points[1] + 1))
+                    pts.append(episode.centre_m + rng.normal(0, episode.spread_m, (n, 3)))
+                    dop.append(rng.normal(0, 0.05, n))
+                    src.append(np.full(n, Source.stationary))
             n_clutter = rng.poisson(r.clutter_per_scan) if len(static_points) else 0
             if n_clutter:
                 pick = static_points[rng.integers(0, len(static_points), n_clutter)]
-                pts.append(pick + rng.normal(0, r.position_noise_m / 2, pick.shape))
+                pts.append(pick + rng.normal(0, 0.25, pick.shape))
                 dop.append(rng.normal(0, r.doppler_noise_mps / 3, n_clutter))
                 src.append(np.full(n_clutter, Source.clutter))
             n_ghost = rng.poisson(r.ghost_per_scan)
             if n_ghost:
-                az = np.radians(rng.uniform(-r.azimuth_half_fov_deg, r.azimuth_half_fov_deg, n_ghost))
-                el = np.radians(rng.uniform(*r.elevation_fov_deg, n_ghost))
+                az = rng.uniform(-r.azimuth_half_fov_deg, r.azimuth_half_fov_deg, n_ghost) * _DEG
+                el = rng.uniform(*r.elevation_fov_deg, n_ghost) * _DEG
                 pts.append(unit_vectors(az, el) * rng.uniform(100, 400, (n_ghost, 1)))
                 dop.append(rng.uniform(-8, 8, n_ghost))
                 src.append(np.full(n_ghost, Source.ghost))
             fresh = (np.concatenate(pts) if pts else np.empty((0, 3)), np.concatenate(dop) if dop else np.empty(0),
                      np.concatenate(src) if src else np.empty(0))
             history = [h for h in history if t_s - h[0] <= r.accumulation_s]
-            repeats = [(h[1][m], h[2][m], h[3][m]) for h in history
-                       if (m := rng.random(len(h[1])) < r.repeat_probability).any()]
+            repeats = []
+            for _, h_pts, h_dop, h_src in history:
+                m = rng.random(len(h_pts)) < r.repeat_probability
+                if m.any():
+                    jitter = rng.normal(0, r.repeat_jitter_m, (int(m.sum()), 3))
+                    repeats.append((h_pts[m] + jitter, h_dop[m] + rng.normal(0, 0.05, int(m.sum())), h_src[m]))
             history.append((t_s, *fresh))
             parts = [fresh, *repeats]
             xyz = np.concatenate([p[0] for p in parts]).astype(np.float32).reshape(-1, 3)
             doppler = np.concatenate([p[1] for p in parts]).astype(np.float32)
             source = np.concatenate([p[2] for p in parts]).astype(np.int8)
-            power = (40 - 20 * np.log10(np.maximum(np.linalg.norm(xyz, axis=1), 1.0))
+            power = (40 - 20 * xm.log10(np.maximum(xm.norm3(xyz.astype(np.float64)), 1.0))
                      + rng.normal(0, 2, len(xyz))).astype(np.float32)
-            yield Frame("radar", k, int(stamp[k]), int(receive[k]), xyz, power, doppler, source,
-                        float(np.linalg.norm(drone)))
+            yield Frame("radar", k, int(stamp[k]), int(receive[k]), xyz, power, doppler, source, distance)
 
     def _radar_static_points(self) -> np.ndarray:
         """Surface points of the static scene inside the radar's field of view (clutter sources)."""
@@ -356,3 +386,10 @@ class FlightSim:
         solid = np.isfinite(ranges) & (hit > 0)
         pts = dirs[solid] * ranges[solid, None]
         return pts[self.radar_in_fov(pts)] if len(pts) else pts
+
+
+def _as_driver_floats(xyz_m: np.ndarray, resolution_m: float) -> np.ndarray:
+    """float32 metres as a Livox ROS driver writes them: integer quanta times the resolution."""
+    if resolution_m <= 0:
+        return xyz_m.astype(np.float32)
+    return (np.round(xyz_m / resolution_m) * resolution_m).astype(np.float32)
