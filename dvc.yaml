@@ -1,7 +1,7 @@
 # The pipeline graph. Values live in params.yaml (tracked at leaf keys); paths live here.
 stages:
   synth:
-    cmd: mmaud-pipe synth data/raw/demo --quiet
+    cmd: mmaud-pipe synth data/raw/demo --truth-dir data/world_truth/demo --quiet
     deps:
       - pipeline/config.py
       - pipeline/errors.py
@@ -15,7 +15,9 @@ stages:
       - stages/executors.py
       - stages/formats/atomic.py
       - stages/formats/bags.py
+      - stages/formats/challenge.py
       - stages/formats/chunks.py
+      - stages/formats/world_truth.py
       - stages/params.py
       - stages/progress.py
       - stages/synth.py
@@ -23,6 +25,7 @@ stages:
       - synth
     outs:
       - data/raw/demo
+      - data/world_truth/demo  # the world's exact truth: read by score only
 
   extract:
     cmd: mmaud-pipe extract data/raw/demo data/extracted --quiet
@@ -60,6 +63,7 @@ stages:
       - extract.gt_mode
       - extract.gt_max_gap_ms
       - extract.radar_repeat_window_ms
+      - extract.radar_repeat_match_m
     outs:
       - data/extracted
 

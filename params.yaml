@@ -24,7 +24,8 @@ extract:
   on_damaged_bag: error  # or salvage (--salvage): keep the intact chunks of a truncated or damaged bag
   gt_mode: interpolate  # or nearest (within tolerance_ms.gt)
   gt_max_gap_ms: 250.0
-  radar_repeat_window_ms: 1500.0  # the radar repeats past points ~1 s: ages of exact repeats
+  radar_repeat_window_ms: 1500.0  # the radar repeats past points ~1 s, jittered: a point within
+  radar_repeat_match_m: 0.2  # this of one seen up to the window before is its repeat (0: exact copies only)
   workers: 2  # chunk-aligned slices per bag decoded in parallel
   executor: local  # or ray (--executor ray; pip install 'mmaud-pipe[ray]')
   ray_address: null  # executor ray: an existing cluster ("auto" on a node of it); null: RAY_ADDRESS, else a new local Ray
@@ -41,7 +42,7 @@ cluster:
   executor: local
   ray_address: null
   background: {voxel_m: 0.5, window_frames: 20, static_min_fraction: 0.5, static_min_windows: 3,
-               ground_z_m: -1.5, ground_margin_m: 0.3, max_range_m: 90.0, enabled: true}
+               ground_z_m: -1.5, ground_margin_m: 0.3, max_range_m: 90.0, compact_m: 2.5, enabled: true}
   hdbscan: {min_cluster_size: 3, min_samples: 2, cluster_selection_epsilon_m: 0.5, allow_single_cluster: true}
   tracks: {block_frames: 20, gate_m: 1.0, max_speed_mps: 12.0, max_gap_frames: 2, label_distance_m: 1.5}
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,

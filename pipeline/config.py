@@ -22,14 +22,24 @@ from pipeline.schema import MODALITIES
 
 
 class Preset(StrEnum):
-    demo = "demo"
-    full = "full"
+    demo = "demo"  # the default repro's flights, at half / quarter LiDAR density
+    full = "full"  # real density and flight length, for benchmarks
+    challenge = "challenge"  # UG2+ challenge sequences: ~20 s train (with truth), 5-9 s val (without)
 
 
 class BagFormat(StrEnum):
     ros1 = "ros1"
     rosbag2_mcap = "rosbag2-mcap"
     rosbag2_sqlite3 = "rosbag2-sqlite3"
+
+
+class SynthFormat(StrEnum):
+    """What `synth` writes: the bag formats, or the UG2+ challenge's folders of .npy frames."""
+
+    ros1 = "ros1"
+    rosbag2_mcap = "rosbag2-mcap"
+    rosbag2_sqlite3 = "rosbag2-sqlite3"
+    challenge = "challenge"
 
 
 class Compression(StrEnum):
@@ -83,6 +93,7 @@ class Modalities(StrEnum):
 
 # MMAUD V1 drone types; the challenge uses its own map (0 Mavic 3, 1 M30, 2 M300, 3 Phantom 4).
 DEFAULT_CLASS_IDS: dict[str, int] = {"mavic2": 0, "mavic3": 1, "phantom4": 2, "avata": 3, "m300": 4}
+CHALLENGE_CLASS_IDS: dict[str, int] = {"mavic3": 0, "m30": 1, "m300": 2, "phantom4": 3}  # the likely map [I]
 # The likely MMAUD topics; the Livox names of the release are not published (MMAUD.md).
 DEFAULT_TOPICS: dict[str, str] = {"mid360": "/livox/lidar", "avia": "/livox/avia",
                                   "radar": "/radar_enhanced_pcl", "gt": "/leica/point/relative"}
@@ -95,7 +106,7 @@ DEFAULT_TOPICS: dict[str, str] = {"mid360": "/livox/lidar", "avia": "/livox/avia
 class SynthParams:
     preset: Preset = Preset.demo
     seed: int = 0
-    format: BagFormat = BagFormat.ros1
+    format: SynthFormat = SynthFormat.ros1
     compression: Compression = Compression.bz2
     duration_s: float | None = None  # None: the preset's flight length
     topics: dict[str, str] = field(default_factory=dict)  # overrides of DEFAULT_TOPICS
@@ -107,7 +118,7 @@ class SynthParams:
         for name, by_modality in (("topics", self.topics), ("types", self.types)):
             if bad := sorted(set(by_modality) - set(MODALITIES)):
                 raise ConfigError(f"{name}: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
-        if self.format != BagFormat.ros1 and self.compression != Compression.none:
+        if self.format != SynthFormat.ros1 and self.compression != Compression.none:
             raise ConfigError(f"compression {self.compression} applies to ROS1 bags only; use compression none "
                              f"with format {self.format}")
 
@@ -132,9 +143,12 @@ class ExtractParams:
     # apart (250 ms: the ~5 Hz Leica track of the V1 bags, with jitter), or the nearest sample.
     gt_mode: GtMode = GtMode.interpolate
     gt_max_gap_ms: float = 250.0
-    # The radar's "enhanced" cloud repeats past points for ~1 s: a point identical to one seen
-    # at most this long before gets its age (0: no age column, every point fresh).
+    # The radar's "enhanced" cloud repeats past points for ~1 s, jittered: a point within
+    # radar_repeat_match_m of one seen at most radar_repeat_window_ms before is its repeat and gets
+    # its age (window 0: every point fresh; match 0: exact copies only). 0.2 m: the jitter of the
+    # stationary cluster of the real val/seq1, 0.06-0.10 m per axis (MMAUD.md).
     radar_repeat_window_ms: float = 1500.0
+    radar_repeat_match_m: float = 0.2
     workers: int = 1  # chunk-aligned slices of a ROS1 bag decoded in parallel
     executor: Executor = Executor.local
     # executor ray: a cluster ("auto", "ray://host:10001"); null: RAY_ADDRESS, else a new local Ray
@@ -161,6 +175,9 @@ class BackgroundParams:
     ground_z_m: float = -1.5
     ground_margin_m: float = 0.3
     max_range_m: float = 90.0
+    # a static structure no larger than this in every axis, touching no other, stays foreground:
+    # a drone hovering for most of the sequence (the largest airframe, 0.9 m, drifting about its spot)
+    compact_m: float = 2.5
     enabled: bool = True
 
 

@@ -44,6 +44,7 @@ class FlightRecord(Record):
     seed: int
     flight_index: int
     files: dict[str, str]  # relative path -> sha256
+    truth_sha256: str  # its world truth (`<truth_dir>/<name>.parquet`)
 
 
 @dataclass(frozen=True)

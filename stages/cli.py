@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline import mapping
-from pipeline.config import BagFormat, Compression, Preset
+from pipeline.config import Compression, Preset, SynthFormat
 from pipeline.errors import FormatError, PipelineError
 
 app = typer.Typer(
@@ -68,24 +68,35 @@ def _print(summary: Summary) -> None:
 
 @app.command()
 def synth(
-    out_dir: Annotated[Path, typer.Argument(help="Directory for the bags and manifest.json.")],
-    preset: Annotated[Preset | None, typer.Option(help="demo: short flights; full: real density and length.")] = None,
+    out_dir: Annotated[Path, typer.Argument(help="Directory for the recordings and manifest.json.")],
+    preset: Annotated[Preset | None, typer.Option(help="demo: the repro's flights; full: real density and "
+                                                       "length; challenge: UG2+ sequences.")] = None,
     seed: Annotated[int | None, typer.Option(help="Same seed and options give byte-identical files.")] = None,
-    fmt: Annotated[BagFormat | None, typer.Option("--format", help="Bag format.")] = None,
+    fmt: Annotated[SynthFormat | None, typer.Option("--format", help="Bag format, or challenge (the UG2+ "
+                                                                     "folders of .npy frames).")] = None,
     compression: Annotated[Compression | None, typer.Option(help="ROS1 chunk compression (MMAUD: bz2).")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Flights written in parallel.")] = None,
     duration_s: Annotated[float | None, typer.Option(help="Override every flight's length (s).")] = None,
     flight: Annotated[list[str] | None, typer.Option(help="Only these drones / flight names (repeatable).")] = None,
+    truth_dir: Annotated[Path | None, typer.Option(help="Where the world's exact truth goes (for score only; "
+                                                        "default OUT_DIR/world_truth).")] = None,
+    report: Annotated[bool, typer.Option(help="Print the flights' dynamics beside MMAUD's real V1 figures, write "
+                                              "nothing.")] = False,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
-    """Write the synthetic MMAUD process: per flight a sensor bag and a ground-truth bag."""
+    """Write the synthetic MMAUD world: per flight a sensor bag and a ground-truth bag (or a
+    challenge sequence), and the world's exact truth beside them."""
     from stages import synth as stage
     from stages.params import load_section
 
-    _print(_run(lambda: stage.run(load_section(params, "synth", preset=preset, seed=seed, format=fmt,
-                                               compression=compression, workers=workers, duration_s=duration_s),
-                                  out_dir, flights=flight, quiet=quiet)))
+    section = _run(lambda: load_section(params, "synth", preset=preset, seed=seed, format=fmt,
+                                        compression=compression, workers=workers, duration_s=duration_s))
+    if report:
+        for line in _run(lambda: stage.dynamics_report(section)):
+            OUT.print(line, highlight=False, soft_wrap=True)
+        return
+    _print(_run(lambda: stage.run(section, out_dir, flights=flight, quiet=quiet, truth_dir=truth_dir)))
 
 
 @app.command()

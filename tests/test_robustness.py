@@ -135,8 +135,9 @@ def _visible(d: Path) -> dict[str, bytes]:
 
 
 def test_synth_killed_at_random_points_recovers_identically(tmp_path):
-    """Bags go to a staging directory and move into place only once all are written, so a killed
-    run leaves extract no flight without its ground-truth bag; a rerun gives the same bytes."""
+    """Bags (and the world truth) go to staging directories and move into place only once all are
+    written, so a killed run leaves extract no flight without its ground-truth bag; a rerun gives
+    the same bytes."""
     from stages import synth
     from stages.params import load_section
 
@@ -146,7 +147,7 @@ def test_synth_killed_at_random_points_recovers_identically(tmp_path):
     flights = [arg for name in names for arg in ("--flight", name)]
     reference = tmp_path / "reference"
     synth.run(load_section(params_file, "synth"), reference, flights=names, quiet=True)
-    assert len(_files(reference)) == 5
+    assert len(_files(reference)) == 7  # four bags, the manifest, two world-truth files
     rng = random.Random(7)
     for attempt in range(3):
         out = tmp_path / f"killed{attempt}"

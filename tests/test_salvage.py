@@ -203,7 +203,8 @@ def _mcap_chunks(path: Path) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("form", ["rosbag2-mcap", "mcap-ros1"])
 def test_mcap_cut_at_chunk_boundaries_keeps_exactly_the_complete_chunks(tiny_bags, tmp_path, form):
     if form == "rosbag2-mcap":
-        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name]
+        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name
+                  and p.name != "world_truth"]
         (storage,) = bag.glob("*.mcap")
     else:
         (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
@@ -303,7 +304,8 @@ def test_intact_bags_give_the_same_bytes_in_salvage_mode_and_a_salvaged_sequence
 
 def test_what_salvage_cannot_read_is_a_clean_error(tiny_bags, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    (db,) = [p for p in tiny_bags["rosbag2-sqlite3"].iterdir() if p.is_dir() and "_gt" not in p.name]
+    (db,) = [p for p in tiny_bags["rosbag2-sqlite3"].iterdir() if p.is_dir() and "_gt" not in p.name
+             and p.name != "world_truth"]
     with pytest.raises(InputError, match=r"salvage mode reads ROS1 \.bag and MCAP"):
         scan_bag(db)
     not_a_bag = tmp_path / "x.bag"

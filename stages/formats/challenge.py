@@ -1,4 +1,11 @@
-"""The UG2+ challenge layout: `<split>/<seqNNNN>/<modality>/<sec.usec>.npy`."""
+"""The UG2+ challenge layout: `<split>/<seqNNNN>/<modality>/<sec.usec>.npy` (reader and writer).
+
+As the release lays it out (MMAUD.md): per frame one `.npy` named by ROS time with six decimals;
+`lidar_360` and `livox_avia` (N, 3) float64 with their (0, 0, 0) "no return" rows, `radar_enhance_pcl`
+(N, 3) float64 xyz only (an empty scan saved with shape (0,)), `ground_truth` (3,) float64 and
+`class` (1,) int64 at each ground-truth time, both only under `train/`. No Doppler, intensity or
+point times: a reader must not invent them. The camera folder (`Image`) is not written.
+"""
 
 from __future__ import annotations
 
@@ -71,8 +78,36 @@ def read_frames(sequence: Path, modality: str) -> Iterator[tuple[int, Cloud | Gr
             array = np.zeros((0, 3))
         if array.ndim != 2 or array.shape[1] != 3:
             raise InputError(f"{path}: {FOLDERS[modality]} frame must be (N, 3), found {array.shape}")
-        n = len(array)
-        yield stamp_ns, clean_cloud(stamp_ns, array, np.zeros(n, np.float32), np.zeros(n, np.float32))
+        yield stamp_ns, clean_cloud(stamp_ns, array, None, None)  # xyz only: no intensity, Doppler or times
+
+
+def stamp_name(stamp_ns: int) -> str:
+    """The file name of a frame: ROS time with exactly six decimals (microseconds, truncated)."""
+    seconds, rest = divmod(int(stamp_ns), 1_000_000_000)
+    return f"{seconds}.{rest // 1000:06d}.npy"
+
+
+def microseconds(stamp_ns: np.ndarray | int) -> np.ndarray:
+    """Stamps as the file names keep them (the reader gives these back)."""
+    return np.asarray(stamp_ns, np.int64) // 1000 * 1000
+
+
+def write_frame(sequence: Path, modality: str, stamp_ns: int, xyz_m: np.ndarray) -> None:
+    """One frame of a cloud modality (every row, zero rows included) or the ground truth."""
+    folder = sequence / FOLDERS[modality]
+    folder.mkdir(parents=True, exist_ok=True)
+    array = np.asarray(xyz_m, np.float64)
+    if modality == "gt":
+        array = array.reshape(3)
+    elif len(array) == 0:
+        array = np.zeros((0,))  # how the release saves an empty radar scan
+    np.save(folder / stamp_name(stamp_ns), array)
+
+
+def write_class(sequence: Path, stamp_ns: int, class_id: int) -> None:
+    folder = sequence / CLASS_FOLDER
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / stamp_name(stamp_ns), np.array([class_id], np.int64))
 
 
 def class_id(sequence: Path) -> int | None:

@@ -1,0 +1,52 @@
+"""The world's exact truth of a synthetic recording: `<truth_dir>/<sequence>.parquet`, the prism's
+position and velocity at every Mid-360 frame stamp. `synth` writes it beside the recordings; only
+`score` reads it (whole-flight figures), never an estimator or a training step."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import FormatError
+from pipeline.schema import (
+    WORLD_TRUTH_FILE,
+    WORLD_TRUTH_FORMAT,
+    WORLD_TRUTH_SCHEMA,
+    WORLD_TRUTH_VERSION,
+    check_format,
+    with_format_metadata,
+)
+from stages.formats.atomic import atomic_path
+
+FIX = "write it again with `mmaud-pipe synth`"
+
+
+def truth_file(truth_dir: Path, sequence: str) -> Path:
+    return truth_dir / WORLD_TRUTH_FILE.format(sequence=sequence)
+
+
+def write_world_truth(path: Path, sequence: str, stamps_ns: np.ndarray, position_m: np.ndarray,
+                      velocity_mps: np.ndarray) -> None:
+    schema = with_format_metadata(WORLD_TRUTH_SCHEMA, WORLD_TRUTH_FORMAT, WORLD_TRUTH_VERSION,
+                                  {"sequence": sequence})
+    columns = [pa.array(np.asarray(stamps_ns, np.int64))]
+    columns += [pa.array(np.asarray(position_m, np.float64)[:, a]) for a in range(3)]
+    columns += [pa.array(np.asarray(velocity_mps, np.float64)[:, a]) for a in range(3)]
+    with atomic_path(path) as tmp:
+        pq.write_table(pa.table(columns, schema=schema), tmp, compression="zstd")
+
+
+def read_world_truth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stamps_ns (n,), position (n, 3), velocity (n, 3))."""
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as err:
+        raise FormatError(f"{path}: unreadable world truth ({err}); {FIX}") from err
+    check_format(table.schema.metadata, WORLD_TRUTH_FORMAT, WORLD_TRUTH_VERSION, str(path), FIX)
+    stamps = table.column("stamp_ns").to_numpy()
+    position = np.stack([table.column(f"{a}_m").to_numpy() for a in "xyz"], axis=1)
+    velocity = np.stack([table.column(f"v{a}_mps").to_numpy() for a in "xyz"], axis=1)
+    return stamps, position, velocity
