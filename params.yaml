@@ -36,7 +36,8 @@ cluster:
   radar_max_range_m: 80.0
   # split -> drone types or sequence-name globs, first match wins; val = held-out training flight(s);
   # types = the short second-day flights, for the drone-type classifier only
-  splits: {types: ['2023-08-25-*'], val: [2023-08-24-13-26-37_mavic3], train: [mavic2, mavic3, phantom4],
+  splits: {types: ['2023-08-25-*'], val: [2023-08-24-13-26-37_mavic3, 2023-08-24-15-20-31_phantom4],
+           train: [mavic2, mavic3, phantom4],
            test: [m300]}
   workers: 2
   executor: local

@@ -202,23 +202,39 @@ def _flights(duration_s: float) -> tuple[FlightConfig, ...]:
     )
 
 
-# The demo: rooftop flights of every training type, a held-out validation flight, and held-out
-# M300 test flights; each recording a window of a whole flight (take-off, passes, hovers,
-# landing), with a close hover and a Carpark flight among them. The first four keep their names.
+# The demo: two flights of each training type (mavic2, mavic3, phantom4) and two held-out
+# validation flights, 40 s and 30 s; nine held-out M300 test flights of 20 s (EVALUATION.md: at
+# least 9 test flights pooled, whole flights). Each records a window of a whole flight: take-off,
+# passes at every tier, hovers, landing, a close hover and Carpark passes among them. The first
+# four keep their names and order (train, train, train, test).
 DEMO_PLAN = (
-    ("11-14-40", "mavic2", "train", Pattern.rooftop, 0.2), ("11-31-05", "mavic3", "train", Pattern.rooftop, 0.5),
-    ("11-52-17", "phantom4", "train", Pattern.rooftop, 0.0), ("12-20-44", "m300", "test", Pattern.rooftop, 0.3),
-    ("13-05-12", "mavic2", "train", Pattern.close_hover, 0.0), ("13-26-37", "mavic3", "val", Pattern.rooftop, 0.7),
-    ("13-48-03", "phantom4", "train", Pattern.carpark, 0.4), ("14-10-55", "m300", "test", Pattern.close_hover, 0.0),
-    ("14-33-21", "m300", "test", Pattern.carpark, 0.5),
+    ("11-14-40", "mavic2", "train", Pattern.rooftop, 0.2, 40.0),
+    ("11-31-05", "mavic3", "train", Pattern.rooftop, 0.5, 40.0),
+    ("11-52-17", "phantom4", "train", Pattern.rooftop, 0.0, 40.0),
+    ("12-20-44", "m300", "test", Pattern.rooftop, 0.3, 20.0),
+    ("13-05-12", "mavic2", "train", Pattern.close_hover, 0.0, 40.0),
+    ("13-26-37", "mavic3", "val", Pattern.rooftop, 0.7, 30.0),
+    ("13-48-03", "phantom4", "train", Pattern.carpark, 0.4, 40.0),
+    ("14-10-55", "m300", "test", Pattern.close_hover, 0.0, 20.0),
+    ("14-33-21", "m300", "test", Pattern.carpark, 0.5, 20.0),
+    ("15-02-10", "mavic3", "train", Pattern.carpark, 0.6, 40.0),
+    ("15-20-31", "phantom4", "val", Pattern.rooftop, 0.35, 30.0),
+    ("15-41-07", "m300", "test", Pattern.rooftop, 0.0, 20.0),  # take-off
+    ("16-02-44", "m300", "test", Pattern.rooftop, 0.6, 20.0),
+    ("16-20-19", "m300", "test", Pattern.rooftop, 1.0, 20.0),  # landing
+    ("16-38-52", "m300", "test", Pattern.carpark, 0.15, 20.0),
+    ("16-57-30", "m300", "test", Pattern.close_hover, 0.0, 20.0),
+    ("17-15-08", "m300", "test", Pattern.rooftop, 0.8, 20.0),
 )
 
 
-def demo_flights(duration_s: float) -> tuple[FlightConfig, ...]:
+def demo_flights(duration_s: float | None = None) -> tuple[FlightConfig, ...]:
+    """`DEMO_PLAN`, each flight `duration_s` long when given (else its own length)."""
     return tuple(
-        FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split, duration_s=duration_s,
-                     start_ns=_DAY0_NS + i * _HOUR_NS, pattern=pattern, window=window)
-        for i, (clock, drone, split, pattern, window) in enumerate(DEMO_PLAN)
+        FlightConfig(name=f"2023-08-24-{clock}_{drone}", drone=drone, split=split,
+                     duration_s=duration_s or length_s, start_ns=_DAY0_NS + i * _HOUR_NS, pattern=pattern,
+                     window=window)
+        for i, (clock, drone, split, pattern, window, length_s) in enumerate(DEMO_PLAN)
     )
 
 
@@ -264,9 +280,9 @@ def challenge_flights(duration_s: float | None = None) -> tuple[FlightConfig, ..
 
 
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
-    """`demo`: nine 40 s flights (`DEMO_PLAN`), then twelve 12 s ones (`SHORT_PLAN`, no longer
-    than `duration_s`), at half Mid-360 / quarter Avia row density, so the whole demo pipeline
-    runs in minutes. `full`: real density (19,968 / 24,000 rows), four 180 s flights, for
+    """`demo`: the 17 flights of `DEMO_PLAN` (20-40 s each; all `duration_s` long when given),
+    then twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`), at half Mid-360 / quarter
+    Avia row density, so the whole demo pipeline runs in minutes. `full`: real density (19,968 / 24,000 rows), four 180 s flights, for
     benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
     `synth --format challenge`.
 
@@ -276,8 +292,7 @@ def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None
     """
     demo_density = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
     if preset == Preset.demo:
-        long_s = duration_s or 40.0
-        flights = demo_flights(long_s) + short_flights(min(SHORT_FLIGHT_S, long_s))
+        flights = demo_flights(duration_s) + short_flights(min(SHORT_FLIGHT_S, duration_s or SHORT_FLIGHT_S))
         return WorldConfig(flights=flights, seed=seed, lidar=demo_density)
     if preset == Preset.challenge:  # demo density: the release's full rows would be ~1 MB a frame
         clocks = {**WorldConfig(flights=()).clocks, "gt": Clock(20.0, 0.003, (0.005, 0.020))}
