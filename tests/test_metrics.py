@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.config import GtMode
-from pipeline.evaluation.metrics import Resampler, errors
+from pipeline.evaluation.metrics import Resampler, errors, time_to_lock_s
 from pipeline.recording.align import truth_at_stamps
 from pipeline.tracking.postprocess import track_velocity
 
@@ -51,3 +51,48 @@ def test_block_bootstrap_interval_covers_the_true_rmse_in_most_seeds():
 def test_errors_skip_frames_without_truth():
     truth = np.array([[0.0, 0, 0], [np.nan, np.nan, np.nan], [1.0, 0, 0]])
     assert errors(np.zeros((3, 3)), truth).tolist() == [0.0, 1.0]
+
+
+def _ar1(rng: np.random.Generator, n: int, scale: float, phi: float = 0.9) -> np.ndarray:
+    e = np.zeros(n)
+    e[0] = rng.normal(0, scale / np.sqrt(1 - phi**2))
+    for t in range(1, n):
+        e[t] = phi * e[t - 1] + rng.normal(0, scale)
+    return e
+
+
+def test_the_two_level_bootstrap_covers_an_rmse_that_varies_between_flights():
+    """Nine flights, each with its own error level (one lost track decides a flight): the
+    population RMSE is known. Resampling the flights, then blocks within them, covers it in most
+    seeds; blocks within the nine flights alone do not (they take the nine levels as fixed)."""
+    phi = 0.9
+    levels = np.exp(np.linspace(-1.0, 1.5, 2001))  # the population of flight levels (log-uniform)
+    true_rmse = float(np.sqrt(np.mean(levels**2)))  # the AR(1) unit scale has stationary variance 1
+    two, one = 0, 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        flights = [np.abs(_ar1(rng, 200, np.sqrt(1 - phi**2)) * rng.choice(levels)) for _ in range(9)]
+        lo, hi = Resampler([200] * 9, [20] * 9, 500, seed).rmse_interval(flights)
+        two += lo <= true_rmse <= hi
+        blocks_only = [Resampler([200], [20], 500, seed + k) for k in range(9)]
+        pooled = np.concatenate([r.slots[0][1] + 200 * k for k, r in enumerate(blocks_only)], axis=1)
+        sq = np.concatenate(flights) ** 2
+        lo1, hi1 = np.sqrt(np.percentile(sq[pooled].mean(axis=1), [2.5, 97.5]))
+        one += lo1 <= true_rmse <= hi1
+    assert two >= 30  # nominal 95 %; at least 75 % of 40 seeds
+    assert one < two  # the one-level interval is too narrow for a population of flights
+
+
+def test_time_to_lock_of_a_made_up_error_series():
+    stamps = np.arange(0, 100) * 100_000_000  # 10 s at 10 Hz
+    err = np.full(100, 3.0)
+    err[20:80] = 0.5  # below from 2.0 s to 7.9 s ...
+    err[35] = 1.5  # ... but for a blip at 3.5 s: 2.0-3.4 s is too short a stretch
+    assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) == 3.6
+    err[50:] = 5.0  # lost at 5.0 s: 3.6-4.9 s is too short as well
+    assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) is None
+    err[:] = 0.2
+    err[50] = np.nan  # a frame without truth is not below
+    assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) == 0.0
+    err[10] = 2.0
+    assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) == 1.1

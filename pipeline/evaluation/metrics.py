@@ -6,8 +6,12 @@
   over the frames that have one. A method's velocity is its own estimate where it has one
   (a filter or smoother state, a temporal model); otherwise differences of its track:
   central for offline methods, backward for causal ones (`pipeline.tracking.postprocess.track_velocity`).
-- Each RMSE carries a 95 % block-bootstrap interval: (circular) blocks of about `block_s`,
-  resampled within each flight, the flights concatenated, a fixed seed.
+- Each pooled RMSE carries a 95 % two-level bootstrap interval: the flights drawn with
+  replacement (they are the independent units: one lost track decides a flight), then each drawn
+  flight's frames in circular blocks of about `block_s`; a single flight's interval resamples its
+  blocks only. A fixed seed.
+- Whole flights (synthetic recordings, against the world's exact truth at every frame): the RMSE
+  over all frames, over each flight's first seconds, and the time to lock.
 """
 
 from __future__ import annotations
@@ -39,13 +43,24 @@ def block_indices(length: int, block: int, replicates: int, rng: np.random.Gener
 
 
 class Resampler:
-    """Circular block resamples of several flights' series, drawn once and shared by every
-    method scored on the same frames (their intervals are then paired)."""
+    """Bootstrap resamples of several flights' series, drawn once and shared by every method
+    scored on the same frames (their intervals are then paired). Two levels: each replicate draws
+    the flights with replacement, then every drawn flight's frames in circular blocks. A single
+    flight is resampled in blocks only."""
 
     def __init__(self, lengths: list[int], blocks: list[int], replicates: int, seed: int) -> None:
         rng = np.random.default_rng(seed)
-        self.lengths = lengths
-        self.indices = [block_indices(n, b, replicates, rng) for n, b in zip(lengths, blocks, strict=True)]
+        flights = len(lengths)
+        self.lengths = np.asarray(lengths, np.int64)
+        self.replicates = replicates
+        draws = (rng.integers(0, flights, size=(replicates, flights)) if flights > 1
+                 else np.zeros((replicates, flights), np.int64))
+        # per flight: the replicates it was drawn in (once per draw) and each draw's block indices
+        self.slots = []
+        for f in range(flights):
+            rows = np.nonzero(draws == f)[0]
+            self.slots.append((rows, block_indices(lengths[f], blocks[f], len(rows), rng)))
+        self.frames = self.lengths[draws].sum(axis=1) if flights else np.zeros(replicates, np.int64)
 
     def rmse_interval(self, series: list[np.ndarray]) -> tuple[float, float]:
         """2.5 and 97.5 percentiles of the pooled RMSE over the resamples."""
@@ -57,10 +72,32 @@ class Resampler:
         monotonic, so the RMSE interval is the root of the mean-square one)."""
         if sum(len(s) for s in series) == 0:
             return float("nan"), float("nan")
-        picked = [np.asarray(s, np.float64)[idx] for s, idx in zip(series, self.indices, strict=True) if len(s)]
-        pooled = np.concatenate(picked, axis=1).mean(axis=1)
-        lo, hi = np.percentile(pooled, [2.5, 97.5])
+        totals = np.zeros(self.replicates)
+        for values, (rows, idx) in zip(series, self.slots, strict=True):
+            if len(values) and len(rows):
+                np.add.at(totals, rows, np.asarray(values, np.float64)[idx].sum(axis=1))
+        drawn = self.frames > 0  # a replicate that drew only flights without frames says nothing
+        lo, hi = np.percentile(totals[drawn] / self.frames[drawn], [2.5, 97.5])
         return float(lo), float(hi)
+
+
+def time_to_lock_s(stamps_ns: np.ndarray, error_m: np.ndarray, lock_m: float, hold_s: float) -> float | None:
+    """Seconds from a flight's first frame to the first frame after which the error stays below
+    `lock_m` for at least `hold_s` (None: it never does; NaN errors count as not locked)."""
+    t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) / 1e9 if len(stamps_ns) else np.zeros(0)
+    below = np.asarray(error_m, np.float64) < lock_m
+    n = len(t)
+    # for each frame, the time of the next frame that is not below (the flight's end if none)
+    next_break = np.empty(n)
+    end = t[-1] if n else 0.0
+    upcoming = np.inf
+    for i in range(n - 1, -1, -1):
+        if not below[i]:
+            upcoming = t[i]
+        next_break[i] = upcoming
+    locked = below & (np.where(np.isfinite(next_break), next_break, end + 1e-9) - t >= hold_s - 1e-9)
+    hits = np.flatnonzero(locked)
+    return round(float(t[hits[0]]), 3) if len(hits) else None
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
