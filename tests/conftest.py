@@ -15,6 +15,11 @@ from pipeline.synth.flight import Pattern
 
 SYSTEM_PYTHON = "/usr/bin/python3"
 
+# numpy's SIMD dispatch above its x86-64-v2 baseline, and glibc's AVX / FMA variants of libm: the
+# instructions another x86-64 CPU may lack. A result that changes under them depends on the CPU.
+RESTRICTED_ISA = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR",
+                  "GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F,-AVX"}
+
 
 def genuine_rosbag_available() -> bool:
     if not Path(SYSTEM_PYTHON).exists():

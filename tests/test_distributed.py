@@ -29,6 +29,7 @@ from stages import train as train_stage
 from stages.cli import app
 from stages.formats.models import load_model
 from stages.formats.shards import shard_rows, write_manifest, write_shards
+from stages.kernels import PORTABLE_KERNELS
 
 LIDAR_PAD, RADAR_PAD = 12, 6
 SMALL = FusionConfig(width=32, head_hidden=16, attention="token", uncertainty=True, radar_motion=True, dropout=0.0)
@@ -116,12 +117,11 @@ def test_the_world_comes_from_torchruns_environment():
 # --- training -----------------------------------------------------------------------------------
 
 
-# Portable kernels: ATen's scalar code, MKL's conditional numerical reproducibility, oneDNN's
-# SSE4.1 code. Under them a CPU's own instruction set does not change the weights (the digests
-# below differ under ATen's AVX2 and AVX-512 kernels on the same machine).
-PORTABLE_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE", "DNNL_MAX_CPU_ISA": "SSE41",
-                    "OMP_NUM_THREADS": "1"}
-# sha256 (first 16 hex digits) of the state dicts that one process trains under PORTABLE_KERNELS.
+# The stages' portable kernels (stages/kernels.py): under them a CPU's own instruction set does not
+# change the weights (the digests below differ under ATen's AVX2 and AVX-512 kernels on the same
+# machine).
+PINNED_ENV = {**PORTABLE_KERNELS, "OMP_NUM_THREADS": "1"}
+# sha256 (first 16 hex digits) of the state dicts that one process trains under PINNED_ENV.
 # They were checked against a frozen copy of the loop from before data parallelism (commit 60576bb)
 # at commit 34afadc, which these digests replaced; re-pinned once since, when the radar features
 # gained the Doppler-known channel (a wider first layer: other initial weights), no other change.
@@ -151,7 +151,7 @@ def test_one_process_trains_to_the_pinned_weights():
     """One process (no process group, or a group of one) trains bit for bit as before data
     parallelism: the same weights, digest for digest, under portable kernels."""
     out = subprocess.run([sys.executable, "-c", _PINNED_RUN, str(Path(__file__).parent)], capture_output=True,
-                         text=True, env={**os.environ, **PORTABLE_KERNELS}, check=True)
+                         text=True, env={**os.environ, **PINNED_ENV}, check=True)
     runs = [line.split() for line in out.stdout.splitlines()]
     assert [(attention, digest) for attention, digest, _ in runs] == [
         (a, PINNED_WEIGHTS[a]) for a in ("token", "token", "paper", "paper")]

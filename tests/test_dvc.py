@@ -11,12 +11,14 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.conftest import RESTRICTED_ISA
+
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 
-def _run(args: list[str], cwd: Path) -> str:
-    env = dict(os.environ)
+def _run(args: list[str], cwd: Path, extra_env: dict[str, str] | None = None) -> str:
+    env = {**os.environ, **(extra_env or {})}
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     env["DVC_NO_ANALYTICS"] = "1"
     result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, check=False)
@@ -87,3 +89,16 @@ def test_independent_runs_record_identical_hashes(first_clone, tmp_path):
     first, again = _lock_outs(first_clone), _lock_outs(third)
     for stage in ("synth", "extract", "cluster"):
         assert first[stage] == again[stage], stage
+
+
+def test_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
+    """Every stage, synth to score, rerun with numpy's SIMD above x86-64-v2 and glibc's AVX / FMA
+    libm hidden (torch, MKL, oneDNN and OpenBLAS run their portable kernels in both runs:
+    stages/kernels.py): a result that depends on the CPU's features differs here."""
+    other = tmp_path / "other_cpu"
+    _run(["git", "clone", "-q", str(first_clone), str(other)], tmp_path)
+    _run(["dvc", "repro", "--force"], other, RESTRICTED_ISA)
+    first, again = _lock_outs(first_clone), _lock_outs(other)
+    assert first.keys() == again.keys()
+    assert [stage for stage in first if first[stage] != again[stage]] == []
+    assert (first_clone / "metrics" / "score.json").read_bytes() == (other / "metrics" / "score.json").read_bytes()

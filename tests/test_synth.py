@@ -22,7 +22,7 @@ from pipeline.synth.flight import Pattern
 from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
 from stages import synth
-from tests.conftest import SYSTEM_PYTHON, needs_rosbag, tiny_world
+from tests.conftest import RESTRICTED_ISA, SYSTEM_PYTHON, needs_rosbag, tiny_world
 
 
 def test_same_seed_gives_identical_files_and_manifest(tmp_path):
@@ -201,11 +201,8 @@ def test_the_short_flights_fly_every_type_near_mid_and_far():
 
 # --- the same bytes on any CPU -------------------------------------------------------------------
 
-# numpy's SIMD dispatch above its x86-64-v2 baseline, and glibc's AVX / FMA variants of libm:
-# the instructions a CPU may lack. Under them numpy's own exp, log, sin and arctan2 give other
-# bits on this machine (the control below); the world must not.
-RESTRICTED_ISA = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR",
-                  "GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F,-AVX"}
+# Under RESTRICTED_ISA numpy's own exp, log, sin and arctan2 give other bits on this machine (the
+# control below); the world must not.
 _SYNTH_DIGEST = """
 import hashlib, sys
 from pathlib import Path
