@@ -91,7 +91,8 @@ def bench_loader_vs_training() -> dict:
             "lidar_avia_count": pa.array(np.zeros(n, np.int16)), "lidar_points": fixed(lidar, lidar_pad * 12),
             "radar_count": pa.array(counts_r), "radar_points": fixed(radar, radar_pad * 12),
             "radar_doppler": fixed(np.zeros((n, radar_pad)), radar_pad * 4),
-            "radar_doppler_known": pa.array(np.ones(n, bool)), "radar_age_s": fixed(np.zeros((n, radar_pad)), radar_pad * 4),
+            "radar_doppler_known": pa.array(np.ones(n, bool)),
+            "radar_age_s": fixed(np.zeros((n, radar_pad)), radar_pad * 4),
             "cluster_count": pa.array(np.zeros(n, np.int8)), "clusters": fixed(np.zeros((n, MAX_CLUSTERS, 4)), 128)}
     table = pa.table([cols[f.name] for f in schema], schema=schema)
     import pyarrow.parquet as pq

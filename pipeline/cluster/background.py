@@ -7,9 +7,9 @@ seconds, occupies a voxel in few windows. Counting windows rather than frames ke
 drone that hovers for a part of the sequence out of the background; one that hovers for most
 of it (real flights hover 13-47 % of the time, the challenge's val/seq1 for all of its 8.8 s)
 fills its voxels in every window, so a static structure no larger than a drone in every axis
-(`compact_m`, an airframe drifting about its spot) and touching no other is not background: a wall, a tree or a roof is larger. Points
-in a static voxel or its 26 neighbours are removed. A height crop drops the ground and a range
-crop drops far sky noise.
+(`compact_m`, an airframe drifting about its spot) and touching no other is not background: a
+wall, a tree or a roof is larger. Points in a static voxel or its 26 neighbours are removed. A
+height crop drops the ground and a range crop drops far sky noise.
 """
 
 from __future__ import annotations

@@ -282,8 +282,8 @@ def challenge_flights(duration_s: float | None = None) -> tuple[FlightConfig, ..
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
     """`demo`: the 17 flights of `DEMO_PLAN` (20-40 s each; all `duration_s` long when given),
     then twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`), at half Mid-360 / quarter
-    Avia row density, so the whole demo pipeline runs in minutes. `full`: real density (19,968 / 24,000 rows), four 180 s flights, for
-    benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
+    Avia row density, so the whole demo pipeline runs in minutes. `full`: real density (19,968 /
+    24,000 rows), four 180 s flights, for benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
     `synth --format challenge`.
 
     At half density the Mid-360 forms a drone cluster mostly in the near part of a flight (hits
