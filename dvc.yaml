@@ -11,6 +11,7 @@ stages:
       - pipeline/synth
       - pipeline/recording/codec.py
       - pipeline/recording/rosmsg.py
+      - stages/__init__.py
       - stages/cli.py
       - stages/executors.py
       - stages/formats/atomic.py
@@ -18,6 +19,7 @@ stages:
       - stages/formats/challenge.py
       - stages/formats/chunks.py
       - stages/formats/world_truth.py
+      - stages/kernels.py
       - stages/params.py
       - stages/progress.py
       - stages/synth.py
@@ -37,6 +39,7 @@ stages:
       - pipeline/recording
       - pipeline/records.py
       - pipeline/schema.py
+      - stages/__init__.py
       - stages/cli.py
       - stages/decode.py
       - stages/discover.py
@@ -49,6 +52,7 @@ stages:
       - stages/formats/decoded.py
       - stages/formats/extracted.py
       - stages/formats/salvage.py
+      - stages/kernels.py
       - stages/params.py
       - stages/progress.py
     params:
@@ -82,6 +86,7 @@ stages:
       - pipeline/recording/align.py
       - pipeline/recording/codec.py
       - pipeline/recording/rosmsg.py
+      - stages/__init__.py
       - stages/cli.py
       - stages/cluster.py
       - stages/executors.py
@@ -91,6 +96,7 @@ stages:
       - stages/formats/extracted.py
       - stages/formats/foreground.py
       - stages/formats/shards.py
+      - stages/kernels.py
       - stages/params.py
       - stages/progress.py
     params:
@@ -124,10 +130,12 @@ stages:
         - pipeline/schema.py
         - pipeline/tracking/evidence.py
         - pipeline/tracking/smoother.py
+        - stages/__init__.py
         - stages/cli.py
         - stages/formats/atomic.py
         - stages/formats/models.py
         - stages/formats/shards.py
+        - stages/kernels.py
         - stages/params.py
         - stages/plots.py
         - stages/progress.py
@@ -147,16 +155,52 @@ stages:
       outs:
         - data/models/${key}
 
-  score:
-    cmd: mmaud-pipe score data/shards data/models data/score --metrics metrics/score.json --report metrics/score.md --plots-dir plots
+  tune:
+    cmd: mmaud-pipe tune data/shards data/tuned/score.json --quiet
     deps:
       - data/shards
+      - pipeline/config.py
+      - pipeline/dataset.py
+      - pipeline/errors.py
+      - pipeline/mapping.py
+      - pipeline/padding.py
+      - pipeline/records.py
+      - pipeline/schema.py
+      - pipeline/tracking
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/tuning.py
+      - pipeline/learning/model.py
+      - stages/__init__.py
+      - stages/cli.py
+      - stages/formats/atomic.py
+      - stages/formats/shards.py
+      - stages/kernels.py
+      - stages/params.py
+      - stages/progress.py
+      - stages/tune.py
+    params:
+      - tune
+      - score  # the base values of the settings it does not tune
+    outs:
+      - data/tuned/score.json:
+          cache: false
+
+  score:
+    cmd: >-
+      mmaud-pipe score data/shards data/models data/score --metrics metrics/score.json --report metrics/score.md
+      --plots-dir plots --world-truth data/world_truth/demo --tuned data/tuned/score.json
+    deps:
+      - data/shards
+      - data/world_truth/demo
+      - data/tuned/score.json
       - data/models/fusion_paper
       - data/models/fusion_token
       - data/models/fusion_rmse
       - data/models/lidar_only
       - data/models/radar_only
       - data/models/fusion_nll
+      - data/models/fusion_nll_seed1
       - data/models/temporal_offline
       - data/models/temporal_causal
       - data/models/drone_type
@@ -170,11 +214,15 @@ stages:
       - pipeline/records.py
       - pipeline/schema.py
       - pipeline/tracking
+      - stages/__init__.py
       - stages/cli.py
       - stages/formats/atomic.py
       - stages/formats/models.py
       - stages/formats/predictions.py
       - stages/formats/shards.py
+      - stages/formats/tuned.py
+      - stages/formats/world_truth.py
+      - stages/kernels.py
       - stages/params.py
       - stages/plots.py
       - stages/report.py
@@ -202,5 +250,6 @@ plots:
         data/models/lidar_only/curve.json: val_rmse_m
         data/models/radar_only/curve.json: val_rmse_m
         data/models/fusion_nll/curve.json: val_rmse_m
+        data/models/fusion_nll_seed1/curve.json: val_rmse_m
         data/models/temporal_offline/curve.json: val_rmse_m
         data/models/temporal_causal/curve.json: val_rmse_m

@@ -68,8 +68,10 @@ train:
     radar_only: {modalities: radar, loss: smooth_l1}
     # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
     # only the anchor's range and elevation (nothing to memorise the training flights by)
-    fusion_nll: {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true, uncertainty: true,
-                 reference_input: range}
+    fusion_nll: &fusion_nll {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true,
+                             uncertainty: true, reference_input: range}
+    # the headline variant trained again with another seed: how much training alone moves its figures
+    fusion_nll_seed1: {<<: *fusion_nll, seed: 1}
     # learned temporal models: a GRU over per-frame encoders centred on the classical track;
     # small, dropout and random turns about the vertical: five training flights are few
     temporal_offline: {modalities: fusion, radar_motion: true, width: 64, learning_rate: 0.002, dropout: 0.3,
@@ -102,6 +104,17 @@ score:
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
   classifier_flights: null  # null: the classifier's own test flights (scripts/replicate.sh scores '*')
+
+tune:  # score's estimator settings, chosen by code on these flights (never the test split): data/tuned/score.json
+  splits: [train, val]
+  passes: 2
+  grid:
+    smoother.process_noise: [2.0, 4.0, 8.0, 16.0]  # m/s^2 (white acceleration)
+    tracker.process_noise: [2.0, 4.0, 8.0, 16.0]
+    tracker.restart_after_s: [1.0, 2.0, 4.0]
+    tracker.gate_chi2: [7.81, 11.34, 16.27]  # chi-square, 3 dof: 95, 99, 99.9 %
+    kalman.accel_noise_mps2: [0.5, 1.0, 2.0, 4.0]
+    kalman.max_coast_s: [1.0, 2.0, 4.0]
 
 predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
   method: fusion_nll:smoother

@@ -411,12 +411,37 @@ class ScoreParams:
     outlier_jump_m: float = 2.0
     smoothing_window: int = 5
     track_loss_m: float = 2.0  # a frame with a larger error counts as track loss
+    # whole flights (synthetic recordings, against the world's exact truth): a track has locked
+    # on once its error stays below lock_m for lock_hold_s; the first first_s of a flight apart
+    lock_m: float = 1.0
+    lock_hold_s: float = 2.0
+    first_s: float = 2.0
     kalman: KalmanParams = field(default_factory=KalmanParams)
-    smoother: SmootherParams = field(default_factory=SmootherParams)
+    smoother: SmootherParams = field(default_factory=SmootherParams)  # the offline smoother's (`<estimator>:smoother`)
+    tracker: SmootherParams = field(default_factory=SmootherParams)  # the causal tracker's (`<estimator>:tracker`)
     bootstrap: BootstrapParams = field(default_factory=BootstrapParams)
     # the flights (names or globs) the drone-type classifier is scored on; null: its own test
     # flights. ['*'] on shards of recordings it never saw, e.g. another seed of the world
     classifier_flights: list[str] | None = None
+
+
+@dataclass(frozen=True)
+class TuneParams:
+    """`tune`: the settings of score's estimators chosen by code on these splits' flights (never
+    the test split), over this grid (`pipeline.evaluation.tuning`)."""
+
+    splits: list[str] = field(default_factory=lambda: ["train", "val"])  # the estimators learn nothing from train
+    passes: int = 2  # rounds of the coordinate search
+    grid: dict[str, list[float]] = field(default_factory=lambda: {
+        "smoother.process_noise": [2.0, 4.0, 8.0, 16.0], "tracker.process_noise": [2.0, 4.0, 8.0, 16.0],
+        "tracker.restart_after_s": [1.0, 2.0, 4.0], "tracker.gate_chi2": [7.81, 11.34, 16.27],
+        "kalman.accel_noise_mps2": [0.5, 1.0, 2.0, 4.0], "kalman.max_coast_s": [1.0, 2.0, 4.0]})
+
+    def __post_init__(self) -> None:
+        if "test" in self.splits:
+            raise ConfigError("tune.splits: never the test split (its flights touch nothing but the final score)")
+        if self.passes < 1:
+            raise ConfigError("tune.passes must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -432,7 +457,7 @@ class PredictParams:
 # --- loading ----------------------------------------------------------------------------------
 
 SECTIONS: dict[str, type] = {"synth": SynthParams, "extract": ExtractParams, "cluster": ClusterParams,
-                             "score": ScoreParams, "predict": PredictParams}
+                             "score": ScoreParams, "predict": PredictParams, "tune": TuneParams}
 
 
 def section(name: str, values: Any, **overrides: Any) -> Any:

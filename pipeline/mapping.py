@@ -59,7 +59,7 @@ def convert(value: Any, hint: Any, where: str, error: ErrorType) -> Any:
                 continue
         raise error(f"{where}: {_describe(value)} is none of {', '.join(map(_name, options))}")
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-        return build(hint, value, where, error)
+        return value if isinstance(value, hint) else build(hint, value, where, error)
     if isinstance(hint, type) and issubclass(hint, Enum):
         choices = [m.value for m in hint]
         if isinstance(value, hint):

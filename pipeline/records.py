@@ -395,9 +395,18 @@ class TrajectoryFigures(Record):
     pose_mse_m2: float  # the UG2+ challenge's ranking metric
     frames: int  # frames with truth (position)
     velocity_frames: int  # frames with a truth velocity
+    # Whole flights, against the world's exact truth at every frame (synthetic recordings; null
+    # on real ones, which have no such truth): acquisition, gaps and ends included.
+    position_rmse_all_frames_m: float | None = None
+    position_rmse_all_frames_ci95_lo_m: float | None = None
+    position_rmse_all_frames_ci95_hi_m: float | None = None
+    position_rmse_first_s_m: float | None = None  # over each flight's first score.first_s seconds
+    time_to_lock_s: float | None = None  # error below score.lock_m for score.lock_hold_s; pooled: mean of the locked
+    flights_not_locked: int | None = None  # flights whose error never stays below score.lock_m that long
+    all_frames: int | None = None  # frames scored against the world's truth
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MethodResult(TrajectoryFigures):
     """`metrics/score.json` methods.<name>: pooled figures and what the method is."""
 
@@ -406,6 +415,7 @@ class MethodResult(TrajectoryFigures):
     estimator_causal: bool  # the estimator uses no future frame of the shards (which may look ahead)
     velocity_source: str  # state, central_difference, backward_difference or zero
     description: str
+    anchor: str | None = None  # a per-frame network's own anchor (a sanity row), judged against it
 
     @property
     def causality(self) -> Causality:
@@ -430,7 +440,7 @@ class Coverage(Record):
 
 
 @dataclass(frozen=True)
-class Verdict(Record):
+class FamilyVerdict(Record):
     """Which methods beat the best sanity row: their 95 % interval wholly below its interval."""
 
     best_sanity_position: str
@@ -439,6 +449,24 @@ class Verdict(Record):
     beat_sanity_velocity: list[str]
     not_beating_sanity_position: list[str]  # learned and baseline methods that do not
     not_beating_sanity_velocity: list[str]
+
+
+@dataclass(frozen=True)
+class AnchorVerdict(Record):
+    """A per-frame network against its own anchor without the network, in the same form."""
+
+    anchor: str
+    beats_position: bool  # the network's position interval lies wholly below the anchor's
+    lower_median: bool  # its median error is lower (nominally: medians carry no interval here)
+
+
+@dataclass(frozen=True)
+class Verdict(FamilyVerdict):
+    """The best sanity row overall and what beats it; the same per causal label, each against the
+    sanity rows that look no further ahead ("yes", "estimator", "no"); each network against its anchor."""
+
+    by_causality: dict[str, FamilyVerdict] = field(default_factory=dict)
+    against_anchor: dict[str, AnchorVerdict] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -468,6 +496,7 @@ class ScoreSummary(Record):
     split: str
     main: str
     test_sequences: list[str]
+    seeds: dict[str, int]  # the world's seed and each trained variant's training seed
     bootstrap: dict[str, float]
     coverage: Coverage
     methods: dict[str, MethodResult]
@@ -483,6 +512,32 @@ class VariantInfo(Record):
     loss: str
     epochs_trained: int
     best_epoch: int  # the epoch whose weights were kept (lowest validation RMSE)
+
+
+# --- tune -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TuneCandidate(Record):
+    parameter: str  # <section>.<field> of score's params
+    value: float
+    round: int  # of the coordinate search
+    position_rmse_m: float  # its method's pooled RMSE on the tuning flights (recorded truth)
+
+
+@dataclass(frozen=True)
+class TuneRecord(Record):
+    """`data/tuned/score.json`: what `tune` chose for score's estimators, and every candidate's
+    validation figure. `score` and `predict` apply `chosen` over params.yaml's score section."""
+
+    chosen: dict[str, float]
+    candidates: list[TuneCandidate]
+    flights: list[str]  # the flights it was chosen on
+    splits: list[str]
+
+    def lines(self) -> list[str]:
+        return [f"tuned on {len(self.flights)} flights ({', '.join(self.splits)}): "
+                + ", ".join(f"{k} = {v:g}" for k, v in self.chosen.items())]
 
 
 # --- predict ----------------------------------------------------------------------------------

@@ -237,6 +237,26 @@ def train(
 
 
 @app.command()
+def tune(
+    shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
+    out: Annotated[Path, typer.Argument(help="Where the chosen settings go (e.g. data/tuned/score.json).")],
+    params: ParamsOption = None,
+    quiet: QuietOption = False,
+) -> None:
+    """Choose score's estimator settings on the tuning splits' flights (never the test split)."""
+    from stages import tune as stage
+    from stages.params import load_section
+
+    _print(_run(lambda: stage.run(load_section(params, "tune"), load_section(params, "score"), shards_dir, out,
+                                  quiet=quiet)))
+
+
+TunedOption = Annotated[Path | None, typer.Option(exists=True, dir_okay=False,
+                                                  help="Settings `mmaud-pipe tune` chose, applied over params "
+                                                       "score.")]
+
+
+@app.command()
 def score(
     shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
     models_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="One sub-directory per variant.")],
@@ -244,6 +264,10 @@ def score(
     metrics: Annotated[Path | None, typer.Option(help="metrics JSON (e.g. metrics/score.json).")] = None,
     report: Annotated[Path | None, typer.Option(help="Markdown tables (e.g. metrics/score.md).")] = None,
     plots_dir: Annotated[Path | None, typer.Option(help="PNG plots (default OUT_DIR/plots).")] = None,
+    world_truth: Annotated[Path | None, typer.Option(exists=True, file_okay=False,
+                                                     help="The world's exact truth `synth` wrote (synthetic "
+                                                          "recordings): every method also on every frame.")] = None,
+    tuned: TunedOption = None,
     classifier_flights: Annotated[list[str] | None, typer.Option(
         help="Score the drone-type classifier on these flights (names or globs, repeatable; default: params "
              "score.classifier_flights, else its own test flights), e.g. '*' on recordings it never saw.")] = None,
@@ -251,11 +275,13 @@ def score(
 ) -> None:
     """Score every variant and the Kalman baseline on the test split; tables, plots, CSV."""
     from stages import score as stage
+    from stages.formats.tuned import tuned_params
     from stages.params import load_section
 
-    section = _run(lambda: load_section(params, "score", classifier_flights=classifier_flights or None))
+    section = _run(lambda: tuned_params(load_section(params, "score", classifier_flights=classifier_flights or None),
+                                        tuned))
     summary = _run(lambda: stage.run(section, shards_dir, models_dir, out_dir, metrics_path=metrics,
-                                     report_path=report, plots_dir=plots_dir))
+                                     report_path=report, plots_dir=plots_dir, world_truth_dir=world_truth))
     OUT.print(stage.report_text(summary, section))
 
 
@@ -271,12 +297,15 @@ def predict(
     stamps: Annotated[Path | None, typer.Option(exists=True, dir_okay=False,
                                                 help="CSV of Sequence,Timestamp to give positions at (the "
                                                      "challenge's query); default: every frame.")] = None,
+    tuned: TunedOption = None,
     params: ParamsOption = None,
 ) -> None:
     """Run a trained estimator (and the drone-type classifier) on recordings with or without
     ground truth: per-flight trajectories, the UG2+ CSV, plots."""
     from stages import predict as stage
+    from stages.formats.tuned import tuned_params
     from stages.params import load_section
 
     _print(_run(lambda: stage.run(load_section(params, "predict", method=method, classifier=classifier, split=split),
-                                  load_section(params, "score"), shards_dir, models_dir, out_dir, stamps_file=stamps)))
+                                  tuned_params(load_section(params, "score"), tuned), shards_dir, models_dir, out_dir,
+                                  stamps_file=stamps)))

@@ -18,9 +18,21 @@ def _vel(f: TrajectoryFigures) -> str:
     return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
 
 
+def _opt(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _all_frames(f: TrajectoryFigures) -> str:
+    if f.position_rmse_all_frames_m is None:
+        return "-"
+    return _ci(f.position_rmse_all_frames_m, f.position_rmse_all_frames_ci95_lo_m or float("nan"),
+               f.position_rmse_all_frames_ci95_hi_m or float("nan"))
+
+
 def _method_row(name: str, r: MethodResult) -> str:
     return (f"| {name} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
-            f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} |")
+            f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} | "
+            f"{_all_frames(r)} | {_opt(r.time_to_lock_s, 1)} |")
 
 
 def _listing(names: list[str]) -> str:
@@ -64,13 +76,42 @@ def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
                      f"`{check.best}`, {_pos(m[check.best])} m vs {_pos(m[check.constant])} m).")
     for label, kind, chosen in tables.best_by_family:
         lines.append(f"- Best {kind} method, {label}: `{chosen}`, {_pos(m[chosen])} m, {_vel(m[chosen])} m/s.")
+    lines += ["", "Like with like: each causal label against the best sanity row that looks no further ahead "
+              "(`yes` rows for `yes` methods; `yes` and `estimator` rows for `estimator` methods; all for `no`):", ""]
+    for label, family in v.by_causality.items():
+        row = m[family.best_sanity_position]
+        lines.append(f"- causal `{label}`: best sanity row `{family.best_sanity_position}`, {_pos(row)} m. Beat it on "
+                     f"position: {_listing(family.beat_sanity_position)}; on velocity "
+                     f"(`{family.best_sanity_velocity}`): {_listing(family.beat_sanity_velocity)}.")
+    beating = [n for n, a in v.against_anchor.items() if a.beats_position]
+    losing = [n for n, a in v.against_anchor.items() if not a.beats_position]
+    lines += ["", "Each per-frame network against its own anchor without the network (same modalities, same form):",
+              "", f"- beats it on position (whole interval below): {_listing(beating)};",
+              f"- does **not**: {_listing(losing)};",
+              f"- lower median error than its anchor: "
+              f"{_listing([n for n, a in v.against_anchor.items() if a.lower_median])}."]
     return lines
 
 
 def _table(summary: ScoreSummary, names: list[str]) -> list[str]:
     head = ["| method | kind | causal | position RMSE m [95 % CI] | median m | p90 m | error > loss | "
-            "velocity RMSE m/s [95 % CI] | velocity from |", "|---|---|---|---|---|---|---|---|---|"]
+            "velocity RMSE m/s [95 % CI] | velocity from | all frames m [95 % CI] | lock s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     return head + [_method_row(n, summary.methods[n]) for n in names if n in summary.methods]
+
+
+def _whole_flights(summary: ScoreSummary, names: list[str]) -> list[str]:
+    """Against the world's exact truth on every frame (acquisition included), beside the recorded truth."""
+    m = summary.methods
+    if not names or m[names[0]].position_rmse_all_frames_m is None:
+        return ["No world truth (a real recording): every figure is against the recorded ground truth only."]
+    lines = ["| method | causal | recorded truth m [95 % CI] | every frame m [95 % CI] | first 2 s m | "
+             "time to lock s | flights not locked |", "|---|---|---|---|---|---|---|"]
+    for n in names:
+        r = m[n]
+        lines.append(f"| {n} | {r.causality} | {_pos(r)} | {_all_frames(r)} | {_opt(r.position_rmse_first_s_m)} | "
+                     f"{_opt(r.time_to_lock_s, 1)} | {r.flights_not_locked} of {len(summary.test_sequences)} |")
+    return lines
 
 
 def render_report(summary: ScoreSummary, tables: ReportTables) -> str:
@@ -85,14 +126,22 @@ def render_report(summary: ScoreSummary, tables: ReportTables) -> str:
         f"{cov.with_lidar_points} with LiDAR points, {cov.with_radar_points} with radar points, "
         f"{cov.with_no_points} with none.",
         "",
-        f"Every RMSE has a 95 % block-bootstrap interval (circular blocks of {boot['block_s']:g} s resampled within "
-        f"flights, {int(boot['replicates'])} replicates, seed {int(boot['seed'])}); one method beats another only "
-        "when its whole interval lies below the other's. Velocities are each method's own estimate where it has "
-        "one (`state`), else differences of its track (central offline, backward causal); see "
-        "docs/EVALUATION.md. causal `yes`: neither the method nor its inputs use a future frame; `estimator`: the "
-        "method uses no future frame of the shards, but reads the kept Mid-360 clusters, whose background map and "
-        "LSTM filter look ahead (the whole flight, 2 s blocks); `no`: offline, may use the whole flight.",
+        f"Every pooled RMSE has a 95 % two-level bootstrap interval (the flights drawn with replacement, then "
+        f"circular blocks of {boot['block_s']:g} s within each; {int(boot['replicates'])} replicates, seed "
+        f"{int(boot['seed'])}; a flight's own interval: its blocks); one method beats another only "
+        "when its whole interval lies below the other's. Seeds: "
+        + ", ".join(f"{k} {v}" for k, v in summary.seeds.items())
+        + ". Velocities are each method's own estimate where it has one (`state`), else differences of its "
+        "track (central offline, backward causal); see docs/EVALUATION.md. causal `yes`: neither the method "
+        "nor its inputs use a future frame; `estimator`: the method uses no future frame of the shards, but "
+        "reads the kept Mid-360 clusters, whose background map and LSTM filter look ahead (the whole flight, "
+        "2 s blocks); `no`: offline, may use the whole flight.",
         "", "## Verdict", "", *_verdict(summary, tables), "",
+        "## Whole flights: every frame against the world's exact truth", "",
+        "The recorded ground truth starts late, ends early and has a gap; on synthetic recordings the world's "
+        "truth covers every frame (acquisition included). Locked: the error stays below 1 m for 2 s "
+        "(`score.lock_m`, `score.lock_hold_s`); the time is the mean over the flights that lock.", "",
+        *_whole_flights(summary, tables.whole_flight), "",
         "## Every method, pooled over the test flights", "",
         *_table(summary, tables.every_method), "",
         "(error > loss: share of frames with a position error above the track-loss threshold.)", "",
@@ -111,6 +160,9 @@ def render_report(summary: ScoreSummary, tables: ReportTables) -> str:
               "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
               "modalities (each network sees only its own points, anchor included):", "",
               *_table(summary, tables.ablations)]
+    if tables.training_seeds:
+        lines += ["", "## Training seeds", "", "The same variant trained with another seed (`<variant>_seed<k>`): "
+                  "how much training alone moves a figure.", "", *_table(summary, tables.training_seeds)]
     if summary.classification is not None:
         lines += ["", *_classification(summary)]
     return "\n".join(lines) + "\n"

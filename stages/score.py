@@ -18,8 +18,9 @@ from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.classification import classifier_test_flights, score_classification
-from pipeline.evaluation.evaluate import Method, Post, best, score
+from pipeline.evaluation.evaluate import Method, Post
 from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.evaluation.scoring import WorldTruth, best, score
 from pipeline.evaluation.tables import report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
@@ -30,19 +31,41 @@ from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_a
 from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
 from stages.formats.shards import concat_splits, load_all_splits, split_of_batches
+from stages.formats.world_truth import read_world_truth, truth_at_frames, truth_file
 from stages.report import render_report
 
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
-        report_path: Path | None = None, plots_dir: Path | None = None) -> ScoreSummary:
-    """Holds `out_dir` for the whole run: a second run into it is a BusyError."""
+        report_path: Path | None = None, plots_dir: Path | None = None, world_truth_dir: Path | None = None
+        ) -> ScoreSummary:
+    """Holds `out_dir` for the whole run: a second run into it is a BusyError. With
+    `world_truth_dir` (synthetic recordings: what `synth` wrote beside them) every method is also
+    scored on every frame of every test flight."""
     with output_lock(out_dir, "score"), disk_full_as_error(out_dir):
         return _run(params, shards_dir, models_dir, out_dir, metrics_path=metrics_path, report_path=report_path,
-                    plots_dir=plots_dir)
+                    plots_dir=plots_dir, world_truth_dir=world_truth_dir)
+
+
+def _world_truth(world_truth_dir: Path | None, batch: SampleBatch, sequences: dict[str, np.ndarray]
+                 ) -> tuple[dict[str, WorldTruth] | None, int | None]:
+    """The world's truth at every frame of each test flight, and the world's seed; (None, None)
+    when there is no such truth (a real recording) or it does not cover every test flight."""
+    if world_truth_dir is None:
+        return None, None
+    missing = [s for s in sequences if not truth_file(world_truth_dir, s).exists()]
+    if missing:
+        raise InputError(f"{world_truth_dir}: no world truth for test flight {missing[0]}; write it with "
+                         "`mmaud-pipe synth --truth-dir` or leave --world-truth out (real recordings have none)")
+    out, seeds = {}, set()
+    for name, idx in sequences.items():
+        truth = read_world_truth(truth_file(world_truth_dir, name))
+        out[name] = WorldTruth(*truth_at_frames(truth, batch.stamp_ns[idx]))
+        seeds.add(truth.seed)
+    return out, (seeds.pop() if len(seeds) == 1 else None)
 
 
 def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None,
-         report_path: Path | None, plots_dir: Path | None) -> ScoreSummary:
+         report_path: Path | None, plots_dir: Path | None, world_truth_dir: Path | None) -> ScoreSummary:
     variants = load_variants(models_dir)
     if params.main not in [v.name for v in variants]:
         raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "
@@ -52,7 +75,10 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     prior = training_prior(variants, params.main)
     sequences = sequences_of(batch)
     methods = trajectory_methods(batch, sequences, prior, variants, params)
-    scores = score(batch, methods, sequences, params)
+    world, world_seed = _world_truth(world_truth_dir, batch, sequences)
+    scores = score(batch, methods, sequences, params, world)
+    seeds = ({"world": world_seed} if world_seed is not None else {}) | {
+        v.name: int(v.record.train["seed"]) for v in variants}
     infos = {v.name: VariantInfo(model=v.record.model, loss=str(v.record.train["loss"]),
                                  epochs_trained=int(v.record.train["epochs"]), best_epoch=v.record.best_epoch)
              for v in variants}
@@ -60,7 +86,7 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     classification, classes = None, {s: -1 for s in sequences}
     if classifier is not None:
         classification, classes = _classification(classifier, concat_splits(splits), sequences, params)
-    summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences),
+    summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences), seeds=seeds,
                            bootstrap=mapping.plain(params.bootstrap), coverage=scores.coverage, methods=scores.methods,
                            per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
                            classification=classification)

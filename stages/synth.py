@@ -105,7 +105,7 @@ def write_flight(job: FlightJob, ticker: Ticker) -> FlightRecord:
     if job.fmt == SynthFormat.challenge:
         stamps = challenge.microseconds(stamps)  # as the file names keep them
     position, velocity = sim.truth_at(stamps)
-    write_world_truth(truth_file(job.truth_dir, flight.name), flight.name, stamps, position, velocity)
+    write_world_truth(truth_file(job.truth_dir, flight.name), flight.name, world.seed, stamps, position, velocity)
     ticker.flush()
     return FlightRecord(name=flight.name, drone=flight.drone, class_id=world.class_ids.get(flight.drone, -1),
                         split=flight.split, duration_s=flight.duration_s, seed=world.seed, flight_index=job.index,

@@ -85,7 +85,7 @@ def test_challenge_folders_read_back_to_the_frames_of_the_bags(both_forms):
                 np.testing.assert_allclose([a["gt_x_m"], a["gt_y_m"], a["gt_z_m"]],
                                            [b["gt_x_m"], b["gt_y_m"], b["gt_z_m"]], atol=2e-3)
         assert name.startswith("train") or not any(r["gt_valid"] for r in folder)
-        stamps, position, _ = read_world_truth(truth_file(both_forms / "folders" / "world_truth", name))
+        stamps, position, _, _ = read_world_truth(truth_file(both_forms / "folders" / "world_truth", name))
         assert stamps.tolist() == [r["stamp_ns"] for r in folder]  # the truth at every frame, as extract sees it
         assert np.isfinite(position).all()
 

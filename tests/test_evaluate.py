@@ -13,7 +13,7 @@ from stages import score
 from stages import train as train_stage
 
 
-def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shards, tmp_path):
+def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shards, small_extracted, tmp_path):
     models = tmp_path / "models"
     base = {"epochs": 2, "width": 32, "head_hidden": 16, "variants": {
         "fusion_paper": {"attention": "paper"}, "fusion_rmse": {"loss": "rmse"}, "radar_only": {"modalities": "radar"},
@@ -31,7 +31,7 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     assert kinds == {"sanity", "baseline", "learned"}
     for name in ("constant", "hold_last_cluster", "hold_last_radar", "reference_only:causal", "kalman:causal",
                  "kalman:rts", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none",
-                 "candidates:smoother", "candidates:filter", "fusion_nll:smoother", "fusion_nll:filter",
+                 "candidates:smoother", "candidates:tracker", "fusion_nll:smoother", "fusion_nll:tracker",
                  "temporal_causal:gru"):
         r = contract["methods"][name]
         for key in ("position_rmse_m", "velocity_rmse_mps", "position_median_m", "position_p90_m",
@@ -43,7 +43,7 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     methods = contract["methods"]
     # causal end to end: neither the method nor its inputs look ahead; the kept Mid-360 clusters do
     assert all(methods[n]["causal"] for n in ("constant", "hold_last_radar", "radar_only:causal"))
-    for name in ("kalman:causal", "fusion_nll:filter", "temporal_causal:gru", "hold_last_cluster"):
+    for name in ("kalman:causal", "fusion_nll:tracker", "temporal_causal:gru", "hold_last_cluster"):
         assert methods[name]["estimator_causal"] and not methods[name]["causal"], name
     for name in ("kalman:rts", "fusion_nll:smoother", "radar_only:both"):
         assert not methods[name]["estimator_causal"] and not methods[name]["causal"], name
@@ -58,6 +58,26 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     assert len(rows) - 1 == summary.coverage.samples
     assert rows[1][2].startswith("(") and rows[1][2].count(",") == 2 and len(rows[1][1].split(".")[1]) == 6
     assert sorted(p.name for p in (tmp_path / "plots").iterdir())[0].endswith(".png")
+    # like with like: each label against sanity rows that look no further ahead; networks against their own anchor
+    verdict = contract["verdict"]
+    assert set(verdict["by_causality"]) <= {"yes", "estimator", "no"} and "no" in verdict["by_causality"]
+    assert methods[verdict["by_causality"]["estimator"]["best_sanity_position"]]["estimator_causal"]
+    assert verdict["against_anchor"]["radar_only:both"]["anchor"] == "reference_only_radar:both"
+    assert verdict["against_anchor"]["fusion_paper:causal"]["anchor"] == "reference_only:causal"
+    assert all(methods[n]["position_rmse_all_frames_m"] is None for n in methods)  # no world truth given
+    # whole flights: every frame against the world's exact truth that synth wrote beside the bags
+    world = score.run(params, small_shards, models, tmp_path / "out_world",
+                      world_truth_dir=small_extracted.parent / "bags" / "world_truth")
+    assert world.seeds["world"] == 0 and world.seeds["fusion_paper"] == 0
+    for name in ("kalman:causal", "fusion_nll:tracker", "constant"):
+        r = world.methods[name]
+        assert r.all_frames is not None and r.all_frames > r.frames  # the frames without recorded truth too
+        assert r.position_rmse_all_frames_m is not None and r.position_rmse_all_frames_m > 0
+        assert r.flights_not_locked is not None and 0 <= r.flights_not_locked <= len(world.test_sequences)
+        assert r.position_rmse_first_s_m is not None
+    locks = [world.per_sequence["kalman:causal"][s].time_to_lock_s for s in world.test_sequences]
+    assert all(t is None or 0 <= t <= 8.0 for t in locks)  # seconds into each (8 s) flight
+    assert "## Whole flights" in (tmp_path / "score.md").read_text()
 
 
 def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tmp_path):
@@ -89,3 +109,35 @@ def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tm
 
 
 
+
+
+def test_tune_never_reads_a_test_flight(small_shards, tmp_path):
+    """The test flights' truth poisoned (moved 50 m): the tuned settings and every candidate's figure
+    are the same, because tune reads only its own splits (and the params refuse the test split)."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import pytest
+
+    from pipeline.config import TuneParams
+    from pipeline.errors import ConfigError
+    from stages import tune
+
+    poisoned = tmp_path / "poisoned"
+    shutil.copytree(small_shards, poisoned)
+    for shard in (poisoned / "test").glob("*.parquet"):
+        table = pq.read_table(shard)
+        for axis in "xyz":
+            column = table.column(f"gt_{axis}_m")
+            table = table.set_column(table.schema.get_field_index(f"gt_{axis}_m"), f"gt_{axis}_m",
+                                     pa.array(column.to_numpy() + 50.0))
+        pq.write_table(table, shard)
+    tuning = TuneParams(splits=["train"], grid={"smoother.process_noise": [4.0, 16.0],
+                                                "kalman.accel_noise_mps2": [1.0, 4.0]})
+    clean = tune.run(tuning, ScoreParams(), small_shards, tmp_path / "clean" / "score.json", quiet=True)
+    dirty = tune.run(tuning, ScoreParams(), poisoned, tmp_path / "dirty" / "score.json", quiet=True)
+    assert (tmp_path / "clean" / "score.json").read_bytes() == (tmp_path / "dirty" / "score.json").read_bytes()
+    assert clean.chosen == dirty.chosen and len(clean.candidates) == 4
+    with pytest.raises(ConfigError, match="never the test split"):
+        TuneParams(splits=["val", "test"])

@@ -20,12 +20,10 @@ from enum import StrEnum
 
 import numpy as np
 
-from pipeline import mapping
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
-from pipeline.evaluation.metrics import Resampler, errors, figures
 from pipeline.learning.model import has_evidence, masked_median, reference_point
-from pipeline.records import Causality, Coverage, MethodKind, MethodResult, TrajectoryFigures, Verdict
+from pipeline.records import MethodKind
 from pipeline.tracking.baseline import FrameCandidates, track
 from pipeline.tracking.evidence import candidate_track, kept_clusters, network_evidence
 from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
@@ -49,6 +47,7 @@ class Post(StrEnum):
 
 CAUSAL = "causal"  # the name suffix of a per-frame estimator's causal form
 CONSTANT = "constant"  # the sanity row every method must beat by far
+SMOOTHER, TRACKER = "smoother", "tracker"  # the forms of estimation over time: offline, causal
 KALMAN = "kalman"  # the paper's LiDAR-only baseline, in its forms kalman:causal, :rts and :both
 
 
@@ -65,6 +64,7 @@ class Method:
     # static-background map is built from the whole flight and the LSTM keeps a cluster for
     # its whole track (blocks of up to 2 s), so those inputs look ahead: not causal end to end.
     reads_clusters: bool = True
+    anchor: str | None = None  # a per-frame network's own anchor without the network, in the same form
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,7 @@ class PerFrame:
     position_m: np.ndarray  # (N, 3)
     known: np.ndarray  # (N,) bool
     reads_clusters: bool = True  # False for a radar-only estimator
+    anchor: str | None = None  # the estimator it is judged against (a network: its anchor's name)
 
 
 def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
@@ -106,9 +107,12 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
         return pos, track_velocity(stamps[idx], pos, causal=True)
 
     pos, vel = _per_sequence(batch, sequences, causal)
+    def anchor(form: str) -> str | None:
+        return f"{est.anchor}:{form}" if est.anchor else None
+
     methods = [Method(f"{est.name}:{CAUSAL}", est.kind, True, VelocitySource.backward_difference,
                       f"{est.description}; frames without evidence hold the last estimate", pos, vel,
-                      est.reads_clusters)]
+                      est.reads_clusters, anchor(CAUSAL))]
     for post in Post:
         def offline(idx: np.ndarray, post: Post = post) -> tuple[np.ndarray, np.ndarray]:
             filled = fill_gaps(stamps[idx], est.position_m[idx], est.known[idx])
@@ -119,18 +123,23 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
         pos, vel = _per_sequence(batch, sequences, offline)
         methods.append(Method(f"{est.name}:{post.value}", est.kind, False, VelocitySource.central_difference,
                               f"{est.description}; gaps interpolated, post-processing: {post.value}", pos, vel,
-                              est.reads_clusters))
+                              est.reads_clusters, anchor(post.value)))
     return methods
 
 
 # --- sanity predictors ----------------------------------------------------------------------
 
 
+# the anchor of a network of these modalities, without the network: its sanity row
+ANCHORS = {Modalities.fusion: "reference_only", Modalities.lidar: "reference_only_lidar",
+           Modalities.radar: "reference_only_radar"}
+
+
 def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
     """The network's anchor with no network: what it would predict with a zero offset."""
     anchor = reference_point(batch.lidar, batch.lidar_mask, batch.radar, batch.radar_mask, modalities)
     known = has_evidence(batch.lidar_mask, batch.radar_mask, modalities)
-    return PerFrame("reference_only", MethodKind.sanity,
+    return PerFrame(ANCHORS[modalities], MethodKind.sanity,
                     f"the {modalities.value} network's anchor (median of its points), no network",
                     anchor.numpy().astype(np.float64), known.numpy(), reads_clusters=modalities != Modalities.radar)
 
@@ -155,7 +164,10 @@ def hold_last_cluster(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray) 
 
 
 def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
-                   main_modalities: Modalities, params: ScoreParams) -> list[Method]:
+                   params: ScoreParams) -> list[Method]:
+    """The simple predictors: the constant, the held last cluster and radar median, and each
+    modality's network anchor without a network in every form (each network is judged against its
+    own: like with like)."""
     n = len(batch)
     stamps = batch.stamp_ns
     constant = Method(CONSTANT, MethodKind.sanity, True, VelocitySource.zero,
@@ -179,9 +191,8 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
     pos, vel = _per_sequence(batch, sequences, radar)
     methods.append(Method("hold_last_radar", MethodKind.sanity, True, VelocitySource.backward_difference,
                           "median of the radar points, held through empty frames", pos, vel, reads_clusters=False))
-    anchor = reference_only(batch, main_modalities)
-    methods += [m for m in per_frame_forms(anchor, batch, sequences, prior_m, params)
-                if m.name.endswith((f":{CAUSAL}", f":{Post.outlier_fix_and_smoothing.value}"))]
+    for modalities in Modalities:
+        methods += per_frame_forms(reference_only(batch, modalities), batch, sequences, prior_m, params)
     return methods
 
 
@@ -236,99 +247,19 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
 def smoother_methods(name: str, kind: MethodKind, description: str, batch: SampleBatch,
                      sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
                      est: PerFrame | None = None, std_m: np.ndarray | None = None) -> list[Method]:
-    """The offline smoother and the causal tracker over the frames' candidates, with a per-frame
-    estimator's output (and its uncertainty) as one more candidate when `est` is given."""
-    sp = params.smoother
+    """The offline smoother (`score.smoother`) and the causal tracker (`score.tracker`) over the
+    frames' candidates, with a per-frame estimator's output (and its uncertainty) as one more
+    candidate when `est` is given."""
     n = len(batch)
-    out = {form: (np.zeros((n, 3)), np.zeros((n, 3))) for form in ("smoother", "filter")}
+    forms = {SMOOTHER: (params.smoother, False), TRACKER: (params.tracker, True)}
+    out = {form: (np.zeros((n, 3)), np.zeros((n, 3))) for form in forms}
     for idx in sequences.values():
-        own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
-               else None)
-        for form, causal in (("smoother", False), ("filter", True)):
+        for form, (sp, causal) in forms.items():
+            own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
+                   else None)
             result = candidate_track(batch, idx, prior_m, sp, causal, own)
             out[form][0][idx], out[form][1][idx] = result.position_m, result.velocity_mps
-    return [Method(f"{name}:smoother", kind, False, VelocitySource.state,
-                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *out["smoother"]),
-            Method(f"{name}:filter", kind, True, VelocitySource.state,
-                   f"{description}; robust causal filter, gated", *out["filter"])]
-
-
-# --- scoring ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Scores:
-    methods: dict[str, MethodResult]
-    per_sequence: dict[str, dict[str, TrajectoryFigures]]
-    verdict: Verdict
-    coverage: Coverage
-
-
-def _block_frames(stamps_ns: np.ndarray, block_s: float) -> int:
-    dt = np.median(np.diff(stamps_ns)) / 1e9 if len(stamps_ns) > 1 else 0.1
-    return max(1, round(float(block_s / max(dt, 1e-3))))
-
-
-def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams
-          ) -> Scores:
-    """TrajectoryFigures of every method, per flight and pooled, with the block-bootstrap intervals."""
-    truth = batch.target.numpy().astype(np.float64)
-    truth[~batch.gt_valid.numpy()] = np.nan
-    truth_vel = batch.target_velocity.numpy().astype(np.float64)
-    names = list(sequences)
-    boot = params.bootstrap
-    seq_truth = {s: truth[idx] for s, idx in sequences.items()}
-    seq_truth_vel = {s: truth_vel[idx] for s, idx in sequences.items()}
-    blocks = [_block_frames(batch.stamp_ns[sequences[s]], boot.block_s) for s in names]
-    lengths = [int(np.isfinite(seq_truth[s]).all(1).sum()) for s in names]
-    vel_lengths = [int(np.isfinite(seq_truth_vel[s]).all(1).sum()) for s in names]
-    pooled_pos = Resampler(lengths, blocks, boot.replicates, boot.seed)
-    pooled_vel = Resampler(vel_lengths, blocks, boot.replicates, boot.seed + 1)
-    single = {s: (Resampler([lengths[k]], [blocks[k]], boot.replicates, boot.seed + 2 + 2 * k),
-                  Resampler([vel_lengths[k]], [blocks[k]], boot.replicates, boot.seed + 3 + 2 * k))
-              for k, s in enumerate(names)}
-    results: dict[str, MethodResult] = {}
-    per_sequence: dict[str, dict[str, TrajectoryFigures]] = {}
-    for m in methods:
-        pos_err = [errors(m.position_m[sequences[s]], seq_truth[s]) for s in names]
-        vel_err = [errors(m.velocity_mps[sequences[s]], seq_truth_vel[s]) for s in names]
-        pooled = figures(pos_err, vel_err, pooled_pos, pooled_vel, params.track_loss_m)
-        results[m.name] = MethodResult(**mapping.plain(pooled), kind=m.kind,
-                                       causal=m.causal and not m.reads_clusters, estimator_causal=m.causal,
-                                       velocity_source=m.velocity_source.value, description=m.description)
-        per_sequence[m.name] = {s: figures([pos_err[k]], [vel_err[k]], *single[s], params.track_loss_m)
-                                for k, s in enumerate(names)}
-    lidar = batch.lidar_mask.any(1).numpy()
-    radar = batch.radar_mask.any(1).numpy()
-    coverage = Coverage(samples=len(batch), with_ground_truth=int(sum(lengths)),
-                        with_truth_velocity=int(sum(vel_lengths)), with_lidar_points=int(lidar.sum()),
-                        with_radar_points=int(radar.sum()), with_no_points=int((~lidar & ~radar).sum()))
-    return Scores(results, per_sequence, verdict(results), coverage)
-
-
-def beats(a: TrajectoryFigures, b: TrajectoryFigures, velocity: bool = False) -> bool:
-    """`a` beats `b` when the whole 95 % interval of its RMSE lies below `b`'s interval."""
-    if velocity:
-        return a.velocity_rmse_ci95_hi_mps < b.velocity_rmse_ci95_lo_mps
-    return a.position_rmse_ci95_hi_m < b.position_rmse_ci95_lo_m
-
-
-def best(results: dict[str, MethodResult], kind: MethodKind, family: Causality, fallback: str | None = None
-         ) -> str | None:
-    """The method of `kind` in the causal `family` (`MethodResult.in_family`) with the lowest
-    pooled position RMSE; `fallback` when there is none. The one place "best" is decided."""
-    pool = [n for n, r in results.items() if r.kind == kind and r.in_family(family)]
-    return min(pool, key=lambda n: results[n].position_rmse_m) if pool else fallback
-
-
-def verdict(results: dict[str, MethodResult]) -> Verdict:
-    """A method beats the best sanity row only when its whole interval lies below that row's."""
-    sanity = {n: r for n, r in results.items() if r.kind == MethodKind.sanity}
-    others = [n for n, r in results.items() if r.kind != MethodKind.sanity]
-    best_pos = min(sanity, key=lambda n: sanity[n].position_rmse_m)
-    best_vel = min(sanity, key=lambda n: sanity[n].velocity_rmse_mps)
-    beat_pos = [n for n in others if beats(results[n], sanity[best_pos])]
-    beat_vel = [n for n in others if beats(results[n], sanity[best_vel], velocity=True)]
-    return Verdict(best_sanity_position=best_pos, best_sanity_velocity=best_vel, beat_sanity_position=beat_pos,
-                   beat_sanity_velocity=beat_vel, not_beating_sanity_position=[n for n in others if n not in beat_pos],
-                   not_beating_sanity_velocity=[n for n in others if n not in beat_vel])
+    return [Method(f"{name}:{SMOOTHER}", kind, False, VelocitySource.state,
+                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *out[SMOOTHER]),
+            Method(f"{name}:{TRACKER}", kind, True, VelocitySource.state,
+                   f"{description}; robust causal tracker, gated", *out[TRACKER])]

@@ -11,6 +11,7 @@ from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, FormatError
 from pipeline.evaluation.evaluate import (
+    ANCHORS,
     Method,
     PerFrame,
     VelocitySource,
@@ -33,7 +34,6 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
         return wanted is None or wanted.split(":")[0] == estimator
 
     methods: list[Method] = []
-    main_modalities = Modalities.fusion
     for v in variants:
         if isinstance(v.model, TemporalNet):
             if needed(v.name):
@@ -41,8 +41,6 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
             continue
         if not isinstance(v.model, FusionNet):
             continue  # the classifier
-        if v.name == params.main:
-            main_modalities = v.model.config.modalities
         if not needed(v.name):
             continue
         config = v.model.config
@@ -50,15 +48,15 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
         what = f"fusion network {v.name} ({config.modalities.value}, {v.record.train['loss']}), per frame"
         mean, std = predict_distribution(v.model, batch)
         est = PerFrame(v.name, MethodKind.learned, what, mean.astype(np.float64), known,
-                       reads_clusters=config.modalities != Modalities.radar)
+                       reads_clusters=config.modalities != Modalities.radar, anchor=ANCHORS[config.modalities])
         methods += per_frame_forms(est, batch, sequences, prior_m, params)
         if v.name == params.main or std is not None:  # the smoothers: for the main variant and uncertainty heads
             methods += smoother_methods(v.name, MethodKind.learned, what + (" with its predicted std" if std is not None
                                                                       else ""), batch, sequences, prior_m, params,
                                         est, std)
     classical = []
-    if needed("constant") or needed("hold_last_cluster") or needed("hold_last_radar") or needed("reference_only"):
-        classical += sanity_methods(batch, sequences, prior_m, main_modalities, params)
+    if any(needed(n) for n in ("constant", "hold_last_cluster", "hold_last_radar", *ANCHORS.values())):
+        classical += sanity_methods(batch, sequences, prior_m, params)
     if needed("kalman"):
         classical += baseline_methods(batch, sequences, prior_m, params)
     if needed("candidates"):

@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from pipeline.config import ScoreParams
-from pipeline.evaluation.evaluate import CAUSAL, CONSTANT, KALMAN, Post, beats, best
+from pipeline.evaluation.evaluate import CAUSAL, CONSTANT, KALMAN, SMOOTHER, TRACKER, Post
+from pipeline.evaluation.scoring import beats, best
 from pipeline.records import Causality, MethodKind, ScoreSummary
 
 ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2}
@@ -33,6 +34,8 @@ class ReportTables:
     ablations: list[str]  # attention form and modalities
     baseline_check: BaselineCheck
     best_by_family: list[tuple[str, MethodKind, str]]  # (family label, kind, method)
+    whole_flight: list[str]  # the best sanity row of each label and the best of each family
+    training_seeds: list[str]  # a variant and its reruns with other seeds (`<variant>_seed<k>`), form by form
 
 
 def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
@@ -54,4 +57,18 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
                f"{main}:{Post.outlier_fix}"],
         ablations=[f"{v}:{form}" for v in params.ablations for form in (CAUSAL, both)],
         baseline_check=BaselineCheck(CONSTANT, beating, best_beating),
-        best_by_family=families)
+        best_by_family=families,
+        whole_flight=list(dict.fromkeys([*(f.best_sanity_position for f in summary.verdict.by_causality.values()),
+                                         f"{KALMAN}:{CAUSAL}", f"{KALMAN}:rts", *(c for _, _, c in families)])),
+        training_seeds=_seed_rows(m))
+
+
+def _seed_rows(methods: dict) -> list[str]:
+    """`<variant>:<form>` beside `<variant>_seed<k>:<form>` for every variant trained again."""
+    reruns = sorted({n.split(":")[0] for n in methods if "_seed" in n.split(":")[0]})
+    rows = []
+    for rerun in reruns:
+        base = rerun.rsplit("_seed", 1)[0]
+        for form in (SMOOTHER, TRACKER, Post.outlier_fix_and_smoothing, CAUSAL):
+            rows += [n for n in (f"{base}:{form}", f"{rerun}:{form}") if n in methods]
+    return list(dict.fromkeys(rows))

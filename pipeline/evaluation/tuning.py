@@ -1,0 +1,87 @@
+"""The estimators' settings chosen by code on training and validation flights, never the test
+split: a coordinate search over a grid, each setting scored by the pooled position RMSE (against
+the recorded truth) of the classical method it belongs to.
+
+- `smoother.*` by `candidates:smoother` (the offline smoother over the frames' candidates),
+- `tracker.*` by `candidates:tracker` (the causal tracker),
+- `kalman.*` by `kalman:causal` (the LiDAR-only baseline).
+The learned methods' smoothers and trackers use the same settings (`score.smoother`,
+`score.tracker`): they are chosen without a network, so no trained model shapes them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from pipeline import mapping
+from pipeline.config import ScoreParams, TuneParams
+from pipeline.dataset import SampleBatch
+from pipeline.errors import ConfigError
+from pipeline.evaluation.evaluate import CAUSAL, KALMAN, baseline_methods
+from pipeline.evaluation.metrics import errors
+from pipeline.records import TuneCandidate, TuneRecord
+from pipeline.tracking.evidence import candidate_track
+
+SECTIONS = ("smoother", "tracker", "kalman")
+
+
+def _positions(section: str, batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+               params: ScoreParams) -> np.ndarray:
+    if section == "kalman":
+        (causal,) = [m for m in baseline_methods(batch, sequences, prior_m, params) if m.name == f"{KALMAN}:{CAUSAL}"]
+        return causal.position_m
+    out = np.zeros((len(batch), 3))
+    settings = params.smoother if section == "smoother" else params.tracker
+    for idx in sequences.values():
+        out[idx] = candidate_track(batch, idx, prior_m, settings, causal=section == "tracker").position_m
+    return out
+
+
+def _rmse(position_m: np.ndarray, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> float:
+    truth = batch.target.numpy().astype(np.float64)
+    truth[~batch.gt_valid.numpy()] = np.nan
+    err = np.concatenate([errors(position_m[idx], truth[idx]) for idx in sequences.values()])
+    return float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")
+
+
+def with_setting(params: ScoreParams, key: str, value: float) -> ScoreParams:
+    """`params` with `<section>.<field>` set (checked like params.yaml)."""
+    section, _, name = key.partition(".")
+    if section not in SECTIONS or not name:
+        raise ConfigError(f"params tune.grid.{key}: a setting of {', '.join(SECTIONS)} (e.g. smoother.process_noise)")
+    inner = mapping.with_changes(getattr(params, section), f"params tune.grid.{section}", ConfigError, **{name: value})
+    return mapping.with_changes(params, "params score", ConfigError, **{section: inner})
+
+
+def tune(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
+         tuning: TuneParams, on_step: Callable[[], None] | None = None) -> TuneRecord:
+    """Coordinate search: `tuning.passes` times over the grid's settings in order, each set to the
+    value with the lowest RMSE of its method, the others held at their current values."""
+    chosen = params
+    candidates: list[TuneCandidate] = []
+    for round_ in range(tuning.passes):
+        for key, values in tuning.grid.items():
+            section = key.partition(".")[0]
+            scored = []
+            for value in values:
+                trial = with_setting(chosen, key, value)
+                rmse = _rmse(_positions(section, batch, sequences, prior_m, trial), batch, sequences)
+                scored.append((rmse, value))
+                candidates.append(TuneCandidate(parameter=key, value=float(value), round=round_ + 1,
+                                                position_rmse_m=round(rmse, 4)))
+                if on_step:
+                    on_step()
+            best = min(scored, key=lambda s: (not np.isfinite(s[0]), s[0]))[1]  # ties: the first listed
+            chosen = with_setting(chosen, key, best)
+    picked = {key: float(mapping.plain(getattr(chosen, key.partition(".")[0]))[key.partition(".")[2]])
+              for key in tuning.grid}
+    return TuneRecord(chosen=picked, candidates=candidates, flights=list(sequences), splits=list(tuning.splits))
+
+
+def apply(params: ScoreParams, record: TuneRecord) -> ScoreParams:
+    """`params` with the tuned settings of `record`."""
+    for key, value in record.chosen.items():
+        params = with_setting(params, key, value)
+    return params
