@@ -69,7 +69,8 @@ train:
     # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
     # only the anchor's range and elevation (nothing to memorise the training flights by)
     fusion_nll: &fusion_nll {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true,
-                             uncertainty: true, reference_input: range}
+                             uncertainty: true, reference_input: range,
+                             target_within_m: 1.5, selection: median}  # docs/EVALUATION.md: which epoch
     # the headline variant trained again with another seed: how much training alone moves its figures
     fusion_nll_seed1: {<<: *fusion_nll, seed: 1}
     # learned temporal models: a GRU over per-frame encoders centred on the classical track;

@@ -73,6 +73,13 @@ class Loss(StrEnum):
     rmse = "rmse"
 
 
+class Selection(StrEnum):
+    """Which epoch `train` keeps, by its figure on the validation flights."""
+
+    rmse = "rmse"  # the paper's: RMSE over every validation frame with points
+    median = "median"  # the median error over the frames whose points hold the drone (robust to lost frames)
+
+
 class Attention(StrEnum):
     paper = "paper"  # pooled query, one pooled key: softmax is always 1
     token = "token"  # pooled query over the other modality's per-point tokens
@@ -289,6 +296,14 @@ class TrainParams:
     threads: int = 2  # fixed, so results do not depend on the machine's core count
     validation_split: str = "val"  # held-out flights (cluster.splits); the best epoch on them is kept
     augment_yaw: bool = False  # rotate each training sample about the vertical by a random angle
+    # a frame is a training target only when one of the network's own points lies this close to
+    # the truth (a candidate holds the drone); None: every frame with truth and points (the paper)
+    target_within_m: float | None = None
+    selection: Selection = Selection.rmse
+
+    def __post_init__(self) -> None:
+        if self.target_within_m is not None and self.target_within_m <= 0:
+            raise ConfigError("train.target_within_m must be positive (or null: every frame, as the paper)")
 
 
 @dataclass(frozen=True)
@@ -316,7 +331,8 @@ class ClassifierParams:
     train_flights: list[str] = field(default_factory=list)  # sequence names or globs
     test_flights: list[str] = field(default_factory=list)  # scored by `score`
     classes: list[str] = field(default_factory=lambda: ["mavic2", "mavic3", "phantom4", "m300"])
-    # features over +- this many frames (10 s at 10 Hz; how it was chosen: docs/EVALUATION.md)
+    # features over +- this many frames (10 s at 10 Hz): an earlier world's experiment, not tuned by code
+    # (docs/EVALUATION.md)
     window_frames: int = 100
     mid360_min_hits: int = 3  # fewer Mid-360 hits never reach the shards; `train` sets it from theirs
     hidden_size: int = 32

@@ -326,6 +326,7 @@ class EpochRecord(Record):
     epoch: int
     train_loss: float
     val_rmse_m: float
+    val_median_m: float | None = None  # where the variant selects by it (train.selection: median)
 
 
 @dataclass(frozen=True)

@@ -3,11 +3,14 @@ the best validation epoch is kept."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from pipeline.config import FusionConfig, Modalities, TrainParams
+from pipeline.config import FusionConfig, Modalities, Selection, TrainParams
+from pipeline.errors import ConfigError
 from pipeline.learning.train import predict, train, trainable
 from stages.formats.shards import load_split
 
@@ -43,3 +46,43 @@ def test_the_best_validation_epoch_is_kept(small_shards):
     assert trained.best_epoch == 1 + int(np.argmin(rmses))
     err = np.sqrt(((predict(trained.model, held_out) - held_out.target.numpy()) ** 2).sum(1).mean())
     assert err == pytest.approx(min(rmses), abs=1e-5)  # the kept weights are that epoch's
+
+
+def test_targets_within_a_radius_are_the_frames_whose_points_hold_the_drone(small_shards):
+    batch = load_split(small_shards, "train")
+    every = trainable(batch, Modalities.fusion)
+    assert len(every) > 40
+    # the truth of every other frame moved 30 m up, away from all its points: no candidate holds it
+    moved = every[::2]
+    target = batch.target.clone()
+    target[moved] += torch.tensor([0.0, 0.0, 30.0])
+    planted = dataclasses.replace(batch, target=target)
+    held = trainable(planted, Modalities.fusion, within_m=1.5)
+    assert set(held).isdisjoint(moved) and set(held) <= set(every)
+    assert len(held) >= 0.8 * (len(every) - len(moved))  # the close hover's frames hold the drone
+    for i in held:
+        points = torch.cat([batch.lidar[i][batch.lidar_mask[i]], batch.radar[i][batch.radar_mask[i]]])
+        assert torch.linalg.vector_norm(points - batch.target[i], dim=1).min() <= 1.5
+    # the radar-only network reads no LiDAR point, so LiDAR hits alone do not make its frames targets
+    for i in trainable(batch, Modalities.radar, within_m=1.5):
+        points = batch.radar[i][batch.radar_mask[i]]
+        assert torch.linalg.vector_norm(points - batch.target[i], dim=1).min() <= 1.5
+
+
+def test_median_selection_keeps_the_epoch_with_the_lowest_median_error(small_shards):
+    batch = load_split(small_shards, "train")
+    index = trainable(batch, Modalities.fusion)
+    train_part, held_out = batch.select(index[:96]), batch.select(index[96:160])
+    params = TrainParams(epochs=6, selection=Selection.median, target_within_m=2.0)
+    trained = train(train_part, held_out, FusionConfig(width=32, head_hidden=16), params)
+    medians = [c.val_median_m for c in trained.curve]
+    assert all(m is not None for m in medians)
+    assert trained.best_epoch == 1 + int(np.argmin(medians))
+    scored = held_out.select(trainable(held_out, Modalities.fusion, 2.0))
+    err = np.linalg.norm(predict(trained.model, scored) - scored.target.numpy(), axis=1)
+    assert np.median(err) == pytest.approx(min(medians), abs=1e-5)  # over the frames that hold the drone
+
+
+def test_a_target_radius_must_be_positive():
+    with pytest.raises(ConfigError, match="target_within_m"):
+        TrainParams(target_within_m=0.0)

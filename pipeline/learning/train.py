@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from pipeline.config import FusionConfig, Loss, Modalities, TrainParams
+from pipeline.config import FusionConfig, Loss, Modalities, Selection, TrainParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import InputError
 from pipeline.learning import distributed
@@ -20,9 +20,26 @@ from pipeline.learning.model import FusionNet, has_evidence
 from pipeline.records import EpochRecord
 
 
-def trainable(batch: SampleBatch, modalities: Modalities) -> np.ndarray:
-    """Samples with ground truth and at least one point the network of `modalities` reads."""
-    return np.flatnonzero((batch.gt_valid & has_evidence(batch.lidar_mask, batch.radar_mask, modalities)).numpy())
+def nearest_point_m(batch: SampleBatch, modalities: Modalities) -> np.ndarray:
+    """(N,) distance from the truth to the nearest point the network of `modalities` reads (inf
+    without one)."""
+    clouds = [(batch.lidar, batch.lidar_mask)] if modalities != Modalities.radar else []
+    clouds += [(batch.radar, batch.radar_mask)] if modalities != Modalities.lidar else []
+    nearest = torch.full((len(batch),), float("inf"), dtype=torch.float64)
+    for points, mask in clouds:
+        dist = torch.linalg.vector_norm(points.double() - batch.target.double()[:, None, :], dim=-1)
+        nearest = torch.minimum(nearest, torch.where(mask, dist, float("inf")).amin(1))
+    return nearest.numpy()
+
+
+def trainable(batch: SampleBatch, modalities: Modalities, within_m: float | None = None) -> np.ndarray:
+    """Samples with ground truth and at least one point the network of `modalities` reads; with
+    `within_m`, only those where one of those points lies that close to the truth (a candidate
+    holds the drone: elsewhere no network can know where it is)."""
+    keep = (batch.gt_valid & has_evidence(batch.lidar_mask, batch.radar_mask, modalities)).numpy()
+    if within_m is not None:
+        keep &= nearest_point_m(batch, modalities) <= within_m
+    return np.flatnonzero(keep)
 
 
 def trim(lidar: torch.Tensor, lidar_mask: torch.Tensor, radar: torch.Tensor, radar_mask: torch.Tensor,
@@ -98,23 +115,28 @@ def yaw_turns(count: int, generator: torch.Generator, process: ProcessRank = ONE
 
 
 class BestEpoch:
-    """The training curve and the weights of the epoch with the lowest validation RMSE (the
-    last epoch's when there is no validation): early stopping without stopping."""
+    """The training curve and the weights of the epoch with the lowest validation figure (RMSE,
+    or the median error with `Selection.median`; the last epoch's when there is no validation):
+    early stopping without stopping."""
 
     def __init__(self, model: torch.nn.Module, validated: bool,
-                 on_epoch: Callable[[int, float, float], None] | None) -> None:
-        self.model, self.validated, self.on_epoch = model, validated, on_epoch
+                 on_epoch: Callable[[int, float, float], None] | None,
+                 selection: Selection = Selection.rmse) -> None:
+        self.model, self.validated, self.on_epoch, self.selection = model, validated, on_epoch, selection
         self.curve: list[EpochRecord] = []
-        self.best_epoch, self.best_rmse = 0, float("inf")
+        self.best_epoch, self.best_figure = 0, float("inf")
         self.best_state: dict[str, torch.Tensor] | None = None
 
-    def end_epoch(self, train_loss: float, val_rmse: float) -> None:
+    def end_epoch(self, train_loss: float, val_rmse: float, val_median: float | None = None) -> None:
         epoch = len(self.curve) + 1
-        self.curve.append(EpochRecord(epoch=epoch, train_loss=round(train_loss, 6), val_rmse_m=round(val_rmse, 6)))
+        median = None if val_median is None else round(val_median, 6)
+        self.curve.append(EpochRecord(epoch=epoch, train_loss=round(train_loss, 6), val_rmse_m=round(val_rmse, 6),
+                                      val_median_m=median))
         if self.on_epoch:
             self.on_epoch(epoch, train_loss, val_rmse)
-        if not self.validated or val_rmse < self.best_rmse:
-            self.best_epoch, self.best_rmse = epoch, val_rmse
+        figure = val_median if self.selection == Selection.median and val_median is not None else val_rmse
+        if not self.validated or figure < self.best_figure:
+            self.best_epoch, self.best_figure = epoch, figure
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
 
     def finish(self) -> int:
@@ -134,21 +156,18 @@ class TrainingRun(Generic[M]):
 
     model: M  # with the weights of `best_epoch`
     curve: list[EpochRecord]
-    best_epoch: int  # lowest validation RMSE (the last epoch when there is no validation split)
+    best_epoch: int  # lowest validation figure (the last epoch when there is no validation split)
 
 
-def _rmse(model: FusionNet, batch: SampleBatch) -> float:
-    if len(batch) == 0:
-        return float("nan")
-    pred = predict(model, batch)
-    return float(np.sqrt(((pred - batch.target.numpy()) ** 2).sum(1).mean()))
-
-
-def _validation_rmse(model: FusionNet, validation: SampleBatch | None, process: ProcessRank) -> float:
-    """RMSE over the whole validation set, scored by rank 0 and sent to every rank, so that all
-    ranks keep the same epoch (NaN without validation)."""
-    rmse = _rmse(model, validation) if validation is not None and process.is_main else float("nan")
-    return distributed.broadcast_object(rmse, process)
+def _validation_figures(model: FusionNet, validation: SampleBatch | None, process: ProcessRank
+                        ) -> tuple[float, float]:
+    """RMSE and median error over the validation frames, scored by rank 0 and sent to every
+    rank, so that all ranks keep the same epoch (NaN without validation)."""
+    figures = (float("nan"), float("nan"))
+    if validation is not None and len(validation) and process.is_main:
+        squared = ((predict(model, validation) - validation.target.numpy()) ** 2).sum(1)
+        figures = (float(np.sqrt(squared.mean())), float(np.median(np.sqrt(squared))))
+    return distributed.broadcast_object(figures, process)
 
 
 class _Distribution(torch.nn.Module):
@@ -167,7 +186,9 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
           on_epoch: Callable[[int, float, float], None] | None = None, *, process: ProcessRank = ONE_PROCESS
           ) -> TrainingRun[FusionNet]:
     """Adam on the trainable samples of `batch`; after every epoch the RMSE on the held-out
-    validation flights, and the weights of the best epoch are kept (early stopping).
+    validation flights (or their median error: `params.selection`), and the weights of the best
+    epoch are kept (early stopping). With `params.target_within_m` only frames whose points hold
+    the drone are targets.
 
     As one rank of a process group (`process`, the group already started: see
     `distributed.process_group`) each rank steps through its share of every epoch's order and
@@ -179,11 +200,13 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
     torch.use_deterministic_algorithms(True)
     device = distributed.rank_device(params.device, process)
     rng = np.random.default_rng(params.seed)
-    train_idx = rng.permutation(trainable(batch, config.modalities))
+    train_idx = rng.permutation(trainable(batch, config.modalities, params.target_within_m))
     if len(train_idx) == 0:
         raise InputError("no trainable samples (ground truth and points) in the training split; check params "
-                         "cluster.splits and that the training sequences have ground truth")
-    val = validation.select(trainable(validation, config.modalities)) if validation is not None else None
+                         "cluster.splits, train.target_within_m and that the training sequences have ground truth")
+    # the paper's selection scores every validation frame with points; the robust one those that hold the drone
+    val_within_m = params.target_within_m if params.selection == Selection.median else None
+    val = validation.select(trainable(validation, config.modalities, val_within_m)) if validation is not None else None
     model = FusionNet(config).to(device)  # the same seed: the same initial weights on every rank
     net = distributed.data_parallel(_Distribution(model), process, device)
     if process.distributed:
@@ -192,7 +215,7 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
     # shuffles (and turns): seeded alike and drawn alike on every rank, so all see one order
     generator = torch.Generator().manual_seed(params.seed)
     data = batch.select(train_idx)
-    keeper = BestEpoch(model, val is not None, on_epoch if process.is_main else None)
+    keeper = BestEpoch(model, val is not None, on_epoch if process.is_main else None, params.selection)
     for _ in range(params.epochs):
         net.train()
         order = distributed.rank_slice(torch.randperm(len(train_idx), generator=generator), process)
@@ -216,6 +239,7 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
             total += float(loss.detach()) * len(idx)
             count += len(idx)
         loss_sum, samples = distributed.sum_floats((total, float(count)), process)  # over every rank's samples
-        keeper.end_epoch(loss_sum / samples, _validation_rmse(model, val, process))
+        val_rmse, val_median = _validation_figures(model, val, process)
+        keeper.end_epoch(loss_sum / samples, val_rmse, val_median if params.selection == Selection.median else None)
     best_epoch = keeper.finish()
     return TrainingRun(model, keeper.curve, best_epoch)
