@@ -133,8 +133,8 @@ def test_tune_never_reads_a_test_flight(small_shards, tmp_path):
             table = table.set_column(table.schema.get_field_index(f"gt_{axis}_m"), f"gt_{axis}_m",
                                      pa.array(column.to_numpy() + 50.0))
         pq.write_table(table, shard)
-    tuning = TuneParams(splits=["train"], grid={"smoother.process_noise": [4.0, 16.0],
-                                                "kalman.accel_noise_mps2": [1.0, 4.0]})
+    tuning = TuneParams(splits=["train"], passes=1, grid={"smoother.process_noise": [4.0, 16.0],
+                                                         "kalman.accel_noise_mps2": [1.0, 4.0]})
     clean = tune.run(tuning, ScoreParams(), small_shards, tmp_path / "clean" / "score.json", quiet=True)
     dirty = tune.run(tuning, ScoreParams(), poisoned, tmp_path / "dirty" / "score.json", quiet=True)
     assert (tmp_path / "clean" / "score.json").read_bytes() == (tmp_path / "dirty" / "score.json").read_bytes()
