@@ -34,6 +34,9 @@ cluster:
   lidar_pad: 64
   radar_pad: 32
   radar_max_range_m: 80.0
+  # true: past frames only (background map from earlier windows, LSTM filter over track prefixes),
+  # so trackers over the shards are live-capable (`yes`); false: the paper's look-ahead form
+  causal: false
   # split -> drone types or sequence-name globs, first match wins; val = held-out training flight(s);
   # types = the short second-day flights, for the drone-type classifier only
   splits: {types: ['2023-08-25-*'], val: [2023-08-24-13-26-37_mavic3, 2023-08-24-15-20-31_phantom4],

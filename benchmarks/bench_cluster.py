@@ -19,7 +19,7 @@ import torch
 from benchmarks.common import OUT, report
 from pipeline.cluster.background import foreground_mask, static_voxels
 from pipeline.cluster.clusters import cluster_frame
-from pipeline.config import BackgroundParams, FusionConfig, HdbscanParams, Preset, TrainParams
+from pipeline.config import BackgroundParams, FusionConfig, HdbscanParams, Modalities, Preset, TrainParams
 from pipeline.learning.train import train, trainable
 from pipeline.synth.config import preset_config
 from pipeline.synth.world import FlightSim, Source
@@ -110,9 +110,9 @@ def bench_loader_vs_training() -> dict:
 
     data = concat(batches[:16])
     start = time.perf_counter()
-    train(data, FusionConfig(), TrainParams(epochs=2, validation_fraction=0.0))
+    train(data, None, FusionConfig(), TrainParams(epochs=2))
     train_s = time.perf_counter() - start
-    consumed = 2 * len(trainable(data))
+    consumed = 2 * len(trainable(data, Modalities.fusion))
     return {"loader_samples_per_s": round(loaded / load_s), "training_samples_per_s": round(consumed / train_s),
             "ratio": round((loaded / load_s) / (consumed / train_s), 1), "lidar_pad": lidar_pad,
             "batch_writable": bool(sample.lidar.numpy().flags.writeable)}

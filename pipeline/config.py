@@ -225,6 +225,10 @@ class ClusterParams:
     lidar_pad: int = 64
     radar_pad: int = 32
     radar_max_range_m: float = 80.0  # range gate: the radar's far ghosts (100-400 m) never reach a shard
+    # True: every step reads past frames only (the background map from the windows before a
+    # frame's own, the LSTM filter over a track's frames up to each frame), so a tracker over
+    # these shards could run live; False: the paper's (whole-sequence map, whole-block tracks)
+    causal: bool = False
     # split -> drone names or sequence-name globs; unmatched sequences go to "other"
     splits: dict[str, list[str]] = field(default_factory=lambda: {
         "train": ["mavic2", "mavic3", "phantom4"], "test": ["m300"]})

@@ -222,7 +222,7 @@ class ExtractSummary:
 
 @dataclass(frozen=True)
 class FilterMetrics(Record):
-    tracks: int
+    tracks: int  # labelled tracks; with cluster.causal, labelled track frames (each decided as it arrives)
     positives: int
     tp: int
     fp: int
@@ -245,7 +245,7 @@ class SequenceClusterStats(Record):
     frames: int
     points_raw: int
     points_foreground: int
-    static_voxels: int
+    static_voxels: int  # of the map the last frame is cleaned with (cluster.causal: the past windows')
     clusters: int
     clusters_per_frame: float
     frames_with_gt: int

@@ -83,8 +83,9 @@ def cluster_sequence(job: ClusterJob, ticker: Ticker) -> SequenceTracks:
         clusters.append(frame_clusters)
         ticker.tick()
     write_foreground(foreground_file(job.spill_dir, name), table, foreground, [c.labels for c in clusters])
+    static_count = len(static[-1]) if static else 0  # the map the last frame is cleaned with
     result = label_tracks(name, drone, table.column("stamp_ns").to_numpy(), clusters, gt, gt_valid,
-                          sum(len(f) for f in frames), sum(len(f) for f in foreground), len(static), job.params)
+                          sum(len(f) for f in frames), sum(len(f) for f in foreground), static_count, job.params)
     ticker.flush()
     return result
 

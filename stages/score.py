@@ -30,7 +30,7 @@ from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
 from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
-from stages.formats.shards import concat_splits, load_all_splits, split_of_batches
+from stages.formats.shards import concat_splits, load_all_splits, read_manifest, split_of_batches
 from stages.formats.world_truth import read_world_truth, truth_at_frames, truth_file
 from stages.report import render_report
 
@@ -76,7 +76,8 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     sequences = sequences_of(batch)
     methods = trajectory_methods(batch, sequences, prior, variants, params)
     world, world_seed = _world_truth(world_truth_dir, batch, sequences)
-    scores = score(batch, methods, sequences, params, world)
+    clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
+    scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {
         v.name: int(v.record.train["seed"]) for v in variants}
     infos = {v.name: VariantInfo(model=v.record.model, loss=str(v.record.train["loss"]),

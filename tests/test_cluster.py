@@ -6,12 +6,21 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
-from pipeline.cluster.background import foreground_mask, static_voxels
+from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
 from pipeline.cluster.clusters import cluster_features, cluster_frame
-from pipeline.cluster.lstm_filter import drone_probability, train_filter
+from pipeline.cluster.lstm_filter import ClusterLSTM, drone_probability, train_filter
+from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
 from pipeline.cluster.tracks import build_tracks, track_features
-from pipeline.config import BackgroundParams, ClusterFilterParams, HdbscanParams, Preset, TrackParams
+from pipeline.config import (
+    BackgroundParams,
+    ClusterFilterParams,
+    ClusterParams,
+    HdbscanParams,
+    Preset,
+    TrackParams,
+)
 from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
@@ -106,3 +115,46 @@ def test_padding_is_zero_and_reduction_is_deterministic():
 
 
 
+
+
+# --- causal clustering (cluster.causal) -------------------------------------------------------------
+
+def _clustered(frames: list[np.ndarray], stamps: np.ndarray, params: ClusterParams):
+    """Per frame: foreground points, clusters and keep probabilities, as the cluster stage makes them."""
+    static = static_background(frames, params)
+    foreground, clusters = zip(*foreground_clusters(frames, static, params), strict=True)
+    gt = np.zeros((len(frames), 3))
+    seq = label_tracks("s", None, stamps, list(clusters), gt, np.zeros(len(frames), bool), 0, 0, 0, params)
+    torch.manual_seed(0)
+    model = ClusterLSTM(8, 1)  # untrained: any fixed function of the features will do
+    keep = apply_cluster_filter(model, [seq], {"s": "test"}, params).keep_probability["s"]
+    return foreground, keep
+
+
+def test_causal_clustering_never_reads_a_later_frame():
+    """Frames after t replaced by others: with cluster.causal every output up to frame t is the
+    same, bit for bit; the paper's whole-sequence map and whole-block tracks do change."""
+    world = preset_config(Preset.demo, seed=0, duration_s=12.0)
+    sim = FlightSim(world, 3)
+    frames = [f.xyz[f.xyz.any(axis=1)] for f in sim.frames("mid360")]
+    stamps = np.arange(len(frames), dtype=np.int64) * 100_000_000
+    t = 75  # mid-window, mid-block
+    rng = np.random.default_rng(1)
+    other = frames[: t + 1] + [f + rng.normal(0, 2.0, f.shape) for f in frames[t + 1 :]]
+    for causal in (True, False):
+        params = ClusterParams(causal=causal, background=BackgroundParams(window_frames=10))
+        (fg_a, keep_a), (fg_b, keep_b) = _clustered(frames, stamps, params), _clustered(other, stamps, params)
+        same = all(np.array_equal(fg_a[f], fg_b[f]) and np.array_equal(keep_a[f], keep_b[f]) for f in range(t + 1))
+        assert same == causal, f"causal={causal}"
+
+
+def test_the_causal_background_is_learned_from_past_windows_only():
+    wall = np.array([[10.0 + 0.2 * i, 0.0, 1.0] for i in range(50)])  # 10 m: larger than a drone
+    frames = [wall.copy() for _ in range(100)]
+    params = BackgroundParams(window_frames=10, static_min_windows=3)
+    maps = causal_static_voxels(frames, params)
+    assert all(len(m) == 0 for m in maps[:30])  # three windows must pass before anything is static
+    assert all(len(m) > 0 for m in maps[30:])
+    kept = [foreground_mask(f, m, params).sum() for f, m in zip(frames, maps, strict=True)]
+    assert kept[:30] == [50] * 30 and kept[30:] == [0] * 70  # the wall is clutter until the map has it
+    np.testing.assert_array_equal(maps[-1], static_voxels(frames[:90], params))  # the windows before the last

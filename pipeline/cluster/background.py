@@ -9,7 +9,8 @@ of it (real flights hover 13-47 % of the time, the challenge's val/seq1 for all 
 fills its voxels in every window, so a static structure no larger than a drone in every axis
 (`compact_m`, an airframe drifting about its spot) and touching no other is not background: a
 wall, a tree or a roof is larger. Points in a static voxel or its 26 neighbours are removed. A
-height crop drops the ground and a range crop drops far sky noise.
+height crop drops the ground and a range crop drops far sky noise. With `cluster.causal` the map
+is built from past windows only (`causal_static_voxels`).
 """
 
 from __future__ import annotations
@@ -34,14 +35,17 @@ def crop(xyz: np.ndarray, params: BackgroundParams) -> np.ndarray:
     return above & near
 
 
-def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
-    """Sorted keys of static voxels, dilated by one voxel in every direction."""
-    if not frames:
+def _window_keys(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
+    """Per window of `window_frames` frames: the unique keys of its cropped points."""
+    return [np.unique(np.concatenate([voxel_keys(f[crop(f, params)], params.voxel_m)
+                                      for f in frames[w : w + params.window_frames]]))
+            for w in range(0, len(frames), params.window_frames)]
+
+
+def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
+    """Sorted keys of the voxels static over `per_window`, dilated by one voxel in every direction."""
+    if not per_window:
         return np.empty(0, np.int64)
-    windows = range(0, len(frames), params.window_frames)
-    per_window = [np.unique(np.concatenate([voxel_keys(f[crop(f, params)], params.voxel_m)
-                                            for f in frames[w : w + params.window_frames]]))
-                  for w in windows]
     keys, counts = np.unique(np.concatenate(per_window), return_counts=True)
     needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * len(per_window))))
     static = keys[counts >= needed]
@@ -52,6 +56,21 @@ def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndar
     v = v[~_compact_components(v, params.compact_m / params.voxel_m)]
     dilated = (v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)
     return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
+
+
+def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
+    """Sorted keys of the sequence's static voxels (every window of it), dilated by one voxel."""
+    return _static_of(_window_keys(frames, params), params) if frames else np.empty(0, np.int64)
+
+
+def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
+    """Per frame: the static voxels of the windows finished before the frame's own window (the
+    past only, as a live system has it). The first `static_min_windows` windows have none: the
+    background is learned while the recording runs, so early frames keep their clutter."""
+    per_window = _window_keys(frames, params)
+    maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
+            for w in range(len(per_window))]
+    return [maps[f // params.window_frames] for f in range(len(frames))]
 
 
 def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:

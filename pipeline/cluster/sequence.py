@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.cluster.background import foreground_mask, static_voxels
+from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
 from pipeline.cluster.clusters import FrameClusters, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, classification_metrics, drone_probability, train_filter
 from pipeline.cluster.tracks import Track, build_tracks, track_features, track_label
@@ -37,16 +37,22 @@ def split_of(sequence: str, drone: str | None, splits: dict[str, list[str]]) -> 
     return "other"
 
 
-def static_background(frames: list[np.ndarray], params: ClusterParams) -> np.ndarray:
-    """Sorted keys of the sequence's static voxels (none when background removal is off)."""
-    return static_voxels(frames, params.background) if params.background.enabled else np.empty(0, np.int64)
+def static_background(frames: list[np.ndarray], params: ClusterParams) -> list[np.ndarray]:
+    """Per frame, the sorted keys of the static voxels it is cleaned with: the whole sequence's
+    map, or with `params.causal` the map of the windows before the frame's own (none when
+    background removal is off)."""
+    if not params.background.enabled:
+        return [np.empty(0, np.int64)] * len(frames)
+    if params.causal:
+        return causal_static_voxels(frames, params.background)
+    return [static_voxels(frames, params.background)] * len(frames)
 
 
-def foreground_clusters(frames: list[np.ndarray], static: np.ndarray, params: ClusterParams
+def foreground_clusters(frames: list[np.ndarray], static: list[np.ndarray], params: ClusterParams
                         ) -> Iterator[tuple[np.ndarray, FrameClusters]]:
     """Per Mid-360 frame: its foreground points and their HDBSCAN clusters."""
-    for frame in frames:
-        fg = frame[foreground_mask(frame, static, params.background)]
+    for frame, frame_static in zip(frames, static, strict=True):
+        fg = frame[foreground_mask(frame, frame_static, params.background)]
         yield fg, cluster_frame(fg, params.hdbscan)
 
 
@@ -119,24 +125,40 @@ def train_and_score_cluster_filter(sequences: list[SequenceTracks], splits: dict
 def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: dict[str, str],
                          params: ClusterParams) -> ClusterFilterResult:
     """A trained LSTM over every track: per-cluster keep probabilities, and its precision and
-    recall per split on the tracks that have ground-truth labels."""
-    features = {s.name: s.track_features() for s in sequences}
+    recall per split on the tracks that have ground-truth labels. Offline (the paper) a cluster
+    gets its whole track's probability; with `params.causal` the probability of the track's
+    frames up to the cluster's own (each frame decided when it arrives, scored as such)."""
     keep: dict[str, list[np.ndarray]] = {}
     buckets: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     for s in sequences:
-        prob = drone_probability(model, features[s.name])
         per_frame = [np.zeros(len(c), np.float32) for c in s.centroids]
-        for t, p in zip(s.tracks, prob, strict=True):
-            for f, c in zip(t.frames, t.clusters, strict=True):
-                per_frame[f][c] = p
-        keep[s.name] = per_frame
-        labelled = s.track_labels >= 0
         labels, predicted = buckets.setdefault(splits[s.name], ([], []))
-        labels.append(s.track_labels[labelled])
-        predicted.append(prob[labelled] >= params.filter.keep_threshold)
-    metrics = {split: classification_metrics(np.concatenate(labels), np.concatenate(predicted))
+        for t, label, prob in zip(s.tracks, s.track_labels, _track_probabilities(model, s, params.causal),
+                                  strict=True):
+            for f, c, p in zip(t.frames, t.clusters, prob, strict=True):
+                per_frame[f][c] = p
+            if label >= 0:  # offline one decision per track; causal one per frame, as it arrives
+                decisions = prob if params.causal else prob[:1]
+                labels.append(np.full(len(decisions), label))
+                predicted.append(decisions >= params.filter.keep_threshold)
+        keep[s.name] = per_frame
+    metrics = {split: classification_metrics(np.concatenate(labels) if labels else np.zeros(0),
+                                             np.concatenate(predicted) if predicted else np.zeros(0, bool))
                for split, (labels, predicted) in sorted(buckets.items())}
     return ClusterFilterResult(model, keep, metrics)
+
+
+def _track_probabilities(model: ClusterLSTM, seq: SequenceTracks, causal: bool) -> list[np.ndarray]:
+    """Per track, the drone probability at each of its frames: the whole track's at every frame,
+    or (causal) the probability of its prefix ending there."""
+    features = seq.track_features()
+    if not causal:
+        return [np.full(len(f), p, np.float32) for f, p in zip(features, drone_probability(model, features),
+                                                                 strict=True)]
+    prefixes = [f[: k + 1] for f in features for k in range(len(f))]
+    flat = drone_probability(model, prefixes)
+    ends = np.cumsum([len(f) for f in features])
+    return np.split(flat, ends[:-1]) if len(features) else []
 
 
 def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],

@@ -95,9 +95,11 @@ def _with_whole(f: TrajectoryFigures, all_err: list[np.ndarray], first_err: list
 
 
 def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams,
-          world: dict[str, WorldTruth] | None = None) -> Scores:
+          world: dict[str, WorldTruth] | None = None, clusters_causal: bool = False) -> Scores:
     """Figures of every method, per flight and pooled, with two-level bootstrap intervals; with
-    the world's truth (`world`, per test flight) also over every frame of every flight."""
+    the world's truth (`world`, per test flight) also over every frame of every flight. A causal
+    method that reads the kept clusters is live-capable (`yes`) only when the clustering was
+    (`clusters_causal`: the shards of `cluster.causal`), else `estimator`."""
     truth = batch.target.numpy().astype(np.float64)
     truth[~batch.gt_valid.numpy()] = np.nan
     truth_vel = batch.target_velocity.numpy().astype(np.float64)
@@ -132,7 +134,8 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
             singles = {s: TrajectoryFigures(**_with_whole(singles[s], [parts[k][0]], [parts[k][1]], [parts[k][2]],
                                                           all_flights.single[s]))
                        for k, s in enumerate(names)}
-        results[m.name] = MethodResult(**values, kind=m.kind, causal=m.causal and not m.reads_clusters,
+        live = m.causal and (clusters_causal or not m.reads_clusters)
+        results[m.name] = MethodResult(**values, kind=m.kind, causal=live,
                                        estimator_causal=m.causal, velocity_source=m.velocity_source.value,
                                        description=m.description, anchor=m.anchor)
         per_sequence[m.name] = singles

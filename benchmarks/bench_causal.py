@@ -1,0 +1,85 @@
+"""Live budget: ms per frame on one core for what a live system runs each frame.
+
+(a) causal clustering (`cluster.causal`: the background map from past windows, refreshed once
+per window, its share counted per frame; HDBSCAN on the frame's foreground; the LSTM filter on
+every track prefix ending at the frame) against the paper's offline path (one map of the whole
+sequence, whole-block track probabilities) on the same full-density Mid-360 frames, same run;
+(b) the causal tracker over the candidates of the demo's test shards against the offline
+smoother over the same frames (needs `dvc repro` first for data/shards).
+
+    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+import torch
+
+from benchmarks.bench_cluster import frames_full_density
+from benchmarks.common import OUT, report
+from pipeline.cluster.lstm_filter import ClusterLSTM
+from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
+from pipeline.config import ClusterParams, SmootherParams
+from pipeline.dataset import sequences_of, truth_mean
+from pipeline.tracking.evidence import candidate_track
+from stages.formats.shards import load_split
+
+
+def _clustering_ms(frames: list[np.ndarray], params: ClusterParams) -> float:
+    stamps = np.arange(len(frames), dtype=np.int64) * 100_000_000
+    torch.manual_seed(0)
+    model = ClusterLSTM(params.filter.hidden_size, params.filter.num_layers)  # the filter's shape; weights untrained
+    start = time.perf_counter()
+    static = static_background(frames, params)
+    clusters = [c for _fg, c in foreground_clusters(frames, static, params)]
+    seq = label_tracks("s", None, stamps, clusters, np.zeros((len(frames), 3)), np.zeros(len(frames), bool), 0, 0, 0,
+                       params)
+    apply_cluster_filter(model, [seq], {"s": "test"}, params)
+    return (time.perf_counter() - start) / len(frames) * 1e3
+
+
+def bench_clustering(n_frames: int) -> dict:
+    frames, _ = frames_full_density(n_frames)
+    _clustering_ms(frames[:20], ClusterParams())  # imports and first calls out of the timing
+    offline = _clustering_ms(frames, ClusterParams())
+    causal = _clustering_ms(frames, ClusterParams(causal=True))
+    return {"frames": len(frames), "points_per_frame": int(np.mean([len(f) for f in frames])),
+            "offline_ms_per_frame": round(offline, 2), "causal_ms_per_frame": round(causal, 2),
+            "causal_over_offline": round(causal / offline, 2)}
+
+
+def bench_tracker(shards: Path) -> dict:
+    test, train = load_split(shards, "test"), load_split(shards, "train")
+    prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
+    params = SmootherParams()
+    flights = sequences_of(test)
+    times = {}
+    for causal in (False, True):
+        start = time.perf_counter()
+        for idx in flights.values():
+            candidate_track(test, idx, prior, params, causal=causal)
+        times[causal] = (time.perf_counter() - start) / len(test) * 1e3
+    return {"frames": len(test), "flights": len(flights), "offline_smoother_ms_per_frame": round(times[False], 3),
+            "causal_tracker_ms_per_frame": round(times[True], 3),
+            "tracker_over_smoother": round(times[True] / times[False], 2)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    report({"clustering_one_core": bench_clustering(args.frames), "tracker_one_core": bench_tracker(args.shards)},
+           OUT / "bench_causal.json")
+
+
+if __name__ == "__main__":
+    main()
