@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from dataclasses import replace
@@ -9,9 +10,11 @@ from pathlib import Path
 
 import pytest
 
+import stages  # noqa: F401  first: the stages' portable kernels (stages/kernels.py) before numpy and torch load
 from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams, Preset
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
+from stages.kernels import PORTABLE_KERNELS
 
 SYSTEM_PYTHON = "/usr/bin/python3"
 
@@ -27,6 +30,12 @@ def genuine_rosbag_available() -> bool:
     probe = subprocess.run([SYSTEM_PYTHON, "-c", "import rosbag, sensor_msgs.point_cloud2"],
                            capture_output=True, check=False)
     return probe.returncode == 0
+
+
+def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """A child process's environment: this one's without the portable-kernel variables (the
+    child's own `import stages` sets them again, so `extra` can restrict or lift them), plus `extra`."""
+    return {**{k: v for k, v in os.environ.items() if k not in PORTABLE_KERNELS}, **(extra or {})}
 
 
 needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),

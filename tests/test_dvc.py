@@ -11,14 +11,14 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.conftest import RESTRICTED_ISA
+from tests.conftest import RESTRICTED_ISA, child_env
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 
 def _run(args: list[str], cwd: Path, extra_env: dict[str, str] | None = None) -> str:
-    env = {**os.environ, **(extra_env or {})}
+    env = child_env(extra_env)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     env["DVC_NO_ANALYTICS"] = "1"
     result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, check=False)

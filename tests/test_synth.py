@@ -4,7 +4,6 @@ that the world is MMAUD as the real data shows it (known answers, MMAUD.md)."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -22,7 +21,8 @@ from pipeline.synth.flight import Pattern
 from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
 from stages import synth
-from tests.conftest import RESTRICTED_ISA, SYSTEM_PYTHON, needs_rosbag, tiny_world
+from stages.kernels import NATIVE_SWITCH
+from tests.conftest import RESTRICTED_ISA, SYSTEM_PYTHON, child_env, needs_rosbag, tiny_world
 
 
 def test_same_seed_gives_identical_files_and_manifest(tmp_path):
@@ -223,13 +223,14 @@ _NUMPY_CONTROL = ("import hashlib, numpy as np; x = np.linspace(-50, 50, 100001)
 def test_synth_writes_the_same_bytes_under_a_restricted_instruction_set(tmp_path):
     repo = str(Path(__file__).resolve().parents[1])
     runs = {}
-    for name, env in (("native", {}), ("restricted", RESTRICTED_ISA)):
+    # natively: the stages' portable kernels lifted, so numpy dispatches to all this CPU has
+    for name, env in (("native", {NATIVE_SWITCH: "1"}), ("restricted", RESTRICTED_ISA)):
         result = subprocess.run([sys.executable, "-c", _SYNTH_DIGEST, repo, str(tmp_path / name)], check=True,
-                                capture_output=True, text=True, env={**os.environ, **env}, cwd=repo)
+                                capture_output=True, text=True, env=child_env(env), cwd=repo)
         runs[name] = result.stdout
     assert runs["native"] == runs["restricted"] and runs["native"].count(".bag") == 8
     controls = {subprocess.run([sys.executable, "-c", _NUMPY_CONTROL], check=True, capture_output=True, text=True,
-                               env={**os.environ, **env}).stdout for env in ({}, RESTRICTED_ISA)}
+                               env=child_env(env)).stdout for env in ({}, RESTRICTED_ISA)}
     assert len(controls) == 2, "the restriction changes nothing here: the test above would prove nothing"
 
 
