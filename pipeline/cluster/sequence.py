@@ -150,15 +150,23 @@ def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], sp
 
 def _track_probabilities(model: ClusterLSTM, seq: SequenceTracks, causal: bool) -> list[np.ndarray]:
     """Per track, the drone probability at each of its frames: the whole track's at every frame,
-    or (causal) the probability of its prefix ending there."""
+    or (causal) the probability of its prefix ending there. Causal prefixes are scored one frame
+    at a time, as a live system would: a batch holds only the prefixes ending at that frame, so
+    no later frame can change one of them, not even in the last bit (batch sizes do)."""
     features = seq.track_features()
     if not causal:
         return [np.full(len(f), p, np.float32) for f, p in zip(features, drone_probability(model, features),
                                                                  strict=True)]
-    prefixes = [f[: k + 1] for f in features for k in range(len(f))]
-    flat = drone_probability(model, prefixes)
-    ends = np.cumsum([len(f) for f in features])
-    return np.split(flat, ends[:-1]) if len(features) else []
+    out = [np.zeros(len(f), np.float32) for f in features]
+    ending: dict[int, list[tuple[int, int]]] = {}  # frame -> (track, position in it)
+    for t, track in enumerate(seq.tracks):
+        for k, f in enumerate(track.frames):
+            ending.setdefault(f, []).append((t, k))
+    for f in sorted(ending):
+        prob = drone_probability(model, [features[t][: k + 1] for t, k in ending[f]])
+        for (t, k), p in zip(ending[f], prob, strict=True):
+            out[t][k] = p
+    return out
 
 
 def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: list[np.ndarray],
