@@ -72,7 +72,8 @@ def labelled():
     # close hovers, so that enough frames carry a drone cluster to measure rates on
     world = replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0) for f in world.flights))
     bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackParams()
-    return {name: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i, name in ((1, "mavic3"), (3, "m300"))}
+    # flights 0-2: the training split's mavic2, mavic3 and phantom4; flight 3: the test split's m300
+    return {world.flights[i].drone: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i in range(4)}
 
 
 def test_hdbscan_after_background_removal_finds_the_drone(labelled):
@@ -83,7 +84,11 @@ def test_hdbscan_after_background_removal_finds_the_drone(labelled):
 
 
 def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled):
-    seqs, truth, _, _ = labelled["mavic3"]
+    # trained on three drone types, as the cluster stage trains on the training flights; one flight of
+    # one type learns where that drone hovered (the features hold the mean xyz), not what a drone is
+    train = [labelled[drone] for drone in ("mavic2", "mavic3", "phantom4")]
+    seqs = [s for seqs_one, *_ in train for s in seqs_one]
+    truth = np.concatenate([truth_one for _, truth_one, *_ in train])
     model = train_filter(seqs, (truth == Source.drone).astype(int), ClusterFilterParams(epochs=30))
     seqs_t, truth_t, _, _ = labelled["m300"]  # another drone type, as in the paper's split
     kept = drone_probability(model, seqs_t) >= 0.5
