@@ -26,8 +26,9 @@ def transition(dt_s: float) -> np.ndarray:
 
 def process_noise(dt_s: float, accel_noise_mps2: float) -> np.ndarray:
     """Discrete white-acceleration noise of one axis over dt."""
-    q = accel_noise_mps2**2
-    return q * np.array([[dt_s**4 / 4, dt_s**3 / 2], [dt_s**3 / 2, dt_s**2]])
+    q = accel_noise_mps2 * accel_noise_mps2
+    dt2_s2 = dt_s * dt_s  # multiplied, not pow(): libm's pow rounds differently with and without FMA
+    return q * np.array([[dt2_s2 * dt2_s2 / 4, dt2_s2 * dt_s / 2], [dt2_s2 * dt_s / 2, dt2_s2]])
 
 
 def predict(x: np.ndarray, p: np.ndarray, dt_s: float, accel_noise_mps2: float) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,6 @@ evidence are bridged by the motion model.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import factorial
 
 import numpy as np
 
@@ -77,6 +76,14 @@ class Smoothed:
     evidence_frames: int  # frames with at least one measurement used
 
 
+def _taylor_term(dt_s: float, k: int) -> float:
+    """dt^k / k! by multiplication: libm's pow() rounds differently with and without FMA (another CPU)."""
+    term = 1.0
+    for i in range(1, k + 1):
+        term = term * dt_s / i
+    return term
+
+
 class _Model:
     """The motion model: state layout, transition, process noise, measurement rows."""
 
@@ -90,13 +97,13 @@ class _Model:
         phi = np.eye(self.order)
         for i in range(self.order):
             for j in range(i + 1, self.order):
-                phi[i, j] = dt_s ** (j - i) / factorial(j - i)
+                phi[i, j] = _taylor_term(dt_s, j - i)
         return np.kron(phi, np.eye(3))
 
     def process_noise(self, dt_s: float) -> np.ndarray:
         """Discrete white noise on the highest derivative, constant over the step."""
-        g = np.array([dt_s ** (self.order - i) / factorial(self.order - i) for i in range(self.order)])
-        return np.kron(self.noise**2 * np.outer(g, g), np.eye(3))
+        g = np.array([_taylor_term(dt_s, self.order - i) for i in range(self.order)])
+        return np.kron(self.noise * self.noise * np.outer(g, g), np.eye(3))
 
     def steps(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, dim, dim) transitions and process noises into each frame (the first: identity, 0)."""
@@ -111,8 +118,10 @@ class _Model:
         k, d = len(ev.positions_m), len(ev.doppler_mps)
         h = np.zeros((k, 3, self.dim))
         axes = np.arange(3)
-        for order in range(self.order):
-            h[:, axes, 3 * order + axes] = ((-ev.position_age_s) ** order / factorial(order))[:, None]
+        term = np.ones(k)
+        for order in range(self.order):  # (-age)^order / order!, multiplied up (as _taylor_term)
+            h[:, axes, 3 * order + axes] = term[:, None]
+            term = term * -ev.position_age_s / (order + 1)
         h_dop = np.zeros((d, self.dim))
         h_dop[:, 3:6] = ev.doppler_dir
         if self.order > 2:  # v(t - age) = v - age a
@@ -121,10 +130,11 @@ class _Model:
 
     def age_variance(self, age_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Variance the motion model adds to a position / a velocity seen `age_s` ago."""
-        q2 = self.noise**2
+        q2 = self.noise * self.noise
+        age3 = age_s * age_s * age_s  # multiplied, not pow(): the same bits on every CPU
         if self.order == 2:  # white acceleration: velocity random walk
-            return q2 * age_s**3 / 3, q2 * age_s
-        return q2 * age_s**5 / 20, q2 * age_s**3 / 3
+            return q2 * age3 / 3, q2 * age_s
+        return q2 * age3 * age_s * age_s / 20, q2 * age3 / 3
 
     def initial(self, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """At rest at z, diffuse: the first measurement then counts once, in its update."""
