@@ -221,6 +221,7 @@ stages:
       - stages/formats/predictions.py
       - stages/formats/shards.py
       - stages/formats/tuned.py
+      - stages/formats/tum.py
       - stages/formats/world_truth.py
       - stages/kernels.py
       - stages/params.py

@@ -268,6 +268,9 @@ def score(
                                                      help="The world's exact truth `synth` wrote (synthetic "
                                                           "recordings): every method also on every frame.")] = None,
     tuned: TunedOption = None,
+    tum_dir: Annotated[Path | None, typer.Option(help="Also write TUM trajectories here (evo's format): "
+                                                      "SEQUENCE/truth.tum and SEQUENCE/<variant>.<post>.tum "
+                                                      "for every method.")] = None,
     classifier_flights: Annotated[list[str] | None, typer.Option(
         help="Score the drone-type classifier on these flights (names or globs, repeatable; default: params "
              "score.classifier_flights, else its own test flights), e.g. '*' on recordings it never saw.")] = None,
@@ -281,7 +284,8 @@ def score(
     section = _run(lambda: tuned_params(load_section(params, "score", classifier_flights=classifier_flights or None),
                                         tuned))
     summary = _run(lambda: stage.run(section, shards_dir, models_dir, out_dir, metrics_path=metrics,
-                                     report_path=report, plots_dir=plots_dir, world_truth_dir=world_truth))
+                                     report_path=report, plots_dir=plots_dir, world_truth_dir=world_truth,
+                                     tum_dir=tum_dir))
     OUT.print(stage.report_text(summary, section))
 
 

@@ -28,6 +28,7 @@ from stages.formats.models import load_variants
 from stages.formats.predictions import read_query_stamps, write_submission_rows
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import trajectory_file, write_trajectory
+from stages.formats.tum import TUM_SUFFIX, write_tum
 
 
 def run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *,
@@ -59,6 +60,7 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
                          batch.radar_mask[idx].any(1).numpy(), typed_flight.drone_type if typed_flight else None,
                          typed_flight.frame_types() if typed_flight else None,
                          typed_flight.result.frame_probabilities.max(axis=1) if typed_flight else None)
+        write_tum(trajectory_file(out_dir, name).with_suffix(TUM_SUFFIX), stamps, method.position_m[idx])
         if queries is None or name in queries:
             at = queries[name] if queries is not None else stamps
             position = np.stack([np.interp(at, stamps, method.position_m[idx][:, a]) for a in range(3)], axis=1)

@@ -31,19 +31,21 @@ from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_a
 from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
 from stages.formats.shards import concat_splits, load_all_splits, read_manifest, split_of_batches
+from stages.formats.tum import TRUTH_NAME, method_file, write_tum
 from stages.formats.world_truth import read_world_truth, truth_at_frames, truth_file
 from stages.report import render_report
 
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
-        report_path: Path | None = None, plots_dir: Path | None = None, world_truth_dir: Path | None = None
-        ) -> ScoreSummary:
+        report_path: Path | None = None, plots_dir: Path | None = None, world_truth_dir: Path | None = None,
+        tum_dir: Path | None = None) -> ScoreSummary:
     """Holds `out_dir` for the whole run: a second run into it is a BusyError. With
     `world_truth_dir` (synthetic recordings: what `synth` wrote beside them) every method is also
-    scored on every frame of every test flight."""
+    scored on every frame of every test flight; with `tum_dir` every method's track and the
+    recorded truth of every test flight are written as TUM files (for evo)."""
     with output_lock(out_dir, "score"), disk_full_as_error(out_dir):
         return _run(params, shards_dir, models_dir, out_dir, metrics_path=metrics_path, report_path=report_path,
-                    plots_dir=plots_dir, world_truth_dir=world_truth_dir)
+                    plots_dir=plots_dir, world_truth_dir=world_truth_dir, tum_dir=tum_dir)
 
 
 def _world_truth(world_truth_dir: Path | None, batch: SampleBatch, sequences: dict[str, np.ndarray]
@@ -65,7 +67,8 @@ def _world_truth(world_truth_dir: Path | None, batch: SampleBatch, sequences: di
 
 
 def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None,
-         report_path: Path | None, plots_dir: Path | None, world_truth_dir: Path | None) -> ScoreSummary:
+         report_path: Path | None, plots_dir: Path | None, world_truth_dir: Path | None,
+         tum_dir: Path | None) -> ScoreSummary:
     variants = load_variants(models_dir)
     if params.main not in [v.name for v in variants]:
         raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "
@@ -96,12 +99,25 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     write_predictions(out_dir / PREDICTIONS_FILE, batch, {m.name: (m.position_m, m.velocity_mps) for m in methods})
     write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.outlier_fix_and_smoothing}"]
                      .position_m, sequences, classes)
+    if tum_dir is not None:
+        _write_tum(tum_dir, batch, sequences, methods)
     if metrics_path:
         write_json(metrics_path, summary)
     if report_path:
         write_bytes_atomic(report_path, report_text(summary, params).encode())
     _plots(batch, sequences, by_name, summary, plots_dir or out_dir / PLOTS_DIR)
     return summary
+
+
+def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarray], methods: list[Method]) -> None:
+    """Per test flight: the recorded truth (its frames with ground truth: what score's position
+    RMSE is over) and every method's track at every frame."""
+    truth = batch.target.numpy().astype(np.float64)
+    truth[~batch.gt_valid.numpy()] = np.nan
+    for name, idx in sequences.items():
+        write_tum(method_file(tum_dir, name, TRUTH_NAME), batch.stamp_ns[idx], truth[idx])
+        for m in methods:
+            write_tum(method_file(tum_dir, name, m.name), batch.stamp_ns[idx], m.position_m[idx])
 
 
 def report_text(summary: ScoreSummary, params: ScoreParams) -> str:

@@ -35,6 +35,7 @@ from stages import train as train_stage
 from stages.formats.models import load_variants
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import read_trajectory, trajectory_file
+from stages.formats.tum import TRUTH_NAME, TUM_SUFFIX, method_file, read_tum
 
 METHOD = "fusion_nll:smoother"
 TINY = {"epochs": 2, "width": 32, "head_hidden": 16, "variants": {
@@ -79,6 +80,44 @@ def test_a_flight_without_ground_truth_gets_the_trajectory_score_gives_it(small_
     csv_rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert csv_rows[0] == ["Sequence", "Timestamp", "Position", "Classification"] and len(csv_rows) == len(rows) + 1
     assert (tmp_path / "out" / "plots" / f"{name}-trajectory.png").read_bytes()[:4] == b"\x89PNG"
+    tum_stamps, tum_position = read_tum(trajectory_file(tmp_path / "out", name).with_suffix(TUM_SUFFIX))
+    assert tum_stamps.tolist() == reference.stamp_ns[rows].tolist()  # every frame, the ns exactly
+    np.testing.assert_array_equal(tum_position, position)  # the Parquet's float64, bit for bit
+
+
+def _evo_ape_rmse(reference: Path, estimate: Path) -> float:
+    """evo's APE, translation part, no alignment: what `evo_ape tum REF EST` prints as rmse."""
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    ref, est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(reference)),
+                                           file_interface.read_tum_trajectory_file(str(estimate)), max_diff=1e-3)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse))
+
+
+def test_evo_scores_the_tum_files_of_score_as_score_does(small_shards, tiny_models, tmp_path):
+    """`score --tum-dir`: evo's APE on a test flight's truth and a method's track equals the
+    position RMSE score computes over the same frames (score.json's figure within its rounding)."""
+    import pyarrow.parquet as pq
+
+    params = ScoreParams(classifier_flights=["*"])  # the tiny classifier trained on every flight
+    summary = score_stage.run(params, small_shards, tiny_models, tmp_path / "score", tum_dir=tmp_path / "tum")
+    predictions = pq.read_table(tmp_path / "score" / "predictions.parquet")
+    (flight,) = summary.test_sequences
+    rows = np.flatnonzero((predictions.column("sequence").to_numpy(zero_copy_only=False) == flight)
+                          & predictions.column("gt_valid").to_numpy(zero_copy_only=False))
+    truth = np.stack([predictions.column(f"gt_{a}_m").to_numpy()[rows] for a in "xyz"], axis=1)
+    checked = ["constant", "kalman:rts", "candidates:tracker", f"{METHOD.split(':')[0]}:both", METHOD]
+    for method in checked:
+        track = np.stack([predictions.column(f"{method}.{a}_m").to_numpy()[rows] for a in "xyz"], axis=1)
+        own = float(np.sqrt(np.mean(np.sum((track - truth) ** 2, axis=1))))
+        evo = _evo_ape_rmse(method_file(tmp_path / "tum", flight, TRUTH_NAME), method_file(tmp_path / "tum", flight,
+                                                                                           method))
+        assert abs(evo - own) <= 1e-6, method
+        assert abs(evo - summary.per_sequence[method][flight].position_rmse_m) <= 5e-5 + 1e-9, method
+    assert len(list((tmp_path / "tum" / flight).glob("*.tum"))) == len(summary.methods) + 1  # + the truth
 
 
 def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_classes(small_shards, tiny_models,
