@@ -563,6 +563,17 @@ class PredictSummary(Record):
                 for name, f in self.flights.items()]
 
 
+@dataclass(frozen=True)
+class ViewSummary(Record):
+    sequence: str
+    frames: int
+    messages: dict[str, int]  # per topic
+
+    def lines(self) -> list[str]:
+        return [f"{self.sequence}: {self.frames} frames, {sum(self.messages.values())} messages on "
+                f"{len(self.messages)} topics"]
+
+
 # --- info -------------------------------------------------------------------------------------
 
 

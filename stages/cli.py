@@ -290,6 +290,24 @@ def score(
 
 
 @app.command()
+def view(
+    shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
+    out_path: Annotated[Path, typer.Argument(help="The MCAP to write (open it in Foxglove).")],
+    sequence: Annotated[str, typer.Option(help="The flight (a sequence name of the shards).")],
+    predictions: Annotated[Path | None, typer.Option(exists=True, dir_okay=False,
+                                                     help="score's predictions.parquet or a predict "
+                                                          "trajectory: its tracks too.")] = None,
+    method: Annotated[list[str] | None, typer.Option(help="Only these methods of --predictions (repeatable; "
+                                                          "default: every one).")] = None,
+) -> None:
+    """One flight as each step saw it, for Foxglove: the points, the kept clusters with their LSTM
+    scores, the truth and the tracks, in the rig frame, stamped."""
+    from stages import view as stage
+
+    _print(_run(lambda: stage.run(shards_dir, out_path, sequence, predictions, method or None)))
+
+
+@app.command()
 def predict(
     shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
     models_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="One sub-directory per variant.")],

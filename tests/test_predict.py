@@ -118,6 +118,50 @@ def test_evo_scores_the_tum_files_of_score_as_score_does(small_shards, tiny_mode
         assert abs(evo - own) <= 1e-6, method
         assert abs(evo - summary.per_sequence[method][flight].position_rmse_m) <= 5e-5 + 1e-9, method
     assert len(list((tmp_path / "tum" / flight).glob("*.tum"))) == len(summary.methods) + 1  # + the truth
+    _view_reads_back(small_shards, tmp_path / "score" / "predictions.parquet", flight, tmp_path)
+
+
+def _view_reads_back(shards: Path, predictions: Path, flight: str, tmp_path: Path) -> None:
+    """`view`'s MCAP read back with the mcap library and the file's own protobuf schemas: every
+    topic, one message per frame, a frame's points, clusters, truth and track as the shards hold them."""
+    import base64
+
+    import pyarrow.parquet as pq
+
+    from stages import view
+    from stages.formats.flight_mcap import read_flight_mcap
+
+    methods = ["kalman:rts", METHOD]
+    summary = view.run(shards, tmp_path / "flight.mcap", flight, predictions, methods)
+    got = read_flight_mcap(tmp_path / "flight.mcap")
+    topics = ["/lidar/avia", "/lidar/mid360_kept", "/radar", "/clusters", "/truth", *(f"/track/{m}" for m in methods)]
+    assert sorted(got) == sorted(topics) and summary.messages == {t: summary.frames for t in topics}
+    batch = load_all(shards)
+    idx = sequences_of(batch)[flight]
+    assert [t for t, _ in got["/radar"]] == batch.stamp_ns[idx].tolist()
+    full = (batch.cluster_count.numpy() > 0) & batch.gt_valid.numpy() & batch.radar_mask.numpy().any(1)
+    k = int(np.argmax(full[idx]))  # a frame with clusters, truth and radar points
+    i = idx[k]
+    assert full[i]
+    radar = got["/radar"][k][1]
+    names = [f["name"] for f in radar["fields"]]
+    assert names[:5] == ["x", "y", "z", "age_s", "doppler_mps"] and radar["frameId"] == "rig"
+    packed = np.frombuffer(base64.b64decode(radar["data"]), dtype=[(n, "<f4") for n in names[:5]] +
+                           [(n, "u1") for n in names[5:]])
+    n_radar = int(batch.radar_mask[i].sum())
+    np.testing.assert_array_equal(np.stack([packed[a] for a in "xyz"], axis=1), batch.radar[i, :n_radar].numpy())
+    np.testing.assert_array_equal(packed["age_s"], batch.radar_age_s[i, :n_radar].numpy())
+    entities = got["/clusters"][k][1]["entities"][0]
+    probabilities = [float(t["text"].split()[-1]) for t in entities["texts"]]
+    np.testing.assert_allclose(probabilities, batch.clusters[i, : int(batch.cluster_count[i]), 3].numpy(), atol=5e-3)
+    truth = got["/truth"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
+    np.testing.assert_allclose([truth[a] for a in "xyz"], batch.target[i].numpy(), atol=1e-6)
+    table = pq.read_table(predictions)
+    row = np.flatnonzero((table.column("sequence").to_numpy(zero_copy_only=False) == flight)
+                         & (table.column("stamp_ns").to_numpy() == batch.stamp_ns[i]))[0]
+    track = got["/track/kalman:rts"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
+    expected = [table.column(f"kalman:rts.{a}_m")[row].as_py() for a in "xyz"]
+    np.testing.assert_allclose([track[a] for a in "xyz"], expected, atol=1e-9)
 
 
 def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_classes(small_shards, tiny_models,
