@@ -240,6 +240,31 @@ stages:
       - metrics/score.json:
           cache: false
 
+  report:
+    cmd: mmaud-pipe report metrics/score.json metrics/score.md data/score/predictions.parquet metrics/score.html
+    deps:
+      - metrics/score.json
+      - metrics/score.md
+      - data/score
+      - pipeline/config.py
+      - pipeline/dataset.py
+      - pipeline/errors.py
+      - pipeline/evaluation
+      - pipeline/learning/model.py
+      - pipeline/mapping.py
+      - pipeline/records.py
+      - pipeline/schema.py
+      - pipeline/tracking
+      - stages/__init__.py
+      - stages/cli.py
+      - stages/formats/atomic.py
+      - stages/formats/predictions.py
+      - stages/formats/score_page.py
+      - stages/html_report.py
+      - stages/kernels.py
+    outs:
+      - metrics/score.html
+
 plots:
   - training curves:
       template: linear

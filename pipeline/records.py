@@ -574,6 +574,18 @@ class ViewSummary(Record):
                 f"{len(self.messages)} topics"]
 
 
+@dataclass(frozen=True)
+class PageSummary(Record):
+    path: str
+    flights: int
+    methods_plotted: list[str]
+    size_bytes: int
+
+    def lines(self) -> list[str]:
+        return [f"{self.path}: {self.flights} flights, plotted {', '.join(self.methods_plotted)} "
+                f"({self.size_bytes / 1e6:.1f} MB, self-contained)"]
+
+
 # --- info -------------------------------------------------------------------------------------
 
 

@@ -290,6 +290,21 @@ def score(
 
 
 @app.command()
+def report(
+    metrics: Annotated[Path, typer.Argument(help="score's --metrics JSON (e.g. metrics/score.json).")],
+    markdown: Annotated[Path, typer.Argument(help="score's --report Markdown (e.g. metrics/score.md).")],
+    predictions: Annotated[Path, typer.Argument(exists=True, dir_okay=False,
+                                                help="score's OUT_DIR/predictions.parquet.")],
+    out_path: Annotated[Path, typer.Argument(help="The page to write (e.g. metrics/score.html).")],
+) -> None:
+    """score's report as one self-contained HTML page: the verdict and tables, and per test flight
+    interactive 3-D trajectories and errors over time (plotly; the `[view]` extra)."""
+    from stages import html_report as stage
+
+    _print(_run(lambda: stage.run(metrics, markdown, predictions, out_path)))
+
+
+@app.command()
 def view(
     shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
     out_path: Annotated[Path, typer.Argument(help="The MCAP to write (open it in Foxglove).")],

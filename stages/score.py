@@ -20,11 +20,11 @@ from pipeline.errors import InputError
 from pipeline.evaluation.classification import classifier_test_flights, score_classification
 from pipeline.evaluation.evaluate import Method, Post
 from pipeline.evaluation.methods import training_prior, trajectory_methods
-from pipeline.evaluation.scoring import WorldTruth, best, score
-from pipeline.evaluation.tables import report_tables
+from pipeline.evaluation.scoring import WorldTruth, score
+from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
-from pipeline.records import Causality, ClassificationScores, MethodKind, ScoreSummary, VariantInfo
+from pipeline.records import ClassificationScores, ScoreSummary, VariantInfo
 from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
@@ -142,18 +142,13 @@ def _classification(classifier: TrainedVariant, everything: SampleBatch, traject
 
 def _plots(batch: SampleBatch, sequences: dict[str, np.ndarray], methods: dict[str, Method], summary: ScoreSummary,
            plot_dir: Path) -> None:
-    """Per flight: the truth and the best sanity row, the paper's fusion, the best offline
-    baseline, the best offline and causal learned methods; their errors over time."""
-    families = ((MethodKind.baseline, Causality.offline), (MethodKind.learned, Causality.offline),
-                (MethodKind.learned, Causality.estimator))
-    fallback = summary.verdict.best_sanity_position
-    shown = [fallback, f"{summary.main}:{Post.outlier_fix_and_smoothing}",
-             *(best(summary.methods, kind, family, fallback) for kind, family in families)]
+    """Per flight: the truth and the plotted methods (`plotted_methods`); their errors over time."""
+    shown = plotted_methods(summary)
     truth = batch.target.numpy().astype(np.float64)
     valid = batch.gt_valid.numpy()
     for name, idx in sequences.items():
         t_s = (batch.stamp_ns[idx] - batch.stamp_ns[idx][0]) / 1e9
-        tracks = {m: methods[m].position_m[idx] for m in dict.fromkeys(shown) if m in methods}
+        tracks = {m: methods[m].position_m[idx] for m in shown if m in methods}
         write_bytes_atomic(plot_dir / TRAJECTORY_PLOT.format(sequence=name),
                            plots.trajectories(t_s, truth[idx], valid[idx], tracks, name))
         errors = {m: np.linalg.norm(p - truth[idx], axis=1) for m, p in tracks.items()}

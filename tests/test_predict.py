@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import csv
+import html
+import json
+import re
 import shutil
-from dataclasses import replace
+import subprocess
+from dataclasses import dataclass, replace
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +32,7 @@ from pipeline.evaluation.classification import classifier_test_flights, score_cl
 from pipeline.evaluation.methods import training_prior, trajectory_methods
 from pipeline.learning.classify import flight_drones
 from pipeline.learning.variant import classifier_params, classify
+from pipeline.records import ScoreSummary
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
 from stages import cluster, extract, predict, synth
@@ -97,13 +103,30 @@ def _evo_ape_rmse(reference: Path, estimate: Path) -> float:
     return float(ape.get_statistic(metrics.StatisticsType.rmse))
 
 
-def test_evo_scores_the_tum_files_of_score_as_score_does(small_shards, tiny_models, tmp_path):
+@dataclass(frozen=True)
+class Scored:
+    summary: ScoreSummary
+    out: Path  # score's OUT_DIR
+    tum: Path
+    metrics: Path
+    report: Path
+
+
+@pytest.fixture(scope="module")
+def scored(small_shards, tiny_models, tmp_path_factory) -> Scored:
+    root = tmp_path_factory.mktemp("scored")
+    params = ScoreParams(classifier_flights=["*"])  # the tiny classifier trained on every flight
+    summary = score_stage.run(params, small_shards, tiny_models, root / "score", tum_dir=root / "tum",
+                              metrics_path=root / "score.json", report_path=root / "score.md")
+    return Scored(summary, root / "score", root / "tum", root / "score.json", root / "score.md")
+
+
+def test_evo_scores_the_tum_files_of_score_as_score_does(scored):
     """`score --tum-dir`: evo's APE on a test flight's truth and a method's track equals the
     position RMSE score computes over the same frames (score.json's figure within its rounding)."""
     import pyarrow.parquet as pq
 
-    params = ScoreParams(classifier_flights=["*"])  # the tiny classifier trained on every flight
-    summary = score_stage.run(params, small_shards, tiny_models, tmp_path / "score", tum_dir=tmp_path / "tum")
+    summary, tmp_path = scored.summary, scored.out.parent
     predictions = pq.read_table(tmp_path / "score" / "predictions.parquet")
     (flight,) = summary.test_sequences
     rows = np.flatnonzero((predictions.column("sequence").to_numpy(zero_copy_only=False) == flight)
@@ -118,10 +141,9 @@ def test_evo_scores_the_tum_files_of_score_as_score_does(small_shards, tiny_mode
         assert abs(evo - own) <= 1e-6, method
         assert abs(evo - summary.per_sequence[method][flight].position_rmse_m) <= 5e-5 + 1e-9, method
     assert len(list((tmp_path / "tum" / flight).glob("*.tum"))) == len(summary.methods) + 1  # + the truth
-    _view_reads_back(small_shards, tmp_path / "score" / "predictions.parquet", flight, tmp_path)
 
 
-def _view_reads_back(shards: Path, predictions: Path, flight: str, tmp_path: Path) -> None:
+def test_view_writes_a_flight_foxglove_reads_as_the_shards_hold_it(small_shards, scored, tmp_path):
     """`view`'s MCAP read back with the mcap library and the file's own protobuf schemas: every
     topic, one message per frame, a frame's points, clusters, truth and track as the shards hold them."""
     import base64
@@ -130,6 +152,9 @@ def _view_reads_back(shards: Path, predictions: Path, flight: str, tmp_path: Pat
 
     from stages import view
     from stages.formats.flight_mcap import read_flight_mcap
+
+    shards, predictions = small_shards, scored.out / "predictions.parquet"
+    (flight,) = scored.summary.test_sequences
 
     methods = ["kalman:rts", METHOD]
     summary = view.run(shards, tmp_path / "flight.mcap", flight, predictions, methods)
@@ -228,3 +253,92 @@ def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights
     everything, _ = score_stage._classification(classifier, batch, {}, ScoreParams(classifier_flights=["*"]))
     assert sorted(everything.test_flights) == sorted(set(batch.sequence.tolist()))
     assert classifier_params(classifier.record).mid360_min_hits == HdbscanParams().min_cluster_size
+
+
+class _Tables(HTMLParser):
+    """Every <table> of a page as rows of cell texts."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: list[list[list[str]]] = []
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        if tag == "table":
+            self.tables.append([])
+        elif tag == "tr" and self.tables:
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._cell is not None:
+            self.tables[-1][-1].append("".join(self._cell).strip())
+            self._cell = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+# collects what the page's scripts report as errors, and writes them into the DOM once it has loaded
+ERROR_PROBE = """<script>
+window.__errors = [];
+window.addEventListener("error", e => window.__errors.push(String(e.message)));
+window.addEventListener("unhandledrejection", e => window.__errors.push(String(e.reason)));
+const __consoleError = console.error;
+console.error = (...args) => { window.__errors.push(args.join(" ")); __consoleError(...args); };
+window.addEventListener("load", () => setTimeout(() => {
+  const out = document.createElement("pre"); out.id = "console-errors";
+  out.textContent = JSON.stringify(window.__errors); document.body.appendChild(out);
+}, 2000));
+</script>"""
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _chromium(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+                           "--enable-unsafe-swiftshader", "--enable-logging=stderr", "--v=0",
+                           "--virtual-time-budget=15000", "--window-size=1400,2400", *args],
+                          capture_output=True, text=True, timeout=120, check=True)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium not installed (scripts/setup.sh installs it as root)")
+def test_the_html_report_loads_in_a_browser_with_its_plots_and_score_json_numbers(scored, tmp_path):
+    """metrics/score.html in headless Chromium: no script error, a rendered plot per figure, a
+    screenshot that is not blank, nothing fetched from the network, and the every-method table's
+    numbers equal to score.json's."""
+    from PIL import Image
+
+    from stages import html_report
+
+    page = tmp_path / "score.html"
+    html_report.run(scored.metrics, scored.report, scored.out / "predictions.parquet", page)
+    text = page.read_text()
+    assert not re.search(r"<(script|link|img)[^>]+(src|href)=\"?https?:", text)  # self-contained
+    probed = tmp_path / "probed.html"
+    probed.write_text(text.replace("<head>", "<head>" + ERROR_PROBE, 1))
+    run = _chromium("--dump-dom", probed.as_uri())
+    dom = run.stdout
+    errors = re.search(r'<pre id="console-errors">(.*?)</pre>', dom, re.S)
+    assert errors is not None and json.loads(html.unescape(errors.group(1))) == []
+    assert "Uncaught" not in run.stderr
+    flights = scored.summary.test_sequences
+    for k in range(len(flights)):  # plotly drew both figures of every flight (the 3-D one with WebGL)
+        for kind in ("trajectory", "error"):
+            figure = re.search(rf'<div id="{kind}-{k}".*?</div></div></div>', dom, re.S)
+            assert figure is not None and 'class="main-svg"' in figure.group(0), (kind, k)
+    assert dom.count("<canvas") >= len(flights)
+    parser = _Tables()
+    parser.feed(dom)
+    every = next(t for t in parser.tables if t[0][:4] == ["method", "kind", "causal", "position RMSE m [95 % CI]"])
+    methods = scored.summary.methods
+    assert {row[0] for row in every[1:]} == set(methods)
+    for name, _kind, _causal, rmse, median, *_ in every[1:]:
+        r = methods[name]
+        assert rmse == f"{r.position_rmse_m:.2f} [{r.position_rmse_ci95_lo_m:.2f}, {r.position_rmse_ci95_hi_m:.2f}]"
+        assert median == f"{r.position_median_m:.2f}"
+    shot = tmp_path / "page.png"
+    _chromium(f"--screenshot={shot}", page.as_uri())
+    image = Image.open(shot).convert("RGB")
+    assert len(image.getcolors(maxcolors=1 << 20) or []) > 200  # text, tables and plot colours, not a blank page

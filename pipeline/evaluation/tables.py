@@ -63,6 +63,17 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
         training_seeds=_seed_rows(m))
 
 
+def plotted_methods(summary: ScoreSummary) -> list[str]:
+    """The per-flight plots' methods (PNG and HTML): the best sanity row, the paper's fusion, the
+    best offline baseline, the best offline and the best causal-estimator learned methods."""
+    fallback = summary.verdict.best_sanity_position
+    families = ((MethodKind.baseline, Causality.offline), (MethodKind.learned, Causality.offline),
+                (MethodKind.learned, Causality.estimator))
+    shown = [fallback, f"{summary.main}:{Post.outlier_fix_and_smoothing}",
+             *(best(summary.methods, kind, family, fallback) for kind, family in families)]
+    return [m for m in dict.fromkeys(shown) if m is not None and m in summary.methods]
+
+
 def _seed_rows(methods: dict) -> list[str]:
     """`<variant>:<form>` beside `<variant>_seed<k>:<form>` for every variant trained again."""
     reruns = sorted({n.split(":")[0] for n in methods if "_seed" in n.split(":")[0]})

@@ -163,7 +163,7 @@ def _palette(k: int) -> tuple[float, float, float]:
 
 def read_flight_mcap(path: Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
     """topic -> [(log time ns, the message as a dict)], decoded with the file's own protobuf schemas."""
-    from google.protobuf import (  # type: ignore[import-untyped]  # no stubs shipped
+    from google.protobuf import (
         descriptor_pb2,
         descriptor_pool,
         json_format,

@@ -11,6 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.dataset import SampleBatch
+from pipeline.errors import FormatError
 from stages.formats.atomic import atomic_path, write_bytes_atomic
 
 
@@ -28,6 +29,18 @@ def write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, tuple[np
             cols[f"{method}.v{axis}_mps"] = pa.array(vel[:, a])
     with atomic_path(path) as tmp:
         pq.write_table(pa.table(cols), tmp, compression="zstd")
+
+
+def read_predictions(path: Path) -> pa.Table:
+    """score's predictions.parquet (FormatError naming the file when it is not one)."""
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as err:
+        raise FormatError(f"{path}: not a readable predictions file ({err}); rerun `mmaud-pipe score`") from err
+    lacking = [c for c in ("sequence", "stamp_ns", "gt_valid", "gt_x_m") if c not in table.column_names]
+    if lacking:
+        raise FormatError(f"{path}: no column {lacking[0]!r}: not score's predictions.parquet")
+    return table
 
 
 def write_submission(path: Path, batch: SampleBatch, positions: np.ndarray, sequences: dict[str, np.ndarray],

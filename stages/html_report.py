@@ -1,0 +1,46 @@
+"""report: metrics/score.html from what score wrote (score.json, score.md, predictions.parquet)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.evaluation.tables import plotted_methods
+from pipeline.records import PageSummary, ScoreSummary
+from stages.formats.predictions import read_predictions
+from stages.formats.score_page import FlightPlot, write_page
+
+
+def run(metrics_path: Path, report_path: Path, predictions_path: Path, out_path: Path) -> PageSummary:
+    for path, stage in ((metrics_path, "--metrics"), (report_path, "--report")):
+        if not path.is_file():
+            raise InputError(f"{path}: not found; run `mmaud-pipe score` with {stage} {path} first")
+    summary = ScoreSummary.from_json(metrics_path.read_text(), str(metrics_path))
+    table = read_predictions(predictions_path)
+    shown = plotted_methods(summary)
+    missing = [m for m in shown if f"{m}.x_m" not in table.column_names]
+    if missing:
+        raise InputError(f"{predictions_path}: no track of {missing[0]!r}, which {metrics_path} scores; "
+                         "the two come from different score runs: rerun `mmaud-pipe score`")
+    sequence = np.asarray(table.column("sequence").to_pylist(), dtype=object)
+    stamps = table.column("stamp_ns").to_numpy()
+    valid = table.column("gt_valid").to_numpy(zero_copy_only=False)
+
+    def xyz(prefix: str, rows: np.ndarray) -> np.ndarray:
+        return np.stack([table.column(f"{prefix}{a}_m").to_numpy()[rows] for a in "xyz"], axis=1)
+
+    flights = []
+    for name in summary.test_sequences:
+        rows = np.flatnonzero(sequence == name)
+        rows = rows[np.argsort(stamps[rows], kind="stable")]
+        if not len(rows):
+            raise InputError(f"{predictions_path}: no rows of test flight {name!r}; rerun `mmaud-pipe score`")
+        truth = xyz("gt_", rows)
+        truth[~valid[rows]] = np.nan
+        flights.append(FlightPlot(name=name, t_s=(stamps[rows] - stamps[rows][0]) / 1e9, truth_m=truth,
+                                  tracks_m={m: xyz(f"{m}.", rows) for m in shown}))
+    write_page(out_path, report_path.read_text(), flights)
+    return PageSummary(path=str(out_path), flights=len(flights), methods_plotted=shown,
+                       size_bytes=out_path.stat().st_size)
