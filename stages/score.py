@@ -96,7 +96,8 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
                            classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)
     by_name = {m.name: m for m in methods}
-    write_predictions(out_dir / PREDICTIONS_FILE, batch, {m.name: (m.position_m, m.velocity_mps) for m in methods})
+    write_predictions(out_dir / PREDICTIONS_FILE, batch,
+                      {m.name: (m.position_m, m.velocity_mps, m.position_std_m) for m in methods})
     write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.outlier_fix_and_smoothing}"]
                      .position_m, sequences, classes)
     if tum_dir is not None:

@@ -24,12 +24,13 @@ def run(shards_dir: Path, out_path: Path, sequence: str, predictions_path: Path 
         raise InputError(f"{shards_dir}: no sequence {sequence!r} (it holds {', '.join(flights)})")
     idx = flights[sequence]
     stamps = batch.stamp_ns[idx]
-    tracks = _tracks(predictions_path, sequence, stamps, methods) if predictions_path is not None else {}
-    counts = write_flight_mcap(out_path, flight_frames(batch, idx, tracks))
+    tracks, stds = _tracks(predictions_path, sequence, stamps, methods) if predictions_path is not None else ({}, {})
+    counts = write_flight_mcap(out_path, flight_frames(batch, idx, tracks, stds))
     return ViewSummary(sequence=sequence, frames=len(idx), messages=counts)
 
 
-def flight_frames(batch: SampleBatch, idx: np.ndarray, tracks: dict[str, np.ndarray]) -> FlightFrames:
+def flight_frames(batch: SampleBatch, idx: np.ndarray, tracks: dict[str, np.ndarray],
+                  track_std: dict[str, np.ndarray]) -> FlightFrames:
     """A flight's frames as the shards hold them (Avia first, then the kept Mid-360 points)."""
     lidar, radar = batch.lidar.numpy(), batch.radar.numpy()
     lidar_count = batch.lidar_mask.sum(1).numpy()
@@ -48,12 +49,14 @@ def flight_frames(batch: SampleBatch, idx: np.ndarray, tracks: dict[str, np.ndar
         radar_age_s=[batch.radar_age_s.numpy()[i, : radar_count[i]] for i in idx], radar_doppler_mps=doppler,
         cluster_centroids_m=[clusters[i, : cluster_count[i], :3] for i in idx],
         cluster_probability=[clusters[i, : cluster_count[i], 3] for i in idx],
-        truth_m=truth[idx], tracks_m=tracks)
+        truth_m=truth[idx], tracks_m=tracks, track_std_m=track_std)
 
 
-def _tracks(path: Path, sequence: str, stamps_ns: np.ndarray, wanted: list[str] | None) -> dict[str, np.ndarray]:
-    """method -> (n, 3) at the flight's frames, from score's predictions.parquet or a predict
-    trajectory (NaN where the file has no row for a frame)."""
+def _tracks(path: Path, sequence: str, stamps_ns: np.ndarray, wanted: list[str] | None
+            ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """method -> (n, 3) positions and 1-sigmas at the flight's frames, from score's
+    predictions.parquet or a predict trajectory (NaN where the file has no row for a frame, or
+    the method no uncertainty)."""
     try:
         names = pq.read_schema(path).names
     except (OSError, pa.ArrowInvalid) as err:
@@ -62,27 +65,31 @@ def _tracks(path: Path, sequence: str, stamps_ns: np.ndarray, wanted: list[str] 
     if "x_m" in names:  # predict's trajectory: one method, named in its metadata
         table = read_trajectory(path)
         method = (table.schema.metadata or {}).get(b"method", b"predict").decode()
-        columns = {method: [f"{a}_m" for a in "xyz"]}
+        prefixes = {method: ""}
     elif any(n.endswith(".x_m") for n in names):
         table = pq.read_table(path)
-        columns = {n[: -len(".x_m")]: [n[: -len(".x_m")] + f".{a}_m" for a in "xyz"] for n in names
-                   if n.endswith(".x_m")}
+        prefixes = {n[: -len(".x_m")]: n[: -len("x_m")] for n in names if n.endswith(".x_m")}
     else:
         raise FormatError(f"{path}: neither score's predictions nor a predict trajectory (no x_m columns)")
     if wanted:
-        unknown = [w for w in wanted if w not in columns]
+        unknown = [w for w in wanted if w not in prefixes]
         if unknown:
-            raise InputError(f"{path}: no method {unknown[0]!r} (it holds {', '.join(columns)})")
-        columns = {w: columns[w] for w in wanted}
+            raise InputError(f"{path}: no method {unknown[0]!r} (it holds {', '.join(prefixes)})")
+        prefixes = {w: prefixes[w] for w in wanted}
     rows = np.flatnonzero(np.asarray(table.column("sequence").to_pylist(), dtype=object) == sequence)
     if not len(rows):
         raise InputError(f"{path}: no rows of sequence {sequence!r}")
     at = table.column("stamp_ns").to_numpy()[rows]
     where = np.searchsorted(stamps_ns, at)
     hit = (where < len(stamps_ns)) & (stamps_ns[np.minimum(where, len(stamps_ns) - 1)] == at)
-    out = {}
-    for method, cols in columns.items():
-        track = np.full((len(stamps_ns), 3), np.nan)
-        track[where[hit]] = np.stack([table.column(c).to_numpy()[rows][hit] for c in cols], axis=1)
-        out[method] = track
-    return out
+
+    def at_frames(columns: list[str]) -> np.ndarray:
+        values = np.full((len(stamps_ns), 3), np.nan)
+        if all(c in table.column_names for c in columns):
+            values[where[hit]] = np.stack([table.column(c).to_numpy()[rows][hit] for c in columns], axis=1)
+        return values
+
+    positions = {method: at_frames([f"{p}{a}_m" for a in "xyz"]) for method, p in prefixes.items()}
+    # score's `<method>.std_<axis>_m` where the method has an uncertainty (a predict trajectory has none)
+    sigmas = {method: at_frames([f"{p}std_{a}_m" for a in "xyz"] if p else ["-"]) for method, p in prefixes.items()}
+    return positions, sigmas

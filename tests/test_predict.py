@@ -187,6 +187,12 @@ def test_view_writes_a_flight_foxglove_reads_as_the_shards_hold_it(small_shards,
     track = got["/track/kalman:rts"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
     expected = [table.column(f"kalman:rts.{a}_m")[row].as_py() for a in "xyz"]
     np.testing.assert_allclose([track[a] for a in "xyz"], expected, atol=1e-9)
+    # the smoother's own uncertainty: a +-2 sigma ellipsoid around its position; Kalman's forms carry none
+    smoothed = got[f"/track/{METHOD}"][k][1]["entities"][0]["spheres"]
+    sigma = [table.column(f"{METHOD}.std_{a}_m")[row].as_py() for a in "xyz"]
+    assert len(smoothed) == 2 and min(sigma) > 0
+    np.testing.assert_allclose([smoothed[1]["size"][a] for a in "xyz"], 4 * np.array(sigma), rtol=1e-12)
+    assert len(got["/track/kalman:rts"][k][1]["entities"][0]["spheres"]) == 1
 
 
 def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_classes(small_shards, tiny_models,

@@ -65,6 +65,7 @@ class Method:
     # its whole track (blocks of up to 2 s), so those inputs look ahead: not causal end to end.
     reads_clusters: bool = True
     anchor: str | None = None  # a per-frame network's own anchor without the network, in the same form
+    position_std_m: np.ndarray | None = None  # (N, 3) the estimator's own 1-sigma, where it has one
 
 
 @dataclass(frozen=True)
@@ -252,14 +253,17 @@ def smoother_methods(name: str, kind: MethodKind, description: str, batch: Sampl
     candidate when `est` is given."""
     n = len(batch)
     forms = {SMOOTHER: (params.smoother, False), TRACKER: (params.tracker, True)}
-    out = {form: (np.zeros((n, 3)), np.zeros((n, 3))) for form in forms}
+    out = {form: (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))) for form in forms}
     for idx in sequences.values():
         for form, (sp, causal) in forms.items():
             own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
                    else None)
             result = candidate_track(batch, idx, prior_m, sp, causal, own)
-            out[form][0][idx], out[form][1][idx] = result.position_m, result.velocity_mps
+            position, velocity, std = out[form]
+            position[idx], velocity[idx], std[idx] = result.position_m, result.velocity_mps, result.position_std_m
+    smoothed, tracked = out[SMOOTHER], out[TRACKER]
     return [Method(f"{name}:{SMOOTHER}", kind, False, VelocitySource.state,
-                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *out[SMOOTHER]),
+                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *smoothed[:2],
+                   position_std_m=smoothed[2]),
             Method(f"{name}:{TRACKER}", kind, True, VelocitySource.state,
-                   f"{description}; robust causal tracker, gated", *out[TRACKER])]
+                   f"{description}; robust causal tracker, gated", *tracked[:2], position_std_m=tracked[2])]

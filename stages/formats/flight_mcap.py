@@ -11,7 +11,7 @@ frame's stamp (log time = the frame's int64 ns):
 | `/radar` | PointCloud | x, y, z, `age_s`, `doppler_mps` (NaN: unknown), rgba by age (red fresh, blue >= 1 s) |
 | `/clusters` | SceneUpdate | the kept clusters' centroids, coloured by and labelled with the LSTM's drone probability |
 | `/truth` | SceneUpdate | the recorded ground truth (no sphere on frames without it) |
-| `/track/<method>` | SceneUpdate | a method's position with its last 2 s as a line |
+| `/track/<method>` | SceneUpdate | position, +-2 sigma ellipsoid (where known), the last 2 s as a line |
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ class FlightFrames:
     cluster_probability: list[np.ndarray]
     truth_m: np.ndarray  # (n, 3), NaN where there is no ground truth
     tracks_m: dict[str, np.ndarray]  # method -> (n, 3)
+    track_std_m: dict[str, np.ndarray]  # method -> (n, 3) its 1-sigma, NaN where it has none
 
 
 def _foxglove() -> Any:
@@ -89,7 +90,8 @@ def write_flight_mcap(path: Path, frames: FlightFrames) -> dict[str, int]:
             start = int(np.searchsorted(frames.stamps_ns, stamp - TRAIL_NS))
             for k, (name, track) in enumerate(frames.tracks_m.items()):
                 colour = _palette(k)
-                update = _spheres(m, when, name, track[i][None], colour, 0.3, trail=track[start : i + 1])
+                update = _spheres(m, when, name, track[i][None], colour, 0.3, trail=track[start : i + 1],
+                                  sigma_m=frames.track_std_m[name][i])
                 log(tracks[name], TRACK_TOPIC.format(method=name), update, stamp)
         writer.close()
     return counts
@@ -129,10 +131,15 @@ def _pose(m: Any, xyz: np.ndarray) -> Any:
 
 
 def _spheres(m: Any, when: Any, entity: str, centres_m: np.ndarray, rgb: tuple[float, float, float], size_m: float,
-             trail: np.ndarray | None = None) -> Any:
+             trail: np.ndarray | None = None, sigma_m: np.ndarray | None = None) -> Any:
+    """Spheres at `centres_m`; with `sigma_m` (one centre) also its +-2 sigma ellipsoid, translucent."""
     colour = m.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
     spheres = [m.SpherePrimitive(pose=_pose(m, p), size=m.Vector3(x=size_m, y=size_m, z=size_m), color=colour)
                for p in centres_m if np.isfinite(p).all()]
+    if sigma_m is not None and spheres and np.isfinite(sigma_m).all():
+        x, y, z = (4.0 * float(v) for v in sigma_m)  # diameters: +-2 sigma
+        spheres.append(m.SpherePrimitive(pose=_pose(m, centres_m[0]), size=m.Vector3(x=x, y=y, z=z),
+                                         color=m.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=0.25)))
     lines = []
     if trail is not None:
         trail = trail[np.isfinite(trail).all(axis=1)]

@@ -15,18 +15,23 @@ from pipeline.errors import FormatError
 from stages.formats.atomic import atomic_path, write_bytes_atomic
 
 
-def write_predictions(path: Path, batch: SampleBatch, tracks: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-    """Columns `<method>.<axis>_m` and `<method>.v<axis>_mps` beside the ground truth, one row per sample."""
+def write_predictions(path: Path, batch: SampleBatch,
+                      tracks: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> None:
+    """Columns `<method>.<axis>_m` and `<method>.v<axis>_mps` (and `<method>.std_<axis>_m`, the
+    method's own 1-sigma, where it has one) beside the ground truth, one row per sample."""
     cols: dict[str, pa.Array] = {"sequence": pa.array(batch.sequence.tolist(), pa.string()),
                                  "stamp_ns": pa.array(batch.stamp_ns, pa.int64()),
                                  "gt_valid": pa.array(batch.gt_valid.numpy())}
     for a, axis in enumerate("xyz"):
         cols[f"gt_{axis}_m"] = pa.array(batch.target[:, a].numpy().astype(np.float64))
         cols[f"gt_v{axis}_mps"] = pa.array(batch.target_velocity[:, a].numpy().astype(np.float64))
-    for method, (pos, vel) in tracks.items():
+    for method, (pos, vel, std) in tracks.items():
         for a, axis in enumerate("xyz"):
             cols[f"{method}.{axis}_m"] = pa.array(pos[:, a])
             cols[f"{method}.v{axis}_mps"] = pa.array(vel[:, a])
+        if std is not None:
+            for a, axis in enumerate("xyz"):
+                cols[f"{method}.std_{axis}_m"] = pa.array(std[:, a])
     with atomic_path(path) as tmp:
         pq.write_table(pa.table(cols), tmp, compression="zstd")
 
