@@ -60,7 +60,7 @@ class OnBadMessage(StrEnum):
 
 class OnDamagedBag(StrEnum):
     error = "error"  # a truncated or damaged bag is a one-line error naming --salvage
-    salvage = "salvage"  # keep every intact chunk up to the first damaged record, report what was lost
+    salvage = "salvage"  # keep every intact chunk (past damaged ones), report what was lost
 
 
 class GtMode(StrEnum):

@@ -136,19 +136,45 @@ class TopicSalvage(Record):
     end_ns: int
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+@dataclass(frozen=True)
+class TopicGap(Record):
+    """One topic around a lost byte range: its messages there, if any, were lost (bag time, ns)."""
+
+    topic: str
+    last_before_ns: int | None  # the last message kept before the range (None: none before it)
+    first_after_ns: int | None  # the first kept after it (None: none after it)
+
+
+@dataclass(frozen=True)
+class LostRange(Record):
+    """Damaged bytes salvage skipped to the next intact chunk (`--salvage`)."""
+
+    file: str
+    byte_start: int  # the damaged record
+    byte_end: int  # the next intact chunk
+    chunks: int | None  # chunks the bag's own index places there (None: no index was read)
+    reason: str
+    topics: list[TopicGap] = field(default_factory=list)
+
+
 @dataclass(frozen=True)
 class SalvageReport(Record):
     """What salvage mode kept of one damaged bag, and what was lost (`--salvage`)."""
 
     path: str
     format: str
-    damage: str  # the first damaged record (where, what), or why strict reading failed
+    damage: str  # the damaged records (where, what), or why strict reading failed
     bytes_total: int  # the file(s) as found
     bytes_read: int  # up to the end of the last intact record; the rest is lost
     chunks_read: int  # intact chunks decoded
     chunks_declared: int  # chunks the bag's header / summary declares (0: not recorded, e.g. never closed)
     complete: bool  # every message record was intact: only an index or summary was lost
     topics: list[TopicSalvage]
+    lost: list[LostRange] = field(default_factory=list)  # damaged ranges inside the bag, skipped over
 
     @property
     def messages(self) -> int:
@@ -161,6 +187,13 @@ class SalvageReport(Record):
                 f"{self.bytes_total:,} bytes")
         if self.complete:
             return f"{name}: {kept}; every message record is intact ({self.damage})"
+        if self.lost:
+            skipped = sum(r.byte_end - r.byte_start for r in self.lost)
+            ranges = ", ".join(f"{r.byte_start:,}-{r.byte_end:,}" + ("" if r.chunks is None else
+                                                                      f" ({_count(r.chunks, 'chunk')})")
+                               for r in self.lost)
+            return (f"{name}: {kept}; skipped {_count(len(self.lost), 'damaged range')} ({skipped:,} bytes: "
+                    f"{ranges}) and read on from the next intact chunk: {self.damage}")
         first = min((t.start_ns for t in self.topics), default=0)
         last = max((t.end_ns for t in self.topics), default=0)
         return (f"{name}: {kept}; lost {self.bytes_total - self.bytes_read:,} bytes and everything recorded after "

@@ -253,7 +253,8 @@ def _chunk_messages(path: Path, chunk: tuple[int, int]) -> list[tuple[int, bytes
 
 def test_damaged_chunk_in_an_indexed_bag_is_salvaged_when_reading_fails_midway(tiny_bags, tmp_path):
     """The index is intact, so the bag opens; chunk 2's bz2 data is not, so reading fails midway.
-    Salvage mode scans the bag then, keeps chunk 1 only, and any worker count gives the same file."""
+    Salvage mode scans the bag then, skips chunk 2 to the next intact chunk and keeps every other
+    chunk's messages exactly, and any worker count gives the same file."""
     (src,) = [p for p in tiny_bags["ros1-bz2"].glob("*.bag") if "_gt" not in p.name]
     folder = tmp_path / "in"
     shutil.copytree(tiny_bags["ros1-bz2"], folder, ignore=shutil.ignore_patterns("manifest.json"))
@@ -271,12 +272,18 @@ def test_damaged_chunk_in_an_indexed_bag_is_salvaged_when_reading_fails_midway(t
     name = src.stem
     assert (tmp_path / "one" / f"{name}.parquet").read_bytes() == (tmp_path / "two" / f"{name}.parquet").read_bytes()
     (report,) = one.salvaged[name]
-    assert report.chunks_read == 1 and report.chunks_declared == len(ends) and "chunk 2" in report.damage
-    lidar = [ns for t, ns, _, end in strict if t == "/livox/lidar" and end <= ends[0]]
+    assert report.chunks_read == len(ends) - 1 and report.chunks_declared == len(ends) and "chunk 2" in report.damage
+    (lost,) = report.lost
+    assert lost.chunks == 1 and ends[0] < lost.byte_start < ends[1] < lost.byte_end < ends[2] and not report.complete
+    kept = [m for m in strict if m[3] != ends[1]]
+    assert _salvaged(bag) == [(t, ns, raw) for t, ns, raw, _ in kept]  # exactly, in order, nothing invented
+    for gap in lost.topics:  # the kept messages either side of the lost chunk
+        assert gap.last_before_ns == max(ns for t, ns, _, end in strict if t == gap.topic and end == ends[0])
+        assert gap.first_after_ns == min(ns for t, ns, _, end in strict if t == gap.topic and end == ends[2])
+    lidar = [ns for t, ns, _, _ in kept if t == "/livox/lidar"]
     assert one.run.rows == len(lidar) == two.run.rows
     assert {t.topic: t.messages for t in report.topics} == {
-        topic: sum(1 for t, _, _, end in strict if t == topic and end <= ends[0]) for topic in
-        {t for t, *_ in strict}}
+        topic: sum(1 for t, *_ in kept if t == topic) for topic in {t for t, *_ in strict}}
 
 
 def test_intact_bags_give_the_same_bytes_in_salvage_mode_and_a_salvaged_sequence_is_redone_strictly(
@@ -363,3 +370,80 @@ def test_damage_the_strict_reader_trusts_in_an_index_is_read_past_in_salvage_mod
     reports = summary.salvaged[bag.stem]
     assert len(reports) == 2 and all(r.complete for r in reports)  # both bags read from their records
     assert summary.run.rows == sum(t == "/livox/lidar" for t, *_ in strict)
+
+
+def _overwrite(src: Path, dst: Path, at: int, length: int) -> Path:
+    """A copy of `src` with `length` bytes from `at` overwritten (a bad sector, a partly rewritten file)."""
+    data = bytearray(src.read_bytes())
+    data[at : at + length] = bytes((7 * k + 0xA5) & 0xFF for k in range(length))
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+@needs_rosbag
+@pytest.mark.parametrize(("compression", "where"), [("none", "header"), ("bz2", "header"), ("lz4", "header"),
+                                                     ("bz2", "data"), ("lz4", "data")])
+def test_a_genuine_bag_with_a_chunk_overwritten_in_the_middle_keeps_every_other_chunk(tmp_path, compression, where):
+    """Chunk 3 of 5 overwritten (its record header, or bytes of its compressed data): salvage
+    resynchronises on chunk 4 and gives back every message of chunks 1, 2, 4 and 5 exactly, in
+    order, none invented or doubled, and reports the lost range with the messages either side."""
+    bag = _genuine(tmp_path / "whole.bag", compression)
+    with Reader(bag) as reader:
+        chunk_pos = sorted(c.pos for c in reader.chunk_infos)
+        ends = sorted(reader.chunks[c.pos].datapos + reader.chunks[c.pos].datasize for c in reader.chunk_infos)
+    strict = _strict_messages(bag)
+    at = chunk_pos[2] if where == "header" else (chunk_pos[2] + ends[2]) // 2
+    damaged = _overwrite(bag, tmp_path / "damaged.bag", at, 12)
+    kept = [(t, ns, raw) for t, ns, raw, end in strict if end != ends[2]]
+    assert len(kept) == len(strict) - len(strict) // CHUNKS
+    assert _salvaged(damaged) == kept
+    report = scan_bag(damaged).report
+    (lost,) = report.lost
+    assert (lost.byte_start, lost.byte_end, lost.chunks) == (chunk_pos[2], chunk_pos[3], 1)
+    assert report.chunks_read == CHUNKS - 1 and not report.complete and "skipped 1 damaged range (" in report.line()
+    for gap in lost.topics:
+        assert gap.last_before_ns == max(ns for t, ns, _, end in strict if t == gap.topic and end == ends[1])
+        assert gap.first_after_ns == min(ns for t, ns, _, end in strict if t == gap.topic and end == ends[3])
+    out = tmp_path / "out"
+    extract.run(SALVAGE, [damaged], out, quiet=True)
+    stamps = [r["stamp_ns"] for r in _mid360_rows(out, "damaged")]
+    lost_frames = range(2 * FRAMES_PER_CHUNK, 3 * FRAMES_PER_CHUNK)
+    assert stamps == [T0_NS + k * 100_000_000 for k in range(CHUNKS * FRAMES_PER_CHUNK) if k not in lost_frames]
+
+
+@pytest.mark.parametrize(("form", "where"), [("rosbag2-mcap", "header"), ("mcap-ros1", "header"),
+                                             ("mcap-ros1", "data")])
+def test_an_mcap_with_a_chunk_overwritten_in_the_middle_keeps_every_other_chunk(tiny_bags, tmp_path, form, where):
+    """The middle chunk's record start (opcode, length) or, where chunks are compressed with a CRC
+    (mcap's writer), bytes of its data overwritten: every message of every other chunk, exactly.
+    (rosbags writes uncompressed chunks without a CRC: damage inside their messages cannot be seen.)"""
+    if form == "rosbag2-mcap":
+        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name
+                  and p.name != "world_truth"]
+        (storage,) = bag.glob("*.mcap")
+    else:
+        (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
+        bag = storage = ros1_to_mcap(ros1, tmp_path / "whole.mcap")
+    with open_bag(bag) as source:
+        strict = list(source.messages(sorted(source.topics)))
+    chunks = _mcap_chunks(storage)
+    assert len(chunks) >= 3
+    middle = len(chunks) // 2
+    start, end = chunks[middle]
+    at = start if where == "header" else (start + end) // 2
+    work = tmp_path / "damaged"
+    if bag.is_dir():
+        shutil.copytree(bag, work / bag.name)
+        target = work / bag.name
+        _overwrite(storage, target / storage.name, at, 16)
+    else:
+        work.mkdir()
+        target = _overwrite(storage, work / "damaged.mcap", at, 16)
+    scan = scan_bag(target)
+    with open_bag(target, scan) as source:
+        got = list(source.messages(sorted(source.topics)))
+    lost_messages = set(_chunk_messages(storage, chunks[middle]))
+    assert lost_messages and got == [m for m in strict if (m[1], m[2]) not in lost_messages]
+    (lost,) = scan.report.lost
+    assert (lost.byte_start, lost.byte_end, lost.chunks) == (start, chunks[middle + 1][0], 1)
+    assert scan.report.chunks_read == len(chunks) - 1 and not scan.report.complete

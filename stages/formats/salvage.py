@@ -2,7 +2,9 @@
 
 `scan_bag` reads a ROS1 bag or an MCAP file (or a rosbag2 directory of them): every chunk is
 decompressed, checked against its declared size (and CRC) and parsed whole before any of its
-messages counts, and the scan stops at the first damaged record. The resulting `BagScan` (an
+messages counts. After a damaged record the scan resynchronises on the next intact chunk (a
+chunk record whose lengths agree and whose data decompresses and parses) and reads on; each
+skipped range is reported with the kept messages either side of it per topic. The resulting `BagScan` (an
 in-memory index of the intact part, with a `SalvageReport` of what was lost) is read through
 `open_bag(path, scan)` like any other bag, in the same message order as the strict readers,
 so a salvaged bag decodes to the same frames as an intact copy.
@@ -24,7 +26,7 @@ from rosbags.rosbag1.reader import normalize as normalize_topic
 
 from pipeline.errors import InputError
 from pipeline.recording.rosmsg import Serialization, normalize_msgtype
-from pipeline.records import SalvageReport, TopicSalvage
+from pipeline.records import LostRange, SalvageReport, TopicGap, TopicSalvage
 from stages.formats.bags import BagKind, BagSource, TopicInfo, detect_kind
 from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
@@ -106,6 +108,8 @@ class _ScanState:
     chunks_declared: int = 0
     complete: bool = False
     damage: list[str] = field(default_factory=list)
+    lost: list[tuple[int, int, int, str]] = field(default_factory=list)  # (file, byte start, byte end, why)
+    indexed_chunks: dict[int, list[int]] = field(default_factory=dict)  # file -> chunk offsets its index lists
 
     def topic_index(self, topic: str, msgtype: str) -> int:
         if topic not in self.topics:
@@ -186,15 +190,36 @@ def _finish(path: Path, kind: BagKind, serialization: Serialization, files: tupl
         if len(times):
             per_topic.append(TopicSalvage(topic=name, type=state.types[i], messages=len(times),
                                           start_ns=int(times.min()), end_ns=int(times.max())))
+    block_file = np.array([b.file for b in state.blocks], np.int64)[cat(block_parts, np.int32)]
+    block_pos = np.array([b.data_pos for b in state.blocks], np.int64)[cat(block_parts, np.int32)]
+    lost = [_lost_range(files, state, r, time_ns, topic, block_file, block_pos) for r in state.lost]
     report = SalvageReport(
         path=str(path), format=kind, damage="; ".join(state.damage) or "no damaged record found",
         bytes_total=state.bytes_total, bytes_read=state.bytes_read, chunks_read=state.chunks_read,
-        chunks_declared=state.chunks_declared, complete=state.complete,
-        topics=sorted(per_topic, key=lambda t: t.topic))
+        chunks_declared=state.chunks_declared, complete=state.complete and not lost,
+        topics=sorted(per_topic, key=lambda t: t.topic), lost=lost)
     return BagScan(path=path, kind=kind, serialization=serialization, files=files, topics=tuple(state.topics),
                    types=tuple(state.types), blocks=tuple(state.blocks), time_ns=time_ns, topic=topic,
                    conn=cat(conn_parts, np.int64), block=cat(block_parts, np.int32),
                    offset=cat(offset_parts, np.int64), length=cat(length_parts, np.int64), report=report)
+
+
+def _lost_range(files: tuple[Path, ...], state: _ScanState, lost: tuple[int, int, int, str], time_ns: np.ndarray,
+                topic: np.ndarray, block_file: np.ndarray, block_pos: np.ndarray) -> LostRange:
+    """A skipped range with, per topic, the kept messages either side of it (and the chunks the
+    bag's own index places inside it, when the index was read)."""
+    file_no, start, end, reason = lost
+    in_file = block_file == file_no
+    gaps = []
+    for i, name in enumerate(state.topics):
+        mine = in_file & (topic == i)
+        before, after = time_ns[mine & (block_pos < start)], time_ns[mine & (block_pos >= end)]
+        gaps.append(TopicGap(topic=name, last_before_ns=int(before.max()) if len(before) else None,
+                             first_after_ns=int(after.min()) if len(after) else None))
+    indexed = state.indexed_chunks.get(file_no)
+    chunks = sum(start <= p < end for p in indexed) if indexed else None
+    return LostRange(file=files[file_no].name, byte_start=start, byte_end=end, chunks=chunks, reason=reason,
+                     topics=sorted(gaps, key=lambda g: g.topic))
 
 
 def _ros1_connection(header: Header, data: bytes) -> tuple[int, str, str]:
@@ -252,19 +277,11 @@ def _scan_ros1(path: Path, file_no: int, state: _ScanState) -> None:
                     what = f"chunk {state.chunks_read + 1} at byte {pos:,}"
                     if in_index:
                         raise ChunkDamage("a chunk after the index")
-                    compression, usize = header.get_string("compression"), header.get_uint32("size")
-                    if usize == 0 and data_end == data_pos:
-                        raise ChunkDamage("an unfinished chunk (its writer stopped before closing it)")
-                    raw = decompress_chunk(window.read(data_pos, data_end - data_pos), compression, usize)
-                    rows, conns, defined = _scan_ros1_chunk(raw)
-                    for conn, topic_type in defined.items():
-                        state.conn_topic.setdefault(conn, topic_type)
-                    state.blocks.append(Block(file_no, data_pos, data_end - data_pos, compression, usize))
-                    state.rows.append(rows)
-                    state.pending_conns.append(conns)
-                    state.chunks_read += 1
+                    _keep_ros1_chunk(state, _read_ros1_chunk(window, header, data_pos, data_end, file_no))
                 elif op in (RecordType.IDXDATA, RecordType.CHUNK_INFO):
                     in_index = in_index or op == RecordType.CHUNK_INFO
+                    if op == RecordType.CHUNK_INFO:
+                        state.indexed_chunks.setdefault(file_no, []).append(header.get_uint64("chunk_pos"))
                 elif op == RecordType.CONNECTION:  # the index section: every chunk was written
                     in_index = True
                     conn, topic, msgtype = _ros1_connection(header, window.read(data_pos, data_end - data_pos))
@@ -273,13 +290,76 @@ def _scan_ros1(path: Path, file_no: int, state: _ScanState) -> None:
                     raise ChunkDamage(f"unknown record op {op}")
             except (ChunkDamage, ReaderError, ValueError, OSError, EOFError, struct.error) as err:
                 state.damage.append(f"{what}: {err}")
-                break
-            state.bytes_read = pos = data_end
+                resume = None if in_index else _resync_ros1(window, pos + 1, size, file_no)
+                if resume is None:
+                    break
+                state.lost.append((file_no, pos, resume, f"{what}: {err}"))
+                pos = resume
+                continue
+            state.bytes_read += data_end - pos
+            pos = data_end
         else:
             if not in_index:
                 state.damage.append(f"the file ends after chunk {state.chunks_read} without an index "
                                     "(the writer never closed it)")
         state.complete = in_index or bool(state.chunks_declared and state.chunks_read == state.chunks_declared)
+
+
+_ROS1_CHUNK_OP = b"\x04\x00\x00\x00op=\x05"  # the header field `op=<CHUNK>` with its length prefix
+_RESYNC_WINDOW = 1 << 20  # bytes searched per read while resynchronising
+_ROS1_HEADER_BEFORE_OP = 96  # a chunk header's fields before `op` (compression, size) fit in this
+
+
+@dataclass(frozen=True)
+class _Ros1Chunk:
+    block: Block
+    rows: np.ndarray
+    conns: list[int]
+    defined: dict[int, tuple[str, str]]
+    size: int  # the whole record's bytes
+
+
+def _read_ros1_chunk(window: FileWindow, header: Header, data_pos: int, data_end: int, file_no: int) -> _Ros1Chunk:
+    """A chunk record decompressed to exactly its declared size and parsed whole (ChunkDamage if not)."""
+    compression, usize = header.get_string("compression"), header.get_uint32("size")
+    if usize == 0 and data_end == data_pos:
+        raise ChunkDamage("an unfinished chunk (its writer stopped before closing it)")
+    raw = decompress_chunk(window.read(data_pos, data_end - data_pos), compression, usize)
+    rows, conns, defined = _scan_ros1_chunk(raw)
+    return _Ros1Chunk(Block(file_no, data_pos, data_end - data_pos, compression, usize), rows, conns, defined,
+                      data_end - data_pos)
+
+
+def _keep_ros1_chunk(state: _ScanState, chunk: _Ros1Chunk) -> None:
+    for conn, topic_type in chunk.defined.items():
+        state.conn_topic.setdefault(conn, topic_type)
+    state.blocks.append(chunk.block)
+    state.rows.append(chunk.rows)
+    state.pending_conns.append(chunk.conns)
+    state.chunks_read += 1
+
+
+def _resync_ros1(window: FileWindow, start: int, size: int, file_no: int) -> int | None:
+    """The first byte at or after `start` where a whole, intact chunk record begins (its header
+    parses, its data decompresses to the declared size and its records parse), or None."""
+    at = start
+    while at < size:
+        buf = window.read(at, min(_RESYNC_WINDOW + len(_ROS1_CHUNK_OP), size - at))
+        hit = buf.find(_ROS1_CHUNK_OP)
+        while hit >= 0:
+            field_at = at + hit
+            for record in range(max(start, field_at - 4 - _ROS1_HEADER_BEFORE_OP), field_at - 3):
+                try:
+                    header, data_pos, data_end = window.ros1_record(record)
+                    if header.get_uint8("op") != RecordType.CHUNK or data_pos - 4 <= field_at:
+                        continue
+                    _read_ros1_chunk(window, header, data_pos, data_end, file_no)
+                except (ChunkDamage, ReaderError, ValueError, OSError, EOFError, struct.error):
+                    continue
+                return record
+            hit = buf.find(_ROS1_CHUNK_OP, hit + 1)
+        at += _RESYNC_WINDOW
+    return None
 
 
 def _mcap_record(stream_bytes: bytes | memoryview, op_pos: int, end: int) -> tuple[int, int, int]:
@@ -388,9 +468,18 @@ def _scan_mcap(path: Path, file_no: int, state: _ScanState) -> bool:
                     channels.setdefault(ch.id, (ch.topic, ch.schema_id))
                 elif op == Opcode.DATA_END:  # the data section is whole; the summary follows (its
                     data_end = True  # schemas and channels name the topics that have no message)
+                elif op == Opcode.CHUNK_INDEX:  # message start and end times, then the chunk's offset
+                    offset = struct.unpack_from("<Q", window.read(start + 16, 8))[0]
+                    state.indexed_chunks.setdefault(file_no, []).append(offset)
             except (ChunkDamage, McapError, ValueError, OSError, EOFError, struct.error, UnicodeDecodeError) as err:
-                state.damage.append(f"{what}{' (summary section)' if data_end else ''}: {err or type(err).__name__}")
-                break
+                reason = f"{what}{' (summary section)' if data_end else ''}: {err or type(err).__name__}"
+                state.damage.append(reason)
+                resume = None if data_end else _resync_mcap(window, pos + 1, size, schemas, channels)
+                if resume is None:
+                    break
+                state.lost.append((file_no, pos, resume, reason))
+                pos = resume
+                continue
             state.bytes_read += stop - pos
             pos = stop
         else:
@@ -402,6 +491,51 @@ def _scan_mcap(path: Path, file_no: int, state: _ScanState) -> bool:
     for conns in state.pending_conns[first_block:]:
         conns[:] = [(file_no << 16) | c for c in conns]
     return data_end
+
+
+_MCAP_CHUNK_OP = b"\x06"
+_MCAP_COMPRESSIONS = ("", "zstd", "lz4")
+
+
+def _resync_mcap(window: FileWindow, start: int, size: int, schemas: dict[int, str],
+                 channels: dict[int, tuple[str, int]]) -> int | None:
+    """The first byte at or after `start` where a whole, intact chunk record begins (its lengths
+    agree, its data decompresses to the declared size and CRC and its records parse), or None."""
+    at = start
+    while at < size:
+        buf = window.read(at, min(_RESYNC_WINDOW, size - at))
+        hit = buf.find(_MCAP_CHUNK_OP)
+        while hit >= 0:
+            if _is_mcap_chunk(window, at + hit, size, schemas, channels):
+                return at + hit
+            hit = buf.find(_MCAP_CHUNK_OP, hit + 1)
+        at += _RESYNC_WINDOW
+    return None
+
+
+def _is_mcap_chunk(window: FileWindow, op_pos: int, size: int, schemas: dict[int, str],
+                   channels: dict[int, tuple[str, int]]) -> bool:
+    from mcap.exceptions import McapError
+    from mcap.records import Chunk
+
+    try:
+        head = window.read(op_pos, min(9 + 36, size - op_pos))
+        (length,) = struct.unpack_from("<Q", head, 1)
+        (name_len,) = struct.unpack_from("<I", head, 9 + 28)
+        if op_pos + 9 + length > size or name_len > 4 or 9 + 32 + name_len + 8 > 9 + length:
+            return False
+        body = window.read(op_pos + 9, length)
+        if body[32 : 32 + name_len].decode() not in _MCAP_COMPRESSIONS:
+            return False
+        (records_len,) = struct.unpack_from("<Q", body, 32 + name_len)
+        if records_len != length - 32 - name_len - 8:
+            return False
+        chunk = Chunk.read(_mcap_body(body))
+        raw = decompress_chunk(chunk.data, chunk.compression, chunk.uncompressed_size, chunk.uncompressed_crc)
+        _scan_mcap_chunk(raw, dict(schemas), dict(channels))  # copies: a candidate defines nothing
+    except (ChunkDamage, McapError, ValueError, OSError, EOFError, struct.error, UnicodeDecodeError):
+        return False
+    return True
 
 
 def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_ns: int | None
