@@ -10,9 +10,11 @@
     indexed_bzip2 decode rates, and extract with one worker vs decompressing the chunks with
     stdlib bz2 and doing nothing else (the stdlib bound);
 (f) the Ray executor (a local Ray of 2 CPUs) vs local processes, both 2 workers;
-(g) peak RSS of extract over 4 bags vs 1 bag.
+(g) peak RSS of extract over 4 bags vs 1 bag;
+(h) the serial share: CPU seconds of extract's driver (alignment, Parquet writing, scheduling)
+    against its decode workers' over 4 bz2 bags with 2 workers, and Amdahl's speed-up from it.
 
-    python -m benchmarks.bench_extract [--seconds 30] [--parts a,b,c,d,e,f,g]
+    python -m benchmarks.bench_extract [--seconds 30] [--parts a,b,c,d,e,f,g,h]
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from __future__ import annotations
 import argparse
 import bz2
 import functools
+import json
 import shutil
 import subprocess
+import sys
 import tempfile
 import textwrap
 import time
@@ -118,7 +122,7 @@ def bz2_rates(bag: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=30.0, help="flight length of the benchmark bags")
-    parser.add_argument("--parts", default="a,b,c,d,e,f,g", help="which claims to measure")
+    parser.add_argument("--parts", default="a,b,c,d,e,f,g,h", help="which claims to measure")
     args = parser.parse_args()
     s, parts = args.seconds, set(args.parts.split(","))
     bags = {c: full_density_bag(s, c) for c in ("none", "lz4", "bz2")}
@@ -176,16 +180,58 @@ def main() -> None:
         ray.shutdown()
     # (g) memory over more bags: the same flight under four names (four sequences)
     if "g" in parts:
-        many = OUT / f"{bags['bz2'].name}-x4"
-        if not many.exists():
-            many.mkdir()
-            for p in sorted(bags["bz2"].glob("*.bag")):
-                for copy in range(4):
-                    shutil.copy(p, many / p.name.replace("mavic3", f"mavic3-{copy}"))
-        one, four = extract_peak_rss_mb(bags["bz2"]), extract_peak_rss_mb(many)
+        one, four = extract_peak_rss_mb(bags["bz2"]), extract_peak_rss_mb(_four_bags(bags["bz2"]))
         results["g_peak_rss_bags"] = {"one_bag_mb": round(one, 1), "four_bags_mb": round(four, 1),
                                       "ratio": round(four / one, 3)}
+    if "h" in parts:
+        results["h_serial_share"] = serial_share(_four_bags(bags["bz2"]))
     report(results, OUT / "bench_extract.json")
+
+
+def _four_bags(bag_dir: Path) -> Path:
+    """The same flight under four names (four sequences), made once."""
+    many = OUT / f"{bag_dir.name}-x4"
+    if not many.exists():
+        many.mkdir()
+        for p in sorted(bag_dir.glob("*.bag")):
+            for copy in range(4):
+                shutil.copy(p, many / p.name.replace("mavic3", f"mavic3-{copy}"))
+    return many
+
+
+SERIAL_SHARE = textwrap.dedent("""
+    import json, resource, sys, time
+    from pathlib import Path
+    from pipeline.config import ExtractParams
+    from stages import extract
+    def cpu(who):
+        u = resource.getrusage(who)
+        return u.ru_utime + u.ru_stime
+    driver0, tasks0, wall0 = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN), time.perf_counter()
+    extract.run(ExtractParams(workers=2), [Path(sys.argv[1])], Path(sys.argv[2]), quiet=True)
+    print(json.dumps({"driver_cpu_s": cpu(resource.RUSAGE_SELF) - driver0,
+                      "task_cpu_s": cpu(resource.RUSAGE_CHILDREN) - tasks0,
+                      "wall_s": time.perf_counter() - wall0, "torch_loaded": "torch" in sys.modules}))
+""")
+
+
+def serial_share(bag_dir: Path) -> dict:
+    """extract (2 local workers, forked: their CPU is this child's RUSAGE_CHILDREN once the pool
+    closes) in a fresh process; the driver's share of all CPU and Amdahl's speed-up on N cores,
+    1 / (s + (1 - s) / N), taking the driver's work as the serial part."""
+    out = Path(tempfile.mkdtemp(dir=OUT))
+    try:
+        got = json.loads(subprocess.run([sys.executable, "-c", SERIAL_SHARE, str(bag_dir), str(out / "x")],
+                                        capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    if got["torch_loaded"]:
+        raise RuntimeError("torch was imported: the workers are forkserver children, not counted here")
+    share = got["driver_cpu_s"] / (got["driver_cpu_s"] + got["task_cpu_s"])
+    sequences = [p for p in bag_dir.glob("*.bag") if not p.stem.endswith("_gt")]
+    return {"sequences": len(sequences), **{k: round(v, 2) for k, v in got.items() if k != "torch_loaded"},
+            "serial_share": round(share, 4),
+            **{f"amdahl_speedup_{n}_cores": round(1 / (share + (1 - share) / n), 1) for n in (16, 64, 256)}}
 
 
 def run_extract_stdlib_bz2(bag_dir: Path) -> float:
