@@ -20,7 +20,7 @@ from pipeline.errors import InputError
 from pipeline.evaluation.classification import classifier_test_flights, score_classification
 from pipeline.evaluation.evaluate import Method, Post
 from pipeline.evaluation.methods import training_prior, trajectory_methods
-from pipeline.evaluation.scoring import WorldTruth, score
+from pipeline.evaluation.scoring import WorldTruth, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
@@ -113,8 +113,7 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
 def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarray], methods: list[Method]) -> None:
     """Per test flight: the recorded truth (its frames with ground truth: what score's position
     RMSE is over) and every method's track at every frame."""
-    truth = batch.target.numpy().astype(np.float64)
-    truth[~batch.gt_valid.numpy()] = np.nan
+    truth = recorded_truth_m(batch)
     for name, idx in sequences.items():
         write_tum(method_file(tum_dir, name, TRUTH_NAME), batch.stamp_ns[idx], truth[idx])
         for m in methods:

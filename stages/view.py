@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import FormatError, InputError
+from pipeline.evaluation.scoring import recorded_truth_m
 from pipeline.records import ViewSummary
 from stages.formats.flight_mcap import FlightFrames, write_flight_mcap
 from stages.formats.shards import load_all
@@ -38,8 +39,7 @@ def flight_frames(batch: SampleBatch, idx: np.ndarray, tracks: dict[str, np.ndar
     avia = batch.lidar_avia_count.numpy()
     known = batch.radar_doppler_known.numpy()
     clusters, cluster_count = batch.clusters.numpy(), batch.cluster_count.numpy()
-    truth = batch.target.numpy().astype(np.float64)
-    truth[~batch.gt_valid.numpy()] = np.nan
+    truth = recorded_truth_m(batch)
     doppler = [batch.radar_doppler.numpy()[i, : radar_count[i]] if known[i]
                else np.full(radar_count[i], np.nan, np.float32) for i in idx]
     return FlightFrames(

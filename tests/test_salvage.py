@@ -190,6 +190,19 @@ def test_synth_bags_cut_at_every_chunk_boundary(tiny_bags, tmp_path):
                 assert _salvaged(cut) == [(t, ns, raw) for t, ns, raw, e in strict if e <= at], (key, at)
 
 
+def _mcap_bag(tiny_bags: dict[str, Path], tmp_path: Path, form: str) -> tuple[Path, Path]:
+    """(what extract reads, the .mcap file inside it) of the mavic3 flight as a rosbag2 MCAP
+    directory or as a ROS1-profile MCAP file (what `mcap convert` writes)."""
+    if form == "rosbag2-mcap":
+        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name
+                  and p.name != "world_truth"]
+        (storage,) = bag.glob("*.mcap")
+        return bag, storage
+    (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
+    whole = ros1_to_mcap(ros1, tmp_path / "whole.mcap")
+    return whole, whole
+
+
 def _mcap_chunks(path: Path) -> list[tuple[int, int]]:
     """(start, end) of every chunk record of an intact MCAP file, from its summary."""
     from mcap.reader import make_reader
@@ -202,13 +215,7 @@ def _mcap_chunks(path: Path) -> list[tuple[int, int]]:
 
 @pytest.mark.parametrize("form", ["rosbag2-mcap", "mcap-ros1"])
 def test_mcap_cut_at_chunk_boundaries_keeps_exactly_the_complete_chunks(tiny_bags, tmp_path, form):
-    if form == "rosbag2-mcap":
-        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name
-                  and p.name != "world_truth"]
-        (storage,) = bag.glob("*.mcap")
-    else:
-        (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
-        bag = storage = ros1_to_mcap(ros1, tmp_path / "whole.mcap")
+    bag, storage = _mcap_bag(tiny_bags, tmp_path, form)
     with open_bag(bag) as source:
         strict = list(source.messages(sorted(source.topics)))
     chunks = _mcap_chunks(storage)
@@ -417,13 +424,7 @@ def test_an_mcap_with_a_chunk_overwritten_in_the_middle_keeps_every_other_chunk(
     """The middle chunk's record start (opcode, length) or, where chunks are compressed with a CRC
     (mcap's writer), bytes of its data overwritten: every message of every other chunk, exactly.
     (rosbags writes uncompressed chunks without a CRC: damage inside their messages cannot be seen.)"""
-    if form == "rosbag2-mcap":
-        (bag,) = [p for p in tiny_bags[form].iterdir() if p.is_dir() and "_gt" not in p.name
-                  and p.name != "world_truth"]
-        (storage,) = bag.glob("*.mcap")
-    else:
-        (ros1,) = [p for p in tiny_bags["ros1-none"].glob("*.bag") if "_gt" not in p.name]
-        bag = storage = ros1_to_mcap(ros1, tmp_path / "whole.mcap")
+    bag, storage = _mcap_bag(tiny_bags, tmp_path, form)
     with open_bag(bag) as source:
         strict = list(source.messages(sorted(source.topics)))
     chunks = _mcap_chunks(storage)

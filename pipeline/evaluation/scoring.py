@@ -94,14 +94,20 @@ def _with_whole(f: TrajectoryFigures, all_err: list[np.ndarray], first_err: list
             "flights_not_locked": len(locks) - len(locked), "all_frames": len(every)}
 
 
+def recorded_truth_m(batch: SampleBatch) -> np.ndarray:
+    """(N, 3) float64 ground truth at every sample, NaN where the recording has none."""
+    truth = batch.target.numpy().astype(np.float64)
+    truth[~batch.gt_valid.numpy()] = np.nan
+    return truth
+
+
 def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.ndarray], params: ScoreParams,
           world: dict[str, WorldTruth] | None = None, clusters_causal: bool = False) -> Scores:
     """Figures of every method, per flight and pooled, with two-level bootstrap intervals; with
     the world's truth (`world`, per test flight) also over every frame of every flight. A causal
     method that reads the kept clusters is live-capable (`yes`) only when the clustering was
     (`clusters_causal`: the shards of `cluster.causal`), else `estimator`."""
-    truth = batch.target.numpy().astype(np.float64)
-    truth[~batch.gt_valid.numpy()] = np.nan
+    truth = recorded_truth_m(batch)
     truth_vel = batch.target_velocity.numpy().astype(np.float64)
     names = list(sequences)
     seq_truth = {s: truth[idx] for s, idx in sequences.items()}

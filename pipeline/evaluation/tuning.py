@@ -21,6 +21,7 @@ from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError
 from pipeline.evaluation.evaluate import CAUSAL, KALMAN, baseline_methods
 from pipeline.evaluation.metrics import errors
+from pipeline.evaluation.scoring import recorded_truth_m
 from pipeline.records import TuneCandidate, TuneRecord
 from pipeline.tracking.evidence import candidate_track
 
@@ -40,8 +41,7 @@ def _positions(section: str, batch: SampleBatch, sequences: dict[str, np.ndarray
 
 
 def _rmse(position_m: np.ndarray, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> float:
-    truth = batch.target.numpy().astype(np.float64)
-    truth[~batch.gt_valid.numpy()] = np.nan
+    truth = recorded_truth_m(batch)
     err = np.concatenate([errors(position_m[idx], truth[idx]) for idx in sequences.values()])
     return float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")
 

@@ -13,7 +13,7 @@ so a salvaged bag decodes to the same frames as an intact copy.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -339,28 +339,40 @@ def _keep_ros1_chunk(state: _ScanState, chunk: _Ros1Chunk) -> None:
     state.chunks_read += 1
 
 
-def _resync_ros1(window: FileWindow, start: int, size: int, file_no: int) -> int | None:
-    """The first byte at or after `start` where a whole, intact chunk record begins (its header
-    parses, its data decompresses to the declared size and its records parse), or None."""
+def _next_intact(window: FileWindow, start: int, size: int, marker: bytes,
+                 record_at: Callable[[int], int | None]) -> int | None:
+    """Resynchronise: search forward from `start` for `marker` (1 MB windows, overlapping by the
+    marker's length); `record_at(hit)` is the intact record the hit belongs to, or None."""
     at = start
     while at < size:
-        buf = window.read(at, min(_RESYNC_WINDOW + len(_ROS1_CHUNK_OP), size - at))
-        hit = buf.find(_ROS1_CHUNK_OP)
+        buf = window.read(at, min(_RESYNC_WINDOW + len(marker), size - at))
+        hit = buf.find(marker)
         while hit >= 0:
-            field_at = at + hit
-            for record in range(max(start, field_at - 4 - _ROS1_HEADER_BEFORE_OP), field_at - 3):
-                try:
-                    header, data_pos, data_end = window.ros1_record(record)
-                    if header.get_uint8("op") != RecordType.CHUNK or data_pos - 4 <= field_at:
-                        continue
-                    _read_ros1_chunk(window, header, data_pos, data_end, file_no)
-                except (ChunkDamage, ReaderError, ValueError, OSError, EOFError, struct.error):
-                    continue
+            record = record_at(at + hit)
+            if record is not None:
                 return record
-            hit = buf.find(_ROS1_CHUNK_OP, hit + 1)
+            hit = buf.find(marker, hit + 1)
         at += _RESYNC_WINDOW
     return None
 
+
+def _resync_ros1(window: FileWindow, start: int, size: int, file_no: int) -> int | None:
+    """The first byte at or after `start` where a whole, intact chunk record begins (its header
+    parses, its data decompresses to the declared size and its records parse), or None."""
+
+    def record_at(field_at: int) -> int | None:  # `op=CHUNK` lies in the header of a record just before it
+        for record in range(max(start, field_at - 4 - _ROS1_HEADER_BEFORE_OP), field_at - 3):
+            try:
+                header, data_pos, data_end = window.ros1_record(record)
+                if header.get_uint8("op") != RecordType.CHUNK or data_pos - 4 <= field_at:
+                    continue
+                _read_ros1_chunk(window, header, data_pos, data_end, file_no)
+            except (ChunkDamage, ReaderError, ValueError, OSError, EOFError, struct.error):
+                continue
+            return record
+        return None
+
+    return _next_intact(window, start, size, _ROS1_CHUNK_OP, record_at)
 
 def _mcap_record(stream_bytes: bytes | memoryview, op_pos: int, end: int) -> tuple[int, int, int]:
     """opcode, body start, body end of the MCAP record at `op_pos`, bounds-checked against `end`."""
@@ -501,17 +513,8 @@ def _resync_mcap(window: FileWindow, start: int, size: int, schemas: dict[int, s
                  channels: dict[int, tuple[str, int]]) -> int | None:
     """The first byte at or after `start` where a whole, intact chunk record begins (its lengths
     agree, its data decompresses to the declared size and CRC and its records parse), or None."""
-    at = start
-    while at < size:
-        buf = window.read(at, min(_RESYNC_WINDOW, size - at))
-        hit = buf.find(_MCAP_CHUNK_OP)
-        while hit >= 0:
-            if _is_mcap_chunk(window, at + hit, size, schemas, channels):
-                return at + hit
-            hit = buf.find(_MCAP_CHUNK_OP, hit + 1)
-        at += _RESYNC_WINDOW
-    return None
-
+    return _next_intact(window, start, size, _MCAP_CHUNK_OP,
+                        lambda op_pos: op_pos if _is_mcap_chunk(window, op_pos, size, schemas, channels) else None)
 
 def _is_mcap_chunk(window: FileWindow, op_pos: int, size: int, schemas: dict[int, str],
                    channels: dict[int, tuple[str, int]]) -> bool:
