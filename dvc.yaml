@@ -169,6 +169,7 @@ stages:
       - pipeline/tracking
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/scoring.py
       - pipeline/evaluation/tuning.py
       - pipeline/learning/model.py
       - stages/__init__.py
