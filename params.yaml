@@ -27,6 +27,7 @@ extract:
   radar_repeat_window_ms: 1500.0  # the radar repeats past points ~1 s, jittered: a point within
   radar_repeat_match_m: 0.2  # this of one seen up to the window before is its repeat (0: exact copies only)
   workers: 2  # chunk-aligned slices per bag decoded in parallel
+  sequences_in_flight: 2  # sequences decoding or aligning at once (the next decodes while the last one writes)
   executor: local  # or ray (--executor ray; pip install 'mmaud-pipe[ray]')
   ray_address: null  # executor ray: an existing cluster ("auto" on a node of it); null: RAY_ADDRESS, else a new local Ray
 

@@ -11,8 +11,9 @@
     stdlib bz2 and doing nothing else (the stdlib bound);
 (f) the Ray executor (a local Ray of 2 CPUs) vs local processes, both 2 workers;
 (g) peak RSS of extract over 4 bags vs 1 bag;
-(h) the serial share: CPU seconds of extract's driver (alignment, Parquet writing, scheduling)
-    against its decode workers' over 4 bz2 bags with 2 workers, and Amdahl's speed-up from it.
+(h) the serial share: CPU seconds of extract's driver (planning, scheduling, summaries) against
+    its tasks' (decoding, aligning, writing) over 4 bz2 bags with 2 workers, one sequence in
+    flight and two, and Amdahl's speed-up from it.
 
     python -m benchmarks.bench_extract [--seconds 30] [--parts a,b,c,d,e,f,g,h]
 """
@@ -184,7 +185,8 @@ def main() -> None:
         results["g_peak_rss_bags"] = {"one_bag_mb": round(one, 1), "four_bags_mb": round(four, 1),
                                       "ratio": round(four / one, 3)}
     if "h" in parts:
-        results["h_serial_share"] = serial_share(_four_bags(bags["bz2"]))
+        four = _four_bags(bags["bz2"])
+        results["h_serial_share"] = [serial_share(four, n) for n in (1, 2)]
     report(results, OUT / "bench_extract.json")
 
 
@@ -208,28 +210,34 @@ SERIAL_SHARE = textwrap.dedent("""
         u = resource.getrusage(who)
         return u.ru_utime + u.ru_stime
     driver0, tasks0, wall0 = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN), time.perf_counter()
-    extract.run(ExtractParams(workers=2), [Path(sys.argv[1])], Path(sys.argv[2]), quiet=True)
-    print(json.dumps({"driver_cpu_s": cpu(resource.RUSAGE_SELF) - driver0,
-                      "task_cpu_s": cpu(resource.RUSAGE_CHILDREN) - tasks0,
+    summary = extract.run(ExtractParams(workers=2, sequences_in_flight=int(sys.argv[3])), [Path(sys.argv[1])],
+                          Path(sys.argv[2]), quiet=True)
+    print(json.dumps({"driver_cpu_s": summary.driver_cpu_s, "task_cpu_s": summary.task_cpu_s,
+                      "rusage_self_s": cpu(resource.RUSAGE_SELF) - driver0,
+                      "rusage_children_s": cpu(resource.RUSAGE_CHILDREN) - tasks0,
                       "wall_s": time.perf_counter() - wall0, "torch_loaded": "torch" in sys.modules}))
 """)
 
 
-def serial_share(bag_dir: Path) -> dict:
-    """extract (2 local workers, forked: their CPU is this child's RUSAGE_CHILDREN once the pool
-    closes) in a fresh process; the driver's share of all CPU and Amdahl's speed-up on N cores,
-    1 / (s + (1 - s) / N), taking the driver's work as the serial part."""
+def serial_share(bag_dir: Path, sequences_in_flight: int = 2) -> dict:
+    """extract (2 local workers) in a fresh process: the driver's and the tasks' CPU seconds
+    as extract counts them (each task times itself), beside getrusage's view (RUSAGE_SELF: the
+    driver; RUSAGE_CHILDREN: the forked workers, once the pool closes), the driver's share
+    of all CPU, and Amdahl's speed-up on N cores, 1 / (s + (1 - s) / N), taking the driver's
+    work as the serial part."""
     out = Path(tempfile.mkdtemp(dir=OUT))
     try:
-        got = json.loads(subprocess.run([sys.executable, "-c", SERIAL_SHARE, str(bag_dir), str(out / "x")],
-                                        capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+        got = json.loads(subprocess.run([sys.executable, "-c", SERIAL_SHARE, str(bag_dir), str(out / "x"),
+                                         str(sequences_in_flight)], capture_output=True, text=True,
+                                        check=True).stdout.strip().splitlines()[-1])
     finally:
         shutil.rmtree(out, ignore_errors=True)
     if got["torch_loaded"]:
         raise RuntimeError("torch was imported: the workers are forkserver children, not counted here")
     share = got["driver_cpu_s"] / (got["driver_cpu_s"] + got["task_cpu_s"])
     sequences = [p for p in bag_dir.glob("*.bag") if not p.stem.endswith("_gt")]
-    return {"sequences": len(sequences), **{k: round(v, 2) for k, v in got.items() if k != "torch_loaded"},
+    return {"sequences": len(sequences), "sequences_in_flight": sequences_in_flight,
+            **{k: round(v, 2) for k, v in got.items() if k != "torch_loaded"},
             "serial_share": round(share, 4),
             **{f"amdahl_speedup_{n}_cores": round(1 / (share + (1 - share) / n), 1) for n in (16, 64, 256)}}
 

@@ -157,6 +157,9 @@ class ExtractParams:
     radar_repeat_window_ms: float = 1500.0
     radar_repeat_match_m: float = 0.2
     workers: int = 1  # chunk-aligned slices of a ROS1 bag decoded in parallel
+    # Sequences decoding, aligning or writing at once (each holds its decoded spill on disk
+    # until written): the next one decodes while the last one aligns and writes.
+    sequences_in_flight: int = 2
     executor: Executor = Executor.local
     # executor ray: a cluster ("auto", "ray://host:10001"); null: RAY_ADDRESS, else a new local Ray
     ray_address: str | None = None
@@ -168,6 +171,8 @@ class ExtractParams:
             raise ConfigError(f"required: unknown modality {bad[0]!r}; modalities are {', '.join(MODALITIES)}")
         if self.workers < 1:
             raise ConfigError("workers must be at least 1")
+        if self.sequences_in_flight < 1:
+            raise ConfigError("sequences_in_flight must be at least 1")
 
 
 # --- cluster ----------------------------------------------------------------------------------
@@ -490,7 +495,7 @@ def section(name: str, values: Any, **overrides: Any) -> Any:
 
 
 # Where and how widely work runs: never part of an output.
-RUNTIME_ONLY: tuple[str, ...] = ("workers", "executor", "ray_address")
+RUNTIME_ONLY: tuple[str, ...] = ("workers", "sequences_in_flight", "executor", "ray_address")
 
 
 def fingerprint(params: Any, ignore: tuple[str, ...] = (*RUNTIME_ONLY, "on_damaged_bag")) -> str:

@@ -239,6 +239,19 @@ class ExtractSummary:
     run: ExtractRunSummary
     skipped_already_done: list[str]
     salvaged: dict[str, list[SalvageReport]] = field(default_factory=dict)  # sequence -> its damaged bags
+    # CPU seconds of this run: the driver's own (planning, scheduling, summaries) and its tasks'
+    # (decoding, aligning, writing); not in extract_summary.json, whose bytes must not vary.
+    driver_cpu_s: float = 0.0
+    task_cpu_s: float = 0.0
+
+    @property
+    def driver_share(self) -> float:
+        total = self.driver_cpu_s + self.task_cpu_s
+        return self.driver_cpu_s / total if total else 0.0
+
+    def costs(self) -> dict[str, float]:
+        return {"driver_cpu_s": round(self.driver_cpu_s, 3), "task_cpu_s": round(self.task_cpu_s, 3),
+                "driver_share": round(self.driver_share, 4)}
 
     def lines(self) -> list[str]:
         out = []
@@ -247,6 +260,8 @@ class ExtractSummary:
             note = " (already done)" if name in self.skipped_already_done else ""
             out.append(f"{name}: {s.rows} rows, matched {s.matched_rows}{note}")
             out += [f"  {report.line()}" for report in self.salvaged.get(name, [])]
+        out.append(f"CPU: driver {self.driver_cpu_s:.2f} s, tasks {self.task_cpu_s:.2f} s "
+                   f"(driver {100 * self.driver_share:.1f} %)")
         return out
 
 

@@ -84,9 +84,9 @@ def set_channel(channel: Any) -> None:
         channel.cancel_join_thread()
 
 
-def ticked_call(fn: Callable[[J, Ticker], T], key: str, job: J) -> T:
-    """What a worker process runs: the job with a ticker on its channel."""
-    return fn(job, Ticker(_CHANNEL, key))
+def worker_channel() -> Any:
+    """This worker process's channel (None outside a worker)."""
+    return _CHANNEL
 
 
 class LocalTicker(Ticker):
@@ -102,11 +102,11 @@ class LocalTicker(Ticker):
         self._pending = 0
 
 
-def drain(channel: Any, progress: Progress, task: Any) -> None:
-    """Everything the workers have ticked so far, onto the bar."""
+def drain(channel: Any, advance: Callable[[str, int], None]) -> None:
+    """Everything the workers have ticked so far: `advance(key, n)` for each report."""
     while True:
         try:
-            _key, n = channel.get_nowait()
+            key, n = channel.get_nowait()
         except queue.Empty:
             return
-        progress.advance(task, n)
+        advance(key, n)

@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from pipeline.config import ExtractParams, GtMode
 from pipeline.recording.align import nearest, order_stream
+from pipeline.schema import SPILL_DIR_PREFIX
 from pipeline.synth.world import FlightSim
 from stages import extract
 from stages.cli import app
@@ -90,6 +91,38 @@ def test_parallel_workers_give_identical_bytes(tiny_bags, tmp_path):
     extract.run(replace(PARAMS, workers=2), [tiny_bags["ros1-bz2"]], tmp_path / "w2", quiet=True)
     for name in (f"{SEQ}.parquet", f"{SEQ}.summary.json"):
         assert (tmp_path / "w1" / name).read_bytes() == (tmp_path / "w2" / name).read_bytes()
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(root.iterdir())}
+
+
+@pytest.mark.parametrize("in_flight", [1, 2, 3])
+def test_overlapped_sequences_hold_at_most_the_bound_and_give_the_same_bytes(small_extracted, tmp_path, monkeypatch,
+                                                                            in_flight):
+    """Four sequences: with one worker the tasks run here, in order, so the spill folders that
+    exist while each sequence is written show the overlap (the next sequence is decoded before
+    the last one is written) and its bound."""
+    spills_at_write: list[int] = []
+    finish = extract.finish_sequence
+
+    def counting_finish(job, ticker):
+        spills_at_write.append(len(list(job.out_dir.glob(f"{SPILL_DIR_PREFIX}*"))))
+        return finish(job, ticker)
+
+    monkeypatch.setattr(extract, "finish_sequence", counting_finish)
+    params = ExtractParams(workers=1, sequences_in_flight=in_flight)
+    summary = extract.run(params, [small_extracted.parent / "bags"], tmp_path / "x", quiet=True)
+    assert len(spills_at_write) == 4 and max(spills_at_write) == in_flight
+    assert _files(tmp_path / "x") == _files(small_extracted)
+    assert summary.task_cpu_s > 0 and 0 < summary.driver_cpu_s < summary.task_cpu_s
+    assert not list((tmp_path / "x").glob(f"{SPILL_DIR_PREFIX}*"))
+
+
+def test_two_workers_and_three_sequences_in_flight_give_the_bytes_of_one(small_extracted, tmp_path):
+    extract.run(ExtractParams(workers=2, sequences_in_flight=3), [small_extracted.parent / "bags"], tmp_path / "x",
+                quiet=True)
+    assert _files(tmp_path / "x") == _files(small_extracted)
 
 
 def test_rerun_skips_finished_sequences(tiny_bags, tmp_path):
