@@ -151,7 +151,8 @@ class TopicGap(Record):
 
 @dataclass(frozen=True)
 class LostRange(Record):
-    """Damaged bytes salvage skipped to the next intact chunk (`--salvage`)."""
+    """Damaged bytes salvage skipped to the next intact chunk (`--salvage`); in a sqlite3
+    database, the row ids probed past to the next readable row (bytes unknown: 0, 0)."""
 
     file: str
     byte_start: int  # the damaged record
@@ -159,6 +160,8 @@ class LostRange(Record):
     chunks: int | None  # chunks the bag's own index places there (None: no index was read)
     reason: str
     topics: list[TopicGap] = field(default_factory=list)
+    rowid_start: int | None = None  # sqlite3: the first unreadable row id
+    rowid_end: int | None = None  # sqlite3: the next readable one (or one past the last id)
 
 
 @dataclass(frozen=True)
@@ -182,6 +185,8 @@ class SalvageReport(Record):
 
     def line(self) -> str:
         name = self.path.rsplit("/", 1)[-1]
+        if self.format == "rosbag2-sqlite3":
+            return self._rows_line(name)
         chunks = f"{self.chunks_read} of {self.chunks_declared}" if self.chunks_declared else f"{self.chunks_read}"
         kept = (f"salvaged {self.messages} messages from {chunks} intact chunks, {self.bytes_read:,} of "
                 f"{self.bytes_total:,} bytes")
@@ -198,6 +203,14 @@ class SalvageReport(Record):
         last = max((t.end_ns for t in self.topics), default=0)
         return (f"{name}: {kept}; lost {self.bytes_total - self.bytes_read:,} bytes and everything recorded after "
                 f"bag time {last / 1e9:.3f} s ({(last - first) / 1e9:.1f} s in): {self.damage}")
+
+
+    def _rows_line(self, name: str) -> str:
+        kept = f"salvaged {self.messages} messages, {self.chunks_read} of {self.chunks_declared or '?'} rows readable"
+        if self.complete:
+            return f"{name}: {kept}; every row is readable ({self.damage})"
+        ids = ", ".join(f"{r.rowid_start}-{(r.rowid_end or 1) - 1}" for r in self.lost)
+        return f"{name}: {kept}; skipped row ids {ids or 'all'}: {self.damage}"
 
 
 @dataclass(frozen=True)

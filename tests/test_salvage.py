@@ -318,10 +318,6 @@ def test_intact_bags_give_the_same_bytes_in_salvage_mode_and_a_salvaged_sequence
 
 def test_what_salvage_cannot_read_is_a_clean_error(tiny_bags, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    (db,) = [p for p in tiny_bags["rosbag2-sqlite3"].iterdir() if p.is_dir() and "_gt" not in p.name
-             and p.name != "world_truth"]
-    with pytest.raises(InputError, match=r"salvage mode reads ROS1 \.bag and MCAP"):
-        scan_bag(db)
     not_a_bag = tmp_path / "x.bag"
     not_a_bag.write_bytes(b"#ROSBAG V1.2\n" + bytes(100))
     with pytest.raises(InputError, match=r"does not start like a ROS1 v2\.0 bag"):
@@ -448,3 +444,121 @@ def test_an_mcap_with_a_chunk_overwritten_in_the_middle_keeps_every_other_chunk(
     (lost,) = scan.report.lost
     assert (lost.byte_start, lost.byte_end, lost.chunks) == (start, chunks[middle + 1][0], 1)
     assert scan.report.chunks_read == len(chunks) - 1 and not scan.report.complete
+
+
+# --- rosbag2 sqlite3 ---------------------------------------------------------------------------
+
+
+def _varint(page: bytes, at: int) -> tuple[int, int]:
+    """SQLite's big-endian varint at `at`: its value and the offset after it."""
+    value = 0
+    for k in range(9):
+        byte = page[at + k]
+        if k == 8:
+            return (value << 8) | byte, at + 9
+        value = (value << 7) | (byte & 0x7F)
+        if byte < 0x80:
+            return value, at + k + 1
+    raise AssertionError("unreachable")
+
+
+def _sqlite_pages(db: Path) -> tuple[int, dict[int, list[int]], dict[int, int]]:
+    """Page size; the rowids of every leaf page of `messages`; the rowid owning every overflow
+    page. Read from the file's bytes by the format's rules (sqlite.org/fileformat2.html), with
+    only the page numbers and kinds taken from SQLite's dbstat table."""
+    import apsw
+
+    con = apsw.Connection(str(db), flags=apsw.SQLITE_OPEN_READONLY)
+    pages = list(con.execute("SELECT pageno, pagetype FROM dbstat WHERE name = 'messages'"))
+    con.close()
+    raw = db.read_bytes()
+    page_size = int.from_bytes(raw[16:18], "big")
+    usable = page_size - raw[20]
+    leaves, owner = {}, {}
+    for pageno, kind in pages:
+        if kind != "leaf":
+            continue
+        page = raw[(pageno - 1) * page_size: pageno * page_size]
+        assert page[0] == 13  # a table leaf
+        leaves[pageno] = []
+        for k in range(int.from_bytes(page[3:5], "big")):
+            at = int.from_bytes(page[8 + 2 * k: 10 + 2 * k], "big")
+            size, at = _varint(page, at)
+            rowid, at = _varint(page, at)
+            leaves[pageno].append(rowid)
+            if size <= usable - 35:
+                continue
+            least = (usable - 12) * 32 // 255 - 23
+            local = least + (size - least) % (usable - 4)
+            local = local if local <= usable - 35 else least
+            nxt = int.from_bytes(page[at + local: at + local + 4], "big")
+            while nxt:
+                owner[nxt] = rowid
+                nxt = int.from_bytes(raw[(nxt - 1) * page_size: (nxt - 1) * page_size + 4], "big")
+    return page_size, leaves, owner
+
+
+def _sqlite_rows(db: Path) -> list[tuple[int, str, int, bytes]]:
+    """(rowid, topic, bag time, data) of every message, in the strict reader's order."""
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    rows = con.execute("SELECT messages.id, topics.name, timestamp, data FROM messages JOIN topics "
+                       "ON messages.topic_id = topics.id ORDER BY timestamp, messages.id").fetchall()
+    con.close()
+    return rows
+
+
+def _sqlite_copy(tiny_bags, tmp_path: Path) -> tuple[Path, Path]:
+    (bag,) = [p for p in tiny_bags["rosbag2-sqlite3"].iterdir() if p.is_dir() and "_gt" not in p.name
+              and p.name != "world_truth"]
+    copy = tmp_path / "in" / bag.name
+    shutil.copytree(bag, copy)
+    (db,) = copy.glob("*.db3")
+    return copy, db
+
+
+@pytest.mark.parametrize("page_kind", ["leaf", "overflow"])
+def test_a_sqlite3_bag_with_a_damaged_page_gives_back_every_row_of_the_intact_pages(tiny_bags, tmp_path,
+                                                                                   page_kind):
+    bag, db = _sqlite_copy(tiny_bags, tmp_path)
+    pristine = _sqlite_rows(db)
+    page_size, leaves, owner = _sqlite_pages(db)
+    if page_kind == "leaf":
+        pageno = sorted(leaves)[len(leaves) // 2]
+        lost_ids = set(leaves[pageno])
+    else:
+        pageno = sorted(owner)[len(owner) // 2]
+        lost_ids = {owner[pageno]}
+    data = bytearray(db.read_bytes())
+    data[(pageno - 1) * page_size: pageno * page_size] = bytes([0xA5]) * page_size
+    db.write_bytes(bytes(data))
+    with pytest.raises(DamagedError, match=r"--salvage"):
+        extract.run(ExtractParams(), [bag.parent], tmp_path / "strict", quiet=True)
+    scan = scan_bag(bag)
+    with open_bag(bag, scan) as source:
+        got = list(source.messages(sorted(source.topics)))
+    assert lost_ids and got == [(t, ns, raw) for rowid, t, ns, raw in pristine if rowid not in lost_ids]
+    report = scan.report
+    assert not report.complete and report.messages == len(pristine) - len(lost_ids)
+    assert (report.chunks_read, report.chunks_declared) == (len(pristine) - len(lost_ids), len(pristine))
+    (lost,) = report.lost
+    assert (lost.rowid_start, lost.rowid_end) == (min(lost_ids), max(lost_ids) + 1)
+    assert f"skipped row ids {min(lost_ids)}-{max(lost_ids)}" in report.line()
+    summary = extract.run(SALVAGE, [bag.parent], tmp_path / "salvaged", quiet=True)
+    (salvaged,) = summary.salvaged.values()
+    assert salvaged[0].lost == report.lost
+
+
+def test_a_damaged_metadata_yaml_does_not_stop_a_readable_sqlite3_database(tiny_bags, tmp_path):
+    bag, _db = _sqlite_copy(tiny_bags, tmp_path)
+    intact = extract.run(ExtractParams(), [bag.parent], tmp_path / "intact", quiet=True)
+    (bag / "metadata.yaml").write_bytes(b"rosbag2_bagfile_information: [\x00 unclosed")
+    with pytest.raises(DamagedError, match=r"metadata|yaml|--salvage"):
+        extract.run(ExtractParams(), [bag.parent], tmp_path / "strict", quiet=True)
+    summary = extract.run(SALVAGE, [bag.parent], tmp_path / "salvaged", quiet=True)
+    (reports,) = summary.salvaged.values()
+    assert reports[0].complete and "every row is readable" in reports[0].line()
+    (name,) = intact.run.sequences
+    assert ((tmp_path / "salvaged" / f"{name}.parquet").read_bytes()
+            == (tmp_path / "intact" / f"{name}.parquet").read_bytes())

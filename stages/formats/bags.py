@@ -34,7 +34,7 @@ from pipeline.errors import ConfigError, DamagedError, InputError
 from pipeline.recording.rosmsg import Serialization, normalize_msgtype, typestore
 from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
-SALVAGE_HINT = ("re-copy it, or rerun with --salvage to keep its intact chunks (for extract also "
+SALVAGE_HINT = ("re-copy it, or rerun with --salvage to keep its intact chunks or rows (for extract also "
                 "params extract.on_damaged_bag: salvage)")
 
 
@@ -90,7 +90,7 @@ class BagSource:
         except InputError:
             raise
         except Exception as err:  # rosbags, bz2, lz4, sqlite and mcap raise their own types on corrupt data
-            hint = SALVAGE_HINT if self.kind != BagKind.rosbag2_sqlite3 and self.scan is None else "re-copy it"
+            hint = SALVAGE_HINT if self.scan is None else "re-copy it"
             raise DamagedError(f"{self.path}: damaged bag while reading messages ({type(err).__name__}: {err}); "
                                f"{hint}", self.path) from err
 
@@ -137,10 +137,8 @@ def open_bag(path: Path, scan: IntactPart | None = None) -> Iterator[BagSource]:
     except InputError:
         raise
     except Exception as err:
-        sqlite = kind == BagKind.rosbag2_sqlite3
-        hint = "re-copy it (salvage mode reads ROS1 and MCAP bags only)" if sqlite else SALVAGE_HINT
         raise DamagedError(f"{path}: cannot open {kind} bag ({type(err).__name__}: {err}); the file looks "
-                           f"truncated or corrupt: {hint}", path) from err
+                           f"truncated or corrupt: {SALVAGE_HINT}", path) from err
     yield source
 
 

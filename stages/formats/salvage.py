@@ -12,6 +12,7 @@ so a salvaged bag decodes to the same frames as an intact copy.
 
 from __future__ import annotations
 
+import sqlite3
 import struct
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+SQLITE_ROWS = "sqlite3-rows"  # a Block holding one database's readable rows (`offset`: the row id)
 _MCAP_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
@@ -118,12 +120,12 @@ class _ScanState:
         return self.topics.index(topic)
 
 
-SALVAGE_KINDS = (BagKind.ros1, BagKind.rosbag2_mcap, BagKind.mcap_ros1)  # what `scan_bag` reads
+SALVAGE_KINDS = tuple(BagKind)  # what `scan_bag` reads: every bag form
 
 
 def scan_bag(path: Path) -> BagScan:
-    """Read a damaged ROS1 bag or MCAP file (or rosbag2 directory of them) from the start and
-    index every intact chunk up to the first damaged record. InputError for other formats."""
+    """Read a damaged ROS1 bag, MCAP file or rosbag2 sqlite3 database (or rosbag2 directory of
+    them) from the start and index every intact chunk (sqlite3: every readable row)."""
     kind = detect_kind(path)
     state = _ScanState()
     if kind == BagKind.ros1:
@@ -138,12 +140,16 @@ def scan_bag(path: Path) -> BagScan:
         state.complete = all(whole)
         serialization = "ros1" if kind == BagKind.mcap_ros1 else "cdr"
     else:
-        raise InputError(f"{path}: salvage mode reads ROS1 .bag and MCAP bags only, not {kind}; re-copy it "
-                         "(a damaged sqlite3 file may be rescued with `sqlite3 file.db3 .recover`)")
+        files = _rosbag2_files(path, ".db3") if path.is_dir() else (path,)
+        if not files:
+            raise InputError(f"{path}: a rosbag2 directory without .db3 files; nothing to salvage")
+        whole = [_scan_sqlite3(f, i, state) for i, f in enumerate(files)]
+        state.complete = all(whole)
+        serialization = "cdr"
     return _finish(path, kind, serialization, files, state)
 
 
-def _rosbag2_files(directory: Path) -> tuple[Path, ...]:
+def _rosbag2_files(directory: Path, suffix: str = ".mcap") -> tuple[Path, ...]:
     """A rosbag2 directory's storage files in recording order: as metadata.yaml lists them,
     else by the split number in their names."""
     import re
@@ -153,11 +159,11 @@ def _rosbag2_files(directory: Path) -> tuple[Path, ...]:
     try:
         info = yaml.safe_load((directory / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         listed = [directory / name for name in info["relative_file_paths"]]
-        if listed and all(f.suffix == ".mcap" and f.is_file() for f in listed):
+        if listed and all(f.suffix == suffix and f.is_file() for f in listed):
             return tuple(listed)
     except Exception:  # a damaged metadata.yaml: fall back to the names
         pass
-    return tuple(sorted(directory.glob("*.mcap"), key=lambda f: [int(t) if t.isdigit() else t
+    return tuple(sorted(directory.glob(f"*{suffix}"), key=lambda f: [int(t) if t.isdigit() else t
                                                                  for t in re.split(r"(\d+)", f.name)]))
 
 
@@ -191,8 +197,12 @@ def _finish(path: Path, kind: BagKind, serialization: Serialization, files: tupl
             per_topic.append(TopicSalvage(topic=name, type=state.types[i], messages=len(times),
                                           start_ns=int(times.min()), end_ns=int(times.max())))
     block_file = np.array([b.file for b in state.blocks], np.int64)[cat(block_parts, np.int32)]
-    block_pos = np.array([b.data_pos for b in state.blocks], np.int64)[cat(block_parts, np.int32)]
-    lost = [_lost_range(files, state, r, time_ns, topic, block_file, block_pos) for r in state.lost]
+    # where a message lies, to place it before or after a lost range: its block's byte offset, or
+    # (sqlite3) its row id
+    position = (cat(offset_parts, np.int64) if kind == BagKind.rosbag2_sqlite3
+                else np.array([b.data_pos for b in state.blocks], np.int64)[cat(block_parts, np.int32)])
+    lost = [_lost_range(files, state, r, time_ns, topic, block_file, position, by_row=kind == BagKind.rosbag2_sqlite3)
+            for r in state.lost]
     report = SalvageReport(
         path=str(path), format=kind, damage="; ".join(state.damage) or "no damaged record found",
         bytes_total=state.bytes_total, bytes_read=state.bytes_read, chunks_read=state.chunks_read,
@@ -205,9 +215,10 @@ def _finish(path: Path, kind: BagKind, serialization: Serialization, files: tupl
 
 
 def _lost_range(files: tuple[Path, ...], state: _ScanState, lost: tuple[int, int, int, str], time_ns: np.ndarray,
-                topic: np.ndarray, block_file: np.ndarray, block_pos: np.ndarray) -> LostRange:
+                topic: np.ndarray, block_file: np.ndarray, block_pos: np.ndarray, by_row: bool = False) -> LostRange:
     """A skipped range with, per topic, the kept messages either side of it (and the chunks the
-    bag's own index places inside it, when the index was read)."""
+    bag's own index places inside it, when the index was read); `by_row`: a range of sqlite3 row
+    ids, not bytes."""
     file_no, start, end, reason = lost
     in_file = block_file == file_no
     gaps = []
@@ -218,6 +229,9 @@ def _lost_range(files: tuple[Path, ...], state: _ScanState, lost: tuple[int, int
                              first_after_ns=int(after.min()) if len(after) else None))
     indexed = state.indexed_chunks.get(file_no)
     chunks = sum(start <= p < end for p in indexed) if indexed else None
+    if by_row:
+        return LostRange(file=files[file_no].name, byte_start=0, byte_end=0, chunks=None, reason=reason,
+                         topics=sorted(gaps, key=lambda g: g.topic), rowid_start=start, rowid_end=end)
     return LostRange(file=files[file_no].name, byte_start=start, byte_end=end, chunks=chunks, reason=reason,
                      topics=sorted(gaps, key=lambda g: g.topic))
 
@@ -541,6 +555,104 @@ def _is_mcap_chunk(window: FileWindow, op_pos: int, size: int, schemas: dict[int
     return True
 
 
+# --- rosbag2 sqlite3 -----------------------------------------------------------------------------
+
+SQLITE_MESSAGES = "SELECT id, topic_id, timestamp, data FROM messages"
+SQLITE_PROBE_LIMIT = 100_000  # unreadable or absent ids in a row before giving up, where max(id) is unreadable
+
+
+def _sqlite_open(path: Path) -> sqlite3.Connection:
+    return sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+
+
+def _sqlite_try(con: sqlite3.Connection, sql: str, args: tuple[int, ...] = ()) -> tuple | sqlite3.Error | None:
+    """The first row of `sql`, None when there is none, the error when SQLite cannot read it."""
+    try:
+        return con.execute(sql, args).fetchone()
+    except sqlite3.DatabaseError as err:
+        return err
+
+
+def _scan_sqlite3(path: Path, file_no: int, state: _ScanState) -> bool:
+    """Every row of `messages` that SQLite can still read, in id order: a cursor over the table
+    until it hits a damaged page, then ids probed one at a time (each lookup walks the b-tree
+    from its root) until one reads, and the cursor resumes there. A row counts only once its
+    whole payload (overflow pages included) was read. True when every row was readable."""
+    state.bytes_total += path.stat().st_size
+    con = _sqlite_open(path)
+    try:
+        topics = con.execute("SELECT id, name, type FROM topics").fetchall()
+    except sqlite3.DatabaseError as err:
+        state.damage.append(f"{path.name}: the topics table is unreadable ({err}); no message can be attributed")
+        con.close()
+        return False
+    for topic_id, name, msgtype in topics:
+        state.conn_topic[(file_no << 32) | topic_id] = (name, normalize_msgtype(msgtype))
+    last = _sqlite_try(con, "SELECT max(id) FROM messages")
+    last_id = last[0] if isinstance(last, tuple) else None
+    if isinstance(last, tuple) and last[0] is None:  # an empty table
+        con.close()
+        return True
+    rows: list[tuple[int, int, int, int]] = []
+    conns: list[int] = []
+
+    def keep(rowid: int, topic_id: int, stamp_ns: int, data: bytes) -> None:
+        rows.append((stamp_ns, 0, rowid, len(data)))  # conn 0: equal stamps keep file order
+        conns.append((file_no << 32) | topic_id)
+        state.bytes_read += len(data)
+
+    next_id, intact = 1, True
+    while True:
+        try:
+            for row in con.execute(f"{SQLITE_MESSAGES} WHERE id >= ? ORDER BY id", (next_id,)):
+                keep(*row)
+                next_id = row[0] + 1
+            break
+        except sqlite3.DatabaseError as err:
+            # The cursor failed at or after next_id (its seek can fail on a damaged page next to
+            # a readable row): probe ids one by one, keep the first readable row, resume after it.
+            first_unreadable: int | None = None
+            misses, got = 0, None
+            while last_id is None or next_id <= last_id:
+                got = _sqlite_try(con, f"{SQLITE_MESSAGES} WHERE id = ?", (next_id,))
+                next_id += 1
+                if isinstance(got, tuple):
+                    keep(*got)
+                    break
+                if got is not None and first_unreadable is None:
+                    first_unreadable = next_id - 1
+                misses += 1
+                if last_id is None and misses >= SQLITE_PROBE_LIMIT:
+                    break
+            if first_unreadable is not None:
+                intact = False
+                resumed = next_id - 1 if isinstance(got, tuple) else next_id
+                state.damage.append(f"{path.name}: rows {first_unreadable}-{resumed - 1} unreadable ({err})")
+                state.lost.append((file_no, first_unreadable, resumed, f"rows unreadable: {err}"))
+            if not isinstance(got, tuple):
+                break
+    con.close()
+    state.blocks.append(Block(file=file_no, data_pos=0, data_size=0, compression=SQLITE_ROWS, size=0))
+    state.rows.append(np.array(rows, np.int64).reshape(-1, 4))
+    state.pending_conns.append(conns)
+    state.chunks_read += len(rows)
+    state.chunks_declared += last_id or 0
+    return intact
+
+
+def _iter_sqlite_rows(scan: BagScan, order: np.ndarray) -> Iterator[tuple[str, int, bytes]]:
+    """The rows at `order`, each read again by id (the scan kept only where they are)."""
+    cons = {b: _sqlite_open(scan.files[scan.blocks[b].file]) for b in set(scan.block[order].tolist())}
+    try:
+        for i in order:
+            (data,) = cons[int(scan.block[i])].execute("SELECT data FROM messages WHERE id = ?",
+                                                       (int(scan.offset[i]),)).fetchone()
+            yield scan.topics[scan.topic[i]], int(scan.time_ns[i]), bytes(data)
+    finally:
+        for con in cons.values():
+            con.close()
+
+
 def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_ns: int | None
                   ) -> Iterator[tuple[str, int, bytes]]:
     """Messages of `topics` from a scan, in the strict readers' order (bag time, then connection
@@ -554,6 +666,9 @@ def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_n
         keep &= scan.time_ns < stop_ns
     idx = np.nonzero(keep)[0]
     order = idx[np.lexsort((idx, scan.conn[idx], scan.time_ns[idx]))]
+    if scan.kind == BagKind.rosbag2_sqlite3:
+        yield from _iter_sqlite_rows(scan, order)
+        return
     with ExitStack() as stack:
         windows = [FileWindow(stack.enter_context(f.open("rb")), f.stat().st_size) for f in scan.files]
 
