@@ -83,6 +83,10 @@ train:
                        augment_yaw: true, temporal: {bidirectional: true, hidden_size: 32}}
     temporal_causal: {modalities: fusion, radar_motion: true, width: 64, learning_rate: 0.002, dropout: 0.3,
                       augment_yaw: true, temporal: {bidirectional: false, hidden_size: 32}}
+    # learned association: a self-attention scorer of the frame's candidates (radar points with age and
+    # Doppler, kept clusters with the LSTM probability, the Avia median) as the drone or not, whose
+    # probabilities weight the smoother's and the causal tracker's candidates; the LSTM filter is its baseline
+    association: {epochs: 20, learning_rate: 0.002, association: {within_m: 1.0}}
     # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split);
     # trained on one long flight and the near and far short flights of each type, tested on the
     # other long flights and the mid-range short ones (a range it was not trained at)

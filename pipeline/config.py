@@ -354,16 +354,31 @@ class ClassifierParams:
 
 
 @dataclass(frozen=True)
+class AssociationParams:
+    """The learned association (`pipeline.learning.association`): a score per candidate that the
+    smoother and the causal tracker take as weights."""
+
+    within_m: float = 1.0  # a candidate this close to the truth (the prism) is the drone
+    width: int = 32
+    heads: int = 4
+    layers: int = 1
+    dropout: float = 0.1
+    frames_per_batch: int = 64
+    min_probability: float = 0.05  # candidates scored below are dropped; the rest: variance / probability
+
+
+@dataclass(frozen=True)
 class Variant:
     """One trained model: its name (a key of `train.variants`), shape and training values;
     `temporal` set: a sequence model whose per-frame encoders take their shape from `model`;
-    `classifier` set: the drone-type classifier."""
+    `classifier` set: the drone-type classifier; `association` set: the learned association."""
 
     name: str
     model: FusionConfig = field(default_factory=FusionConfig)
     train: TrainParams = field(default_factory=TrainParams)
     temporal: TemporalConfig | None = None
     classifier: ClassifierParams | None = None
+    association: AssociationParams | None = None
 
 
 def train_variant(section_values: dict[str, Any], name: str) -> Variant:
@@ -376,7 +391,7 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
     if name not in variants:
         raise ConfigError(f"params train.variants: no variant {name!r} (variants: {', '.join(sorted(variants))})")
     model_keys, train_keys = mapping.field_names(FusionConfig), mapping.field_names(TrainParams)
-    known = (*model_keys, *train_keys, "temporal", "classifier")
+    known = (*model_keys, *train_keys, "temporal", "classifier", "association")
     merged: dict[str, tuple[Any, str]] = {}
     for where, given in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
         if not isinstance(given, dict):
@@ -390,7 +405,8 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
     train = mapping.with_changes(TrainParams(), "params train", ConfigError,
                                **{k: v for k, (v, _) in merged.items() if k in train_keys})
     nested: dict[str, Any] = {}
-    for key, cls in (("temporal", TemporalConfig), ("classifier", ClassifierParams)):
+    for key, cls in (("temporal", TemporalConfig), ("classifier", ClassifierParams),
+                     ("association", AssociationParams)):
         if key in merged:
             value, where = merged[key]
             nested[key] = mapping.build(cls, value, where, ConfigError)

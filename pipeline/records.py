@@ -388,6 +388,7 @@ class EpochRecord(Record):
     train_loss: float
     val_rmse_m: float
     val_median_m: float | None = None  # where the variant selects by it (train.selection: median)
+    val_loss: float | None = None  # the learned association selects by its validation cross-entropy
 
 
 @dataclass(frozen=True)
@@ -401,6 +402,7 @@ class ModelRecord(Record):
     best_epoch: int  # the epoch whose weights these are (lowest validation RMSE)
     temporal: dict[str, Any] | None = None  # a sequence model's config (TemporalConfig)
     classifier: dict[str, Any] | None = None  # the drone-type classifier's config (ClassifierParams)
+    association: dict[str, Any] | None = None  # the learned association's config (AssociationParams)
     class_ids: dict[str, int] | None = None  # classifier: drone type -> the class id the recordings use
     prior_m: list[float] | None = None  # the training flights' mean position (a temporal model starts there)
     world_size: int = 1  # training processes: each step's effective batch is world_size x train.batch_size

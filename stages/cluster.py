@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -121,6 +122,11 @@ def _move_into_place(staged: Path, shards_dir: Path, entries: list[ShardEntry]) 
             remove(stale)
 
 
+def _without_runtime(values: dict[str, Any]) -> dict[str, Any]:
+    """The params as the manifest records them: where and how widely the run went left out."""
+    return values | dict.fromkeys(k for k in RUNTIME_ONLY if k in values)
+
+
 def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None = None,
         quiet: bool = False, filter_dir: Path | None = None) -> ClusterSummary:
     """Holds `shards_dir` for the whole run: a second run into it is a BusyError. With
@@ -166,7 +172,7 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
             format=SHARD_FORMAT, format_version=SHARD_VERSION,
             schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
             lidar_pad=params.lidar_pad, radar_pad=params.radar_pad, max_clusters=MAX_CLUSTERS,
-            params=mapping.plain(params) | dict.fromkeys(RUNTIME_ONLY), params_hash=fingerprint(params),
+            params=_without_runtime(mapping.plain(params)), params_hash=fingerprint(params),
             inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
             shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
             filter=FilterRecord(files=filter_files, metrics=result.metrics, trained=trained))

@@ -13,6 +13,7 @@ from pipeline.config import ClassifierParams, Variant
 from pipeline.dataset import SampleBatch, truth_mean
 from pipeline.errors import ConfigError
 from pipeline.learning import distributed
+from pipeline.learning.association import train_association
 from pipeline.learning.classify import TypeClassifier, train_classifier, training_set
 from pipeline.learning.distributed import ProcessRank
 from pipeline.learning.temporal import train_temporal
@@ -53,8 +54,10 @@ def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = Fa
     if nproc > 1 and process.distributed:
         raise ConfigError(f"--nproc {nproc} under torchrun (already {process.size} processes): use one or the other")
     processes = max(nproc, process.size)
-    if processes > 1 and (variant.temporal is not None or variant.classifier is not None):
-        kind = "a temporal model" if variant.temporal is not None else "the drone-type classifier"
+    if processes > 1 and (variant.temporal is not None or variant.classifier is not None
+                          or variant.association is not None):
+        kind = ("a temporal model" if variant.temporal is not None else "the drone-type classifier"
+                if variant.classifier is not None else "the learned association")
         raise ConfigError(f"params train.variants.{variant.name}: trains {kind}, and only the per-frame fusion "
                           f"network trains in several processes; train it in one (without --nproc or torchrun)")
     # the lock's holder: this process when it spawns the ranks, else rank 0 (torchrun's ranks are peers)
@@ -87,6 +90,8 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
             trained: TrainingRun[Any] = _train_classifier(everything, prior, classifier)
             class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
                          if d is not None}
+        elif variant.association is not None:
+            trained = train_association(batch, validation, variant.association, variant.train, on_epoch=on_epoch)
         elif variant.temporal is not None:
             trained = train_temporal(batch, validation, variant.model, variant.temporal, variant.train, prior,
                                      on_epoch=on_epoch)

@@ -247,10 +247,12 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
 
 def smoother_methods(name: str, kind: MethodKind, description: str, batch: SampleBatch,
                      sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
-                     est: PerFrame | None = None, std_m: np.ndarray | None = None) -> list[Method]:
+                     est: PerFrame | None = None, std_m: np.ndarray | None = None,
+                     var_scale: np.ndarray | None = None) -> list[Method]:
     """The offline smoother (`score.smoother`) and the causal tracker (`score.tracker`) over the
     frames' candidates, with a per-frame estimator's output (and its uncertainty) as one more
-    candidate when `est` is given."""
+    candidate when `est` is given, the candidates weighted by a learned association's
+    `var_scale` when given."""
     n = len(batch)
     forms = {SMOOTHER: (params.smoother, False), TRACKER: (params.tracker, True)}
     out = {form: (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))) for form in forms}
@@ -258,7 +260,7 @@ def smoother_methods(name: str, kind: MethodKind, description: str, batch: Sampl
         for form, (sp, causal) in forms.items():
             own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
                    else None)
-            result = candidate_track(batch, idx, prior_m, sp, causal, own)
+            result = candidate_track(batch, idx, prior_m, sp, causal, own, var_scale)
             position, velocity, std = out[form]
             position[idx], velocity[idx], std[idx] = result.position_m, result.velocity_mps, result.position_std_m
     smoothed, tracked = out[SMOOTHER], out[TRACKER]

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.config import Modalities, ScoreParams
+from pipeline import mapping
+from pipeline.config import AssociationParams, Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, FormatError
 from pipeline.evaluation.evaluate import (
@@ -20,6 +21,7 @@ from pipeline.evaluation.evaluate import (
     sanity_methods,
     smoother_methods,
 )
+from pipeline.learning.association import CandidateScorer, drone_probability, variance_scale
 from pipeline.learning.model import FusionNet, has_evidence
 from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
 from pipeline.learning.train import predict_distribution
@@ -35,6 +37,10 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
 
     methods: list[Method] = []
     for v in variants:
+        if isinstance(v.model, CandidateScorer):
+            if needed(v.name):
+                methods += _association_methods(v.name, v.model, v.record, batch, sequences, prior_m, params)
+            continue
         if isinstance(v.model, TemporalNet):
             if needed(v.name):
                 methods.append(_temporal_method(v.name, v.model, v.record, batch, sequences))
@@ -95,3 +101,14 @@ def _temporal_method(name: str, model: TemporalNet, record: ModelRecord, batch: 
         "forward GRU over the causal filter's track"
     return Method(f"{name}:gru", MethodKind.learned, not model.temporal.bidirectional, VelocitySource.state,
                   f"learned temporal model {name}: {form}", pos, vel)
+
+
+def _association_methods(name: str, model: CandidateScorer, record: ModelRecord, batch: SampleBatch,
+                         sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
+    """The smoother and the causal tracker over the classical candidates, each weighted by the
+    learned association's probability that it is the drone."""
+    config = mapping.build(AssociationParams, record.association, f"variant {name}: association", FormatError)
+    scale = variance_scale(drone_probability(model, batch), config)
+    what = (f"learned association {name}: the classical candidates, each weighted by a self-attention "
+            "scorer's probability that it is the drone (trained on the training flights' truth)")
+    return smoother_methods(name, MethodKind.learned, what, batch, sequences, prior_m, params, var_scale=scale)

@@ -127,14 +127,18 @@ class BestEpoch:
         self.best_epoch, self.best_figure = 0, float("inf")
         self.best_state: dict[str, torch.Tensor] | None = None
 
-    def end_epoch(self, train_loss: float, val_rmse: float, val_median: float | None = None) -> None:
+    def end_epoch(self, train_loss: float, val_rmse: float, val_median: float | None = None,
+                  val_loss: float | None = None) -> None:
+        """`val_loss`, where given, is the figure the epoch is chosen by (the learned association)."""
         epoch = len(self.curve) + 1
         median = None if val_median is None else round(val_median, 6)
         self.curve.append(EpochRecord(epoch=epoch, train_loss=round(train_loss, 6), val_rmse_m=round(val_rmse, 6),
-                                      val_median_m=median))
+                                      val_median_m=median,
+                                      val_loss=None if val_loss is None else round(val_loss, 6)))
         if self.on_epoch:
             self.on_epoch(epoch, train_loss, val_rmse)
         figure = val_median if self.selection == Selection.median and val_median is not None else val_rmse
+        figure = figure if val_loss is None else val_loss
         if not self.validated or figure < self.best_figure:
             self.best_epoch, self.best_figure = epoch, figure
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}

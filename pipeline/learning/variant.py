@@ -11,6 +11,7 @@ from pipeline import mapping
 from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import FormatError
+from pipeline.learning.association import CandidateScorer
 from pipeline.learning.classify import FlightTypes, TypeClassifier, classify_flights
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
@@ -20,10 +21,11 @@ from pipeline.records import ModelRecord
 @dataclass(frozen=True)
 class TrainedVariant:
     """A trained model of `train.variants` as loaded from disk: a per-frame fusion network, a
-    temporal model or the drone-type classifier, with the record of what built it."""
+    temporal model, the drone-type classifier or a learned association, with the record of what
+    built it."""
 
     name: str
-    model: FusionNet | TemporalNet | TypeClassifier
+    model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer
     record: ModelRecord
 
 

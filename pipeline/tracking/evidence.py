@@ -15,9 +15,12 @@ def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
     return batch.clusters[i, : int(batch.cluster_count[i]), :3].numpy().astype(np.float64)
 
 
-def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams) -> FrameEvidence:
+def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
+                       var_scale: np.ndarray | None = None) -> FrameEvidence:
     """Frame i's raw candidates: radar points (with repeat age, and Doppler where the source
-    carries it) first, then the kept Mid-360 cluster centroids and the Avia points' median."""
+    carries it) first, then the kept Mid-360 cluster centroids and the Avia points' median.
+    `var_scale` (T,): what each candidate's variance is multiplied by, in the padded order of
+    `pipeline.learning.association.candidate_positions` (inf: the candidate is dropped)."""
     n = int(batch.radar_mask[i].sum())
     radar = batch.radar[i, :n].numpy().astype(np.float64)
     doppler = batch.radar_doppler[i, :n].numpy().astype(np.float64)
@@ -32,9 +35,18 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams) -> Fr
                           np.full((len(avia), 3), params.avia_noise_m**2)])
     ages = np.concatenate([age, np.zeros(len(clusters) + len(avia))])
     if not bool(batch.radar_doppler_known[i]):  # no Doppler in the recording: no velocity reading
-        return FrameEvidence(positions, var, ages)
-    direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
-    return FrameEvidence(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2))
+        evidence = FrameEvidence(positions, var, ages)
+    else:
+        direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
+        evidence = FrameEvidence(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2))
+    if var_scale is None:
+        return evidence
+    pad_r, pad_c = batch.radar.shape[1], batch.clusters.shape[1]
+    scale = np.concatenate([var_scale[:n], var_scale[pad_r:pad_r + len(clusters)],
+                            var_scale[pad_r + pad_c:pad_r + pad_c + len(avia)]])
+    kept = np.isfinite(scale)
+    evidence.position_var = evidence.position_var * np.where(kept, scale, 1.0)[:, None]
+    return evidence.only(kept)
 
 
 def network_evidence(position_m: np.ndarray, known: np.ndarray, std_m: np.ndarray | None, i: int,
@@ -49,12 +61,15 @@ def network_evidence(position_m: np.ndarray, known: np.ndarray, std_m: np.ndarra
 
 
 def candidate_track(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray, params: SmootherParams,
-                    causal: bool, own: list[FrameEvidence] | None = None) -> Smoothed:
+                    causal: bool, own: list[FrameEvidence] | None = None,
+                    var_scale: np.ndarray | None = None) -> Smoothed:
     """The track of one sequence (rows `idx`, in time order) from its candidates: the offline
     smoother or the causal tracker. With `own` (a per-frame estimator's measurements) that
     estimate is one more candidate offline, and the causal tracker seeds on it and keeps it
-    every frame (weighted by its innovation); without, the track is classical."""
-    cands = [candidate_evidence(batch, int(i), params) for i in idx]
+    every frame (weighted by its innovation); without, the track is classical. `var_scale`
+    (N, T): the learned association's weights on the candidates (`candidate_evidence`)."""
+    cands = [candidate_evidence(batch, int(i), params, None if var_scale is None else var_scale[int(i)])
+             for i in idx]
     stamps = batch.stamp_ns[idx]
     if own is None:
         if causal:

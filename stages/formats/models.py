@@ -1,4 +1,5 @@
-"""A trained variant on disk (fusion network, temporal model or drone-type classifier):
+"""A trained variant on disk (fusion network, temporal model, drone-type classifier or learned
+association):
 `data/models/<variant>/`.
 
 Weights are safetensors (no pickle from data) with their config in the metadata as well as
@@ -16,6 +17,7 @@ import torch
 from pipeline import mapping
 from pipeline.config import Variant
 from pipeline.errors import FormatError, InputError
+from pipeline.learning.association import CandidateScorer
 from pipeline.learning.classify import TypeClassifier
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
@@ -32,8 +34,8 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.contiguous() for k, v in model.state_dict().items()}
 
 
-def save_model(model: FusionNet | TemporalNet | TypeClassifier, variant: Variant, manifest_sha256: str,
-               curve: list[EpochRecord], best_epoch: int, curve_png: bytes, model_dir: Path,
+def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer, variant: Variant,
+               manifest_sha256: str, curve: list[EpochRecord], best_epoch: int, curve_png: bytes, model_dir: Path,
                prior_m: list[float] | None = None, class_ids: dict[str, int] | None = None, world_size: int = 1
                ) -> dict[str, str]:
     """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
@@ -44,6 +46,7 @@ def save_model(model: FusionNet | TemporalNet | TypeClassifier, variant: Variant
                          shard_manifest_sha256=manifest_sha256, best_epoch=best_epoch,
                          temporal=mapping.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
                          classifier=mapping.plain(variant.classifier) if variant.classifier else None,
+                         association=mapping.plain(variant.association) if variant.association else None,
                          class_ids=class_ids, world_size=world_size)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
@@ -61,24 +64,28 @@ def is_model_dir(path: Path) -> bool:
     return not path.name.startswith(TMP_PREFIX) and (path / MODEL_CONFIG).exists()
 
 
-def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifier, ModelRecord]:
+def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifier | CandidateScorer, ModelRecord]:
     """Weights + the config that built them, in eval mode: a per-frame FusionNet, a
-    TemporalNet when the record carries a temporal config, a TypeClassifier for a classifier."""
+    TemporalNet when the record carries a temporal config, a TypeClassifier for a classifier,
+    a CandidateScorer for a learned association."""
     from safetensors.torch import load_file
 
-    from pipeline.config import ClassifierParams, FusionConfig, TemporalConfig
+    from pipeline.config import AssociationParams, ClassifierParams, FusionConfig, TemporalConfig
 
     where = str(model_dir / MODEL_CONFIG)
     try:
         record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
         config = mapping.build(FusionConfig, record.model, f"{where}: model", FormatError)
-        model: FusionNet | TemporalNet | TypeClassifier = FusionNet(config)
+        model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer = FusionNet(config)
         if record.temporal is not None:
             temporal = mapping.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError)
             model = TemporalNet(config, temporal)
         if record.classifier is not None:
             classifier = mapping.build(ClassifierParams, record.classifier, f"{where}: classifier", FormatError)
             model = TypeClassifier(len(classifier.classes), classifier.hidden_size)
+        if record.association is not None:
+            model = CandidateScorer(mapping.build(AssociationParams, record.association, f"{where}: association",
+                                                  FormatError))
         model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
     except FormatError as err:
         raise FormatError(f"{err}; {RETRAIN}") from err
