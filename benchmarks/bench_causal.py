@@ -5,9 +5,12 @@ per window, its share counted per frame; HDBSCAN on the frame's foreground; the 
 every track prefix ending at the frame) against the paper's offline path (one map of the whole
 sequence, whole-block track probabilities) on the same full-density Mid-360 frames, same run;
 (b) the causal tracker over the candidates of the demo's test shards against the offline
-smoother over the same frames (needs `dvc repro` first for data/shards).
+smoother over the same frames (needs `dvc repro` first for data/shards);
+(c) the learned association live: scoring each test frame's candidates one frame at a time
+(batch 1) and the causal tracker weighted by the scores, against the classical causal tracker
+over the same frames (needs data/models/association).
 
-    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards]
+    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards] [--models data/models]
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ import torch
 
 from benchmarks.bench_cluster import frames_full_density
 from benchmarks.common import OUT, report
+from pipeline import mapping
 from pipeline.cluster.lstm_filter import ClusterLSTM
 from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
-from pipeline.config import ClusterParams, SmootherParams
+from pipeline.config import AssociationParams, ClusterParams, SmootherParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.tracking.evidence import candidate_track
 from stages.formats.shards import load_split
@@ -71,14 +75,49 @@ def bench_tracker(shards: Path) -> dict:
             "tracker_over_smoother": round(times[True] / times[False], 2)}
 
 
+def bench_association(shards: Path, models: Path) -> dict:
+    from pipeline.learning.association import drone_probability, variance_scale
+    from stages.formats.models import load_model
+
+    model, record = load_model(models / "association")
+    params = mapping.build(AssociationParams, record.association, "association", ValueError)
+    test, train = load_split(shards, "test"), load_split(shards, "train")
+    prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
+    flights = sequences_of(test)
+    drone_probability(model, test.select(np.arange(10)), chunk=1)  # first calls out of the timing
+    start = time.perf_counter()
+    probability = drone_probability(model, test, chunk=1)  # as live: one frame per call
+    scoring = (time.perf_counter() - start) / len(test) * 1e3
+    scale = variance_scale(probability, params)
+    times = {}
+    for weighted in (False, True):
+        start = time.perf_counter()
+        for idx in flights.values():
+            candidate_track(test, idx, prior, SmootherParams(), causal=True, var_scale=scale if weighted else None)
+        times[weighted] = (time.perf_counter() - start) / len(test) * 1e3
+    return {"frames": len(test), "scoring_ms_per_frame_batch_1": round(scoring, 3),
+            "classical_tracker_ms_per_frame": round(times[False], 3),
+            "weighted_tracker_ms_per_frame": round(times[True], 3),
+            "association_total_ms_per_frame": round(scoring + times[True], 3)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("--models", type=Path, default=Path("data/models"))
+    parser.add_argument("--parts", default="a,b,c")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    report({"clustering_one_core": bench_clustering(args.frames), "tracker_one_core": bench_tracker(args.shards)},
-           OUT / "bench_causal.json")
+    parts = args.parts.split(",")
+    results = {}
+    if "a" in parts:
+        results["clustering_one_core"] = bench_clustering(args.frames)
+    if "b" in parts:
+        results["tracker_one_core"] = bench_tracker(args.shards)
+    if "c" in parts:
+        results["association_one_core"] = bench_association(args.shards, args.models)
+    report(results, OUT / "bench_causal.json")
 
 
 if __name__ == "__main__":
