@@ -364,7 +364,10 @@ class AssociationParams:
     layers: int = 1
     dropout: float = 0.1
     frames_per_batch: int = 64
-    min_probability: float = 0.05  # candidates scored below are dropped; the rest: variance / probability
+    # candidates scored below min_probability are dropped, the rest weighted (variance / probability);
+    # with validation flights, train picks it from the grid: the lowest RMSE of the weighted causal tracker there
+    min_probability: float = 0.05
+    min_probability_grid: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.3, 0.5, 0.7])
 
 
 @dataclass(frozen=True)

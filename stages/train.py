@@ -9,11 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import ClassifierParams, Variant
+from pipeline.config import ClassifierParams, SmootherParams, Variant
 from pipeline.dataset import SampleBatch, truth_mean
 from pipeline.errors import ConfigError
 from pipeline.learning import distributed
-from pipeline.learning.association import train_association
+from pipeline.learning.association import choose_min_probability, train_association
 from pipeline.learning.classify import TypeClassifier, train_classifier, training_set
 from pipeline.learning.distributed import ProcessRank
 from pipeline.learning.temporal import train_temporal
@@ -92,6 +92,10 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
                          if d is not None}
         elif variant.association is not None:
             trained = train_association(batch, validation, variant.association, variant.train, on_epoch=on_epoch)
+            if validation is not None:
+                chosen, _ = choose_min_probability(trained.model, validation, variant.association, prior,
+                                                   SmootherParams())
+                variant = replace(variant, association=replace(variant.association, min_probability=chosen))
         elif variant.temporal is not None:
             trained = train_temporal(batch, validation, variant.model, variant.temporal, variant.train, prior,
                                      on_epoch=on_epoch)

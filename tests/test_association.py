@@ -13,7 +13,14 @@ import torch
 
 from pipeline.config import AssociationParams, SmootherParams, TrainParams
 from pipeline.dataset import SampleBatch
-from pipeline.learning.association import candidate_tokens, drone_probability, train_association, variance_scale
+from pipeline.learning.association import (
+    CandidateScorer,
+    candidate_tokens,
+    choose_min_probability,
+    drone_probability,
+    train_association,
+    variance_scale,
+)
 from pipeline.schema import MAX_CLUSTERS
 from pipeline.tracking.evidence import candidate_track
 
@@ -105,3 +112,24 @@ def test_a_tracker_weighted_by_the_scores_is_not_pulled_onto_clutter_the_drone_f
     worst = {name: np.linalg.norm(track.position_m - truth, axis=1).max()
              for name, track in (("classical", classical), ("weighted", weighted))}
     assert worst["weighted"] < 0.35 < 0.45 < worst["classical"]
+
+
+class FixedScores(CandidateScorer):
+    """Every radar point scored 0.25, every cluster 0.95: a scorer whose clutter sits at a known level."""
+
+    def forward(self, tokens, valid):
+        radar = tokens[..., 0] > 0.5
+        return torch.where(radar, torch.logit(torch.tensor(0.25)), torch.logit(torch.tensor(0.95)))
+
+
+def test_the_threshold_chosen_on_validation_lets_the_track_coast_where_only_clutter_is_seen():
+    """The drone's cluster is missing for 5 s: a threshold below the clutter's 0.25 lets the
+    tracker re-seed on the clutter; the first grid value above it makes it coast instead."""
+    flight = clutter_world(120, 5, drone_radar=False)
+    unseen = flight.cluster_count.clone()
+    unseen[40:90] = 0
+    flight = replace(flight, cluster_count=unseen)
+    chosen, figures = choose_min_probability(FixedScores(PARAMS), flight, PARAMS, flight.target[0].double().numpy(),
+                                             SmootherParams())
+    assert chosen == 0.3
+    assert figures[0.3] < 0.5 * figures[0.2] and figures[0.05] == figures[0.2]

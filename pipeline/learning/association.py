@@ -10,22 +10,26 @@ scores it as the drone or not. Trained on the training flights' truth (a candida
 `within_m` of the prism is the drone), the epoch kept is the one whose top-scored candidate is
 nearest the truth on the validation flights. The smoother and the causal tracker then take the
 scores as weights: a candidate's variance divided by its probability, candidates below
-`min_probability` dropped. Only the frame itself is read: it runs live.
+`min_probability` dropped (chosen on the validation flights: where no candidate is the drone,
+the clutter's scores must fall below it for a track to coast instead of following it). Only
+the frame itself is read: it runs live.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from pipeline.config import AssociationParams, TrainParams
-from pipeline.dataset import SampleBatch
+from pipeline.config import AssociationParams, SmootherParams, TrainParams
+from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.learning.train import BestEpoch, TrainingRun
+from pipeline.tracking.evidence import candidate_track
 
 KINDS = ("radar", "cluster", "avia")
 TOKEN_FEATURES = 11
@@ -178,6 +182,27 @@ def train_association(batch: SampleBatch, validation: SampleBatch | None, params
         keeper.end_epoch(total / count, rmse, median, val_loss=val_loss)
     best_epoch = keeper.finish()
     return TrainingRun(model, keeper.curve, best_epoch)
+
+
+def choose_min_probability(model: CandidateScorer, validation: SampleBatch, params: AssociationParams,
+                           prior_m: np.ndarray, tracker: SmootherParams) -> tuple[float, dict[float, float]]:
+    """The grid's `min_probability` whose weighted causal tracker has the lowest position RMSE
+    over the validation flights' frames with truth (ties: the first listed), and every value's
+    RMSE. The tracker, not the smoother: frames where no candidate is the drone are where a
+    live track is lost, and the threshold decides whether it coasts through them."""
+    probability = drone_probability(model, validation)
+    truth, known = validation.target.numpy().astype(np.float64), validation.gt_valid.numpy()
+    figures: dict[float, float] = {}
+    for value in params.min_probability_grid:
+        scale = variance_scale(probability, replace(params, min_probability=value))
+        squared = []
+        for idx in sequences_of(validation).values():
+            track = candidate_track(validation, idx, prior_m, tracker, causal=True, var_scale=scale)
+            squared.append(np.sum((track.position_m[known[idx]] - truth[idx][known[idx]]) ** 2, axis=1))
+        errors = np.concatenate(squared)
+        figures[float(value)] = round(float(np.sqrt(errors.mean())), 4) if len(errors) else float("nan")
+    best = min(figures, key=lambda v: (not np.isfinite(figures[v]), figures[v]))
+    return best, figures
 
 
 def variance_scale(probability: np.ndarray, params: AssociationParams) -> np.ndarray:
