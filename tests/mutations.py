@@ -203,6 +203,10 @@ def rewrite_bag(path: Path, kind: str, rng: random.Random) -> str:
 
 
 BYTE_KINDS = ("truncate", "flip_header", "flip_middle", "flip_tail", "length_zero", "length_huge")
+# forms whose chunks carry a checksum (bz2's block CRC, the mcap writer's chunk CRC): damage to a
+# message's bytes is seen, so salvage may never yield a frame the intact file does not hold
+# (uncompressed ROS1 and rosbags' MCAP chunks, and SQLite pages, have no checksum to see it by)
+CHECKSUMMED_FORMS = ("ros1-bz2", "mcap-ros1")
 BAG_KINDS = ("duplicate", "reorder", "wrong_definition", "oversized_array")
 
 
@@ -275,10 +279,11 @@ def run_case(inputs: dict[str, Path], work: Path, case: int, seed: int, salvage:
             if not frames["frames_undamaged"] <= recovered <= frames["frames_total"]:
                 return {**base, "outcome": "failure", "why": f"recovered {recovered} frames, the undamaged chunks "
                                                              f"hold {frames['frames_undamaged']}"}
-            if kind == "truncate" and stamps is not None:
+            if stamps is not None and (kind == "truncate" or form in CHECKSUMMED_FORMS):
                 got = [t for f in files for t in read_extracted(f, ["stamp_ns"]).column("stamp_ns").to_pylist()]
                 if not set(got) <= set(stamps[form]):
                     return {**base, "outcome": "failure", "why": "a Mid-360 stamp the intact file does not hold"}
+                base["checked_not_invented"] = True
         outcome = "salvaged" if salvaged else "partial_recovery" if damage else "extracted"
         return {**base, "outcome": outcome, "rows": rows}
     text = (result.stderr or "") + (result.stdout or "")
@@ -328,6 +333,10 @@ def run_suite(cases: int, seed: int, work: Path, salvage: bool = False) -> dict:
                     row["frames_recovered"] += r.get("frames_recovered", 0)
                     row["cases_short"] += r.get("frames_recovered", 0) < r["frames_undamaged"]
         summary["frames"] = dict(sorted(frames.items()))
+        summary["checked_not_invented"] = {
+            "cases": sum(bool(r.get("checked_not_invented")) for r in results),
+            "checksummed_cases": sum(bool(r.get("checked_not_invented")) and r["form"] in CHECKSUMMED_FORMS
+                                     for r in results)}
     return summary
 
 

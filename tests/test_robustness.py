@@ -51,11 +51,14 @@ def test_mutation_suite_has_no_failures(tmp_path):
 
 def test_mutation_suite_in_salvage_mode_has_no_failures_and_keeps_every_undamaged_chunk(tmp_path):
     """The same damage with `extract --salvage`: still no traceback or hang, never fewer frames
-    than the chunks before the first damaged byte hold, and after a cut exactly those."""
+    than the chunks before the first damaged byte hold, after a cut exactly those, and no frame
+    the intact file does not hold (after a cut in any form; after any byte damage where chunks
+    carry a checksum)."""
     summary = _mutation_suite(tmp_path, 140, "--salvage")
     assert summary["counts"].get("salvaged", 0) >= 5 and summary["counts"].get("clean_error", 0) > 10
     cuts = summary["frames"]["truncate"]
     assert cuts["cases"] >= 10 and cuts["frames_recovered"] == cuts["frames_undamaged"] > 0
+    assert summary["checked_not_invented"]["checksummed_cases"] >= 10
 
 
 # --- interrupt safety ---------------------------------------------------------------------------
