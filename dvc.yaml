@@ -52,6 +52,7 @@ stages:
       - stages/formats/decoded.py
       - stages/formats/extracted.py
       - stages/formats/salvage.py
+      - stages/formats/sqlite_pages.py
       - stages/kernels.py
       - stages/params.py
       - stages/progress.py

@@ -212,8 +212,7 @@ SERIAL_SHARE = textwrap.dedent("""
     driver0, tasks0, wall0 = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN), time.perf_counter()
     summary = extract.run(ExtractParams(workers=2, sequences_in_flight=int(sys.argv[3])), [Path(sys.argv[1])],
                           Path(sys.argv[2]), quiet=True)
-    print(json.dumps({"driver_cpu_s": summary.driver_cpu_s, "task_cpu_s": summary.task_cpu_s,
-                      "rusage_self_s": cpu(resource.RUSAGE_SELF) - driver0,
+    print(json.dumps({**summary.costs(), "rusage_self_s": cpu(resource.RUSAGE_SELF) - driver0,
                       "rusage_children_s": cpu(resource.RUSAGE_CHILDREN) - tasks0,
                       "wall_s": time.perf_counter() - wall0, "torch_loaded": "torch" in sys.modules}))
 """)
@@ -237,7 +236,7 @@ def serial_share(bag_dir: Path, sequences_in_flight: int = 2) -> dict:
     share = got["driver_cpu_s"] / (got["driver_cpu_s"] + got["task_cpu_s"])
     sequences = [p for p in bag_dir.glob("*.bag") if not p.stem.endswith("_gt")]
     return {"sequences": len(sequences), "sequences_in_flight": sequences_in_flight,
-            **{k: round(v, 2) for k, v in got.items() if k != "torch_loaded"},
+            **{k: round(v, 2) for k, v in got.items() if k not in ("torch_loaded", "driver_share")},
             "serial_share": round(share, 4),
             **{f"amdahl_speedup_{n}_cores": round(1 / (share + (1 - share) / n), 1) for n in (16, 64, 256)}}
 

@@ -206,11 +206,13 @@ class SalvageReport(Record):
 
 
     def _rows_line(self, name: str) -> str:
-        kept = f"salvaged {self.messages} messages, {self.chunks_read} of {self.chunks_declared or '?'} rows readable"
+        kept = f"salvaged {self.messages} messages, {self.chunks_read} of {self.chunks_declared or '?'} rows recovered"
         if self.complete:
             return f"{name}: {kept}; every row is readable ({self.damage})"
+        if not self.lost:
+            return f"{name}: {kept}; every row recovered: {self.damage}"
         ids = ", ".join(f"{r.rowid_start}-{(r.rowid_end or 1) - 1}" for r in self.lost)
-        return f"{name}: {kept}; skipped row ids {ids or 'all'}: {self.damage}"
+        return f"{name}: {kept}; skipped row ids {ids}: {self.damage}"
 
 
 @dataclass(frozen=True)

@@ -518,6 +518,32 @@ def _sqlite_copy(tiny_bags, tmp_path: Path) -> tuple[Path, Path]:
     return copy, db
 
 
+def test_a_sqlite3_bag_whose_interior_page_is_damaged_gives_back_every_row_from_the_leaf_pages(tiny_bags,
+                                                                                              tmp_path):
+    """The messages table's root (its one interior page) overwritten: SQLite reaches no row at
+    all, every leaf page is whole, so every row comes back, exactly, in order."""
+    bag, db = _sqlite_copy(tiny_bags, tmp_path)
+    pristine = _sqlite_rows(db)
+    page_size, _leaves, _owner = _sqlite_pages(db)
+    import apsw
+
+    con = apsw.Connection(str(db), flags=apsw.SQLITE_OPEN_READONLY)
+    (interior,) = [p for (p,) in con.execute("SELECT pageno FROM dbstat WHERE name = 'messages' "
+                                              "AND pagetype = 'internal'")]
+    con.close()
+    data = bytearray(db.read_bytes())
+    data[(interior - 1) * page_size: interior * page_size] = bytes([0xA5]) * page_size
+    db.write_bytes(bytes(data))
+    scan = scan_bag(bag)
+    with open_bag(bag, scan) as source:
+        got = list(source.messages(sorted(source.topics)))
+    assert got == [(t, ns, raw) for _rowid, t, ns, raw in pristine]
+    report = scan.report
+    assert report.lost == [] and not report.complete and report.chunks_read == len(pristine)
+    assert f"{len(pristine)} rows the damaged tree no longer reaches read from their leaf pages" in report.damage
+    assert "every row recovered" in report.line()
+
+
 @pytest.mark.parametrize("page_kind", ["leaf", "overflow"])
 def test_a_sqlite3_bag_with_a_damaged_page_gives_back_every_row_of_the_intact_pages(tiny_bags, tmp_path,
                                                                                    page_kind):

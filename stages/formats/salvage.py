@@ -15,11 +15,11 @@ from __future__ import annotations
 import sqlite3
 import struct
 from collections.abc import Callable, Iterator
-from contextlib import ExitStack
+from contextlib import ExitStack, closing
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 from rosbags.rosbag1.reader import Header, ReaderError, RecordType
@@ -28,6 +28,7 @@ from rosbags.rosbag1.reader import normalize as normalize_topic
 from pipeline.errors import InputError
 from pipeline.recording.rosmsg import Serialization, normalize_msgtype
 from pipeline.records import LostRange, SalvageReport, TopicGap, TopicSalvage
+from stages.formats import sqlite_pages
 from stages.formats.bags import BagKind, BagSource, TopicInfo, detect_kind
 from stages.formats.chunks import ChunkDamage, FileWindow, decompress_chunk, load_once, ros1_record
 
@@ -37,6 +38,7 @@ if TYPE_CHECKING:
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_ROWS = "sqlite3-rows"  # a Block holding one database's readable rows (`offset`: the row id)
+SQLITE_CELLS = "sqlite3-cells"  # rows read from leaf pages the tree no longer reaches (`offset`: the cell's byte)
 _MCAP_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
@@ -558,7 +560,6 @@ def _is_mcap_chunk(window: FileWindow, op_pos: int, size: int, schemas: dict[int
 # --- rosbag2 sqlite3 -----------------------------------------------------------------------------
 
 SQLITE_MESSAGES = "SELECT id, topic_id, timestamp, data FROM messages"
-SQLITE_PROBE_LIMIT = 100_000  # unreadable or absent ids in a row before giving up, where max(id) is unreadable
 
 
 def _sqlite_open(path: Path) -> sqlite3.Connection:
@@ -577,7 +578,9 @@ def _scan_sqlite3(path: Path, file_no: int, state: _ScanState) -> bool:
     """Every row of `messages` that SQLite can still read, in id order: a cursor over the table
     until it hits a damaged page, then ids probed one at a time (each lookup walks the b-tree
     from its root) until one reads, and the cursor resumes there. A row counts only once its
-    whole payload (overflow pages included) was read. True when every row was readable."""
+    whole payload (overflow pages included) was read. Where the cursor failed, the file is then
+    read page by page (`sqlite_pages`) for the rows on whole leaf pages that the damaged tree no
+    longer reaches. True when every row was readable."""
     state.bytes_total += path.stat().st_size
     con = _sqlite_open(path)
     try:
@@ -597,11 +600,13 @@ def _scan_sqlite3(path: Path, file_no: int, state: _ScanState) -> bool:
     conns: list[int] = []
 
     def keep(rowid: int, topic_id: int, stamp_ns: int, data: bytes) -> None:
-        rows.append((stamp_ns, 0, rowid, len(data)))  # conn 0: equal stamps keep file order
+        rows.append((stamp_ns, rowid, rowid, len(data)))  # conn = rowid: equal stamps in id order, as strictly
         conns.append((file_no << 32) | topic_id)
         state.bytes_read += len(data)
 
-    next_id, intact = 1, True
+    unreadable: list[int] = []
+    cells: dict[int, sqlite_pages.MessageCell] | None = None
+    next_id, reason = 1, ""
     while True:
         try:
             for row in con.execute(f"{SQLITE_MESSAGES} WHERE id >= ? ORDER BY id", (next_id,)):
@@ -609,48 +614,97 @@ def _scan_sqlite3(path: Path, file_no: int, state: _ScanState) -> bool:
                 next_id = row[0] + 1
             break
         except sqlite3.DatabaseError as err:
+            reason = reason or str(err)
+            if cells is None:  # read the pages once: they also bound the ids where max(id) is unreadable
+                cells = _leaf_cells(path)
+            if last_id is None:
+                last_id = max(cells, default=0)
             # The cursor failed at or after next_id (its seek can fail on a damaged page next to
             # a readable row): probe ids one by one, keep the first readable row, resume after it.
-            first_unreadable: int | None = None
-            misses, got = 0, None
-            while last_id is None or next_id <= last_id:
+            got = None
+            while next_id <= last_id:
                 got = _sqlite_try(con, f"{SQLITE_MESSAGES} WHERE id = ?", (next_id,))
                 next_id += 1
                 if isinstance(got, tuple):
                     keep(*got)
                     break
-                if got is not None and first_unreadable is None:
-                    first_unreadable = next_id - 1
-                misses += 1
-                if last_id is None and misses >= SQLITE_PROBE_LIMIT:
-                    break
-            if first_unreadable is not None:
-                intact = False
-                resumed = next_id - 1 if isinstance(got, tuple) else next_id
-                state.damage.append(f"{path.name}: rows {first_unreadable}-{resumed - 1} unreadable ({err})")
-                state.lost.append((file_no, first_unreadable, resumed, f"rows unreadable: {err}"))
+                if got is not None:
+                    unreadable.append(next_id - 1)
             if not isinstance(got, tuple):
                 break
     con.close()
     state.blocks.append(Block(file=file_no, data_pos=0, data_size=0, compression=SQLITE_ROWS, size=0))
     state.rows.append(np.array(rows, np.int64).reshape(-1, 4))
     state.pending_conns.append(conns)
-    state.chunks_read += len(rows)
+    recovered = [cells[r] for r in unreadable if cells and r in cells
+                 and (file_no << 32) | cells[r].topic_id in state.conn_topic]
+    if recovered:
+        state.blocks.append(Block(file=file_no, data_pos=0, data_size=0, compression=SQLITE_CELLS, size=0))
+        state.rows.append(np.array([(c.timestamp, c.rowid, c.cell_pos, c.data_size) for c in recovered], np.int64))
+        state.pending_conns.append([(file_no << 32) | c.topic_id for c in recovered])
+        state.bytes_read += sum(c.data_size for c in recovered)
+        state.damage.append(f"{path.name}: {len(recovered)} rows the damaged tree no longer reaches read from "
+                            "their leaf pages")
+    lost = sorted(set(unreadable) - {c.rowid for c in recovered})
+    for first, end in _runs(lost):
+        state.damage.append(f"{path.name}: rows {first}-{end - 1} unreadable ({reason})")
+        state.lost.append((file_no, first, end, f"rows unreadable: {reason}"))
+    state.chunks_read += len(rows) + len(recovered)
     state.chunks_declared += last_id or 0
-    return intact
+    return not unreadable
+
+
+def _leaf_cells(path: Path) -> dict[int, sqlite_pages.MessageCell]:
+    """Every whole `messages` record on the file's leaf pages by row id; a row id found twice
+    (a stale copy) is dropped rather than guessed at."""
+    with path.open("rb") as fh:
+        geo = sqlite_pages.geometry(fh, path.stat().st_size)
+        if geo is None:
+            return {}
+        found: dict[int, sqlite_pages.MessageCell] = {}
+        twice: set[int] = set()
+        for cell in sqlite_pages.message_cells(fh, geo):
+            if cell.rowid in found:
+                twice.add(cell.rowid)
+            found[cell.rowid] = cell
+    return {r: c for r, c in found.items() if r not in twice}
+
+
+def _runs(ids: list[int]) -> Iterator[tuple[int, int]]:
+    """Runs of consecutive (sorted) ids as [first, end)."""
+    if not ids:
+        return
+    start = prev = ids[0]
+    for i in ids[1:]:
+        if i != prev + 1:
+            yield start, prev + 1
+            start = i
+        prev = i
+    yield start, prev + 1
 
 
 def _iter_sqlite_rows(scan: BagScan, order: np.ndarray) -> Iterator[tuple[str, int, bytes]]:
-    """The rows at `order`, each read again by id (the scan kept only where they are)."""
-    cons = {b: _sqlite_open(scan.files[scan.blocks[b].file]) for b in set(scan.block[order].tolist())}
-    try:
+    """The rows at `order`, each read again: by id through SQLite, or from its leaf page where
+    the scan found it only there (the scan kept only where they are)."""
+    with ExitStack() as stack:
+        cons: dict[int, sqlite3.Connection] = {}
+        pages: dict[int, tuple[BinaryIO, sqlite_pages.Geometry]] = {}
+        for b in sorted(set(scan.block[order].tolist())):
+            path = scan.files[scan.blocks[b].file]
+            if scan.blocks[b].compression == SQLITE_ROWS:
+                cons[b] = stack.enter_context(closing(_sqlite_open(path)))
+            else:
+                fh = stack.enter_context(path.open("rb"))
+                geo = sqlite_pages.geometry(fh, path.stat().st_size)
+                assert geo is not None  # the scan read these pages
+                pages[b] = (fh, geo)
         for i in order:
-            (data,) = cons[int(scan.block[i])].execute("SELECT data FROM messages WHERE id = ?",
-                                                       (int(scan.offset[i]),)).fetchone()
+            b, at = int(scan.block[i]), int(scan.offset[i])
+            if b in cons:
+                (data,) = cons[b].execute("SELECT data FROM messages WHERE id = ?", (at,)).fetchone()
+            else:
+                data = sqlite_pages.read_message_data(*pages[b], at)
             yield scan.topics[scan.topic[i]], int(scan.time_ns[i]), bytes(data)
-    finally:
-        for con in cons.values():
-            con.close()
 
 
 def _iter_scanned(scan: BagScan, topics: list[str], start_ns: int | None, stop_ns: int | None
