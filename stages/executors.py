@@ -70,7 +70,6 @@ class Done:
     """A finished task: its handle (from `submit`), and its result or its error."""
 
     handle: int
-    key: str
     value: Any = None
     error: BaseException | None = None
 
@@ -106,8 +105,8 @@ class TaskPool:
         self._bars: dict[str, TaskID] = {}  # task key -> its progress bar
         self._units: dict[int, tuple[TaskID, int]] = {}
         self._inline: deque[tuple[int, Task[Any], Callable[..., Any]]] = deque()
-        self._local: dict[Future[Any], tuple[int, str]] = {}
-        self._ray_refs: dict[Any, tuple[int, str]] = {}
+        self._local: dict[Future[Any], int] = {}  # -> handle
+        self._ray_refs: dict[Any, tuple[int, str]] = {}  # -> handle, task key (for its errors)
         self._pool: ProcessPoolExecutor | None = None
         self._ray: Any = None
         if executor == Executor.ray:
@@ -132,7 +131,7 @@ class TaskPool:
         if self._ray is not None:
             self._ray_refs[self._remote.remote(fn, task.job, self._workspace)] = (handle, task.key)
         elif self._pool is not None:
-            self._local[self._pool.submit(_worker_call, fn, task.key, task.job)] = (handle, task.key)
+            self._local[self._pool.submit(_worker_call, fn, task.key, task.job)] = handle
         else:
             self._inline.append((handle, task, fn))
         return handle
@@ -146,17 +145,17 @@ class TaskPool:
             return self._next_ray()
         return self._next_local()
 
-    def _finished(self, handle: int, key: str, outcome: tuple[Any, float] | None, error: BaseException | None,
+    def _finished(self, handle: int, outcome: tuple[Any, float] | None, error: BaseException | None,
                   ticked: bool) -> Done:
         bar, units = self._units.pop(handle)
         if error is not None:
-            return Done(handle, key, error=error)
+            return Done(handle, error=error)
         assert outcome is not None
         value, cpu_s = outcome
         self.task_cpu_s += cpu_s
         if not ticked:  # a Ray task's ticks go nowhere: its units count when it completes
             self.progress.advance(bar, units)
-        return Done(handle, key, value)
+        return Done(handle, value)
 
     def _run_inline(self) -> Done:
         handle, task, fn = self._inline.popleft()
@@ -164,21 +163,20 @@ class TaskPool:
         try:
             outcome = measured_call(fn, task.job, ticker)
         except Exception as err:  # handed to the caller as the job's outcome
-            self._units.pop(handle)
-            return Done(handle, task.key, error=err)
+            return self._finished(handle, None, err, ticked=True)
         ticker.flush()
         self.inline_cpu_s += outcome[1]
-        return self._finished(handle, task.key, outcome, None, ticked=True)
+        return self._finished(handle, outcome, None, ticked=True)
 
     def _next_local(self) -> Done:
         while True:
             done, _ = wait(self._local, timeout=POLL_S, return_when=FIRST_COMPLETED)
             self._drain()
             if done:
-                future = min(done, key=lambda f: self._local[f][0])  # the oldest, so order is stable
-                handle, key = self._local.pop(future)
+                future = min(done, key=lambda f: self._local[f])  # the oldest, so order is stable
+                handle = self._local.pop(future)
                 error = future.exception()
-                return self._finished(handle, key, None if error else future.result(), error, ticked=True)
+                return self._finished(handle, None if error else future.result(), error, ticked=True)
 
     def _next_ray(self) -> Done:
         ray = self._ray
@@ -190,7 +188,7 @@ class TaskPool:
                     outcome, error = _ray_result(ray, done[0], key), None
                 except Exception as err:  # handed to the caller as the job's outcome
                     outcome, error = None, err
-                return self._finished(handle, key, outcome, error, ticked=False)
+                return self._finished(handle, outcome, error, ticked=False)
 
     def _drain(self) -> None:
         drain(self._channel, lambda key, n: self.progress.advance(self._bars[key], n))

@@ -40,7 +40,6 @@ from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_c
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
 from stages.executors import Done, TaskPool
 from stages.formats.atomic import clean_stale_temporaries, disk_full_as_error, output_lock
-from stages.formats.bags import detect_kind
 from stages.formats.decoded import DecodedStream
 from stages.formats.extracted import (
     drop_run_summary,
@@ -50,7 +49,7 @@ from stages.formats.extracted import (
     write_run_summary,
     write_sequence_summary,
 )
-from stages.formats.salvage import SALVAGE_KINDS, BagScan, scan_bag
+from stages.formats.salvage import BagScan, scan_bag
 from stages.progress import Task, Ticker, make_progress
 
 
@@ -110,19 +109,23 @@ def _radar_ages(radar: DecodedStream, params: ExtractParams) -> list[np.ndarray]
                                  params.radar_repeat_match_m)
 
 
+def _salvage_applies(params: ExtractParams, seq: SequenceInput) -> bool:
+    return params.on_damaged_bag == OnDamagedBag.salvage and seq.kind == InputKind.bags
+
+
 def salvage_scans(err: InputError, seq: SequenceInput, params: ExtractParams, scans: dict[Path, BagScan]) -> bool:
     """With `on_damaged_bag: salvage`, scan what `err` says is damaged, so that the sequence can
     be decoded again from the intact parts; False when there is nothing left to scan (the
     caller raises `err`). Strict reading trusts a bag's index or summary, and damage there can
     surface as a message that does not decode or a topic that is not there instead: after any
     other input error, every bag of the sequence is read once more from its records."""
-    if params.on_damaged_bag != OnDamagedBag.salvage or seq.kind != InputKind.bags:
+    if not _salvage_applies(params, seq):
         return False
     bag = err.path if isinstance(err, DamagedError) and isinstance(err.path, Path) else None
     if bag is not None and bag in seq.paths and bag not in scans:
         scans[bag] = scan_bag(bag)
         return True
-    rest = [p for p in seq.paths if p not in scans and detect_kind(p) in SALVAGE_KINDS]
+    rest = [p for p in seq.paths if p not in scans]
     scans.update({p: scan_bag(p) for p in rest})
     return bool(rest)
 
@@ -152,11 +155,12 @@ class _Scheduler:
         self.owner: dict[int, _Sequence] = {}
         self.spills: list[Path] = []
         self.summaries: dict[str, SequenceSummary] = {}
+        self.in_flight = 0  # sequences admitted and not yet written
 
     def run(self, sequences: list[SequenceInput]) -> dict[str, SequenceSummary]:
         waiting = deque(sequences)
         while waiting or self.pool.pending:
-            while waiting and len({id(s) for s in self.owner.values()}) < self.params.sequences_in_flight:
+            while waiting and self.in_flight < self.params.sequences_in_flight:
                 self._admit(waiting.popleft())
             if self.pool.pending:
                 self._take(self.pool.next_done())
@@ -165,6 +169,7 @@ class _Scheduler:
     def _admit(self, seq: SequenceInput) -> None:
         spill_dir = Path(tempfile.mkdtemp(prefix=SPILL_DIR_PREFIX, dir=self.out_dir))
         self.spills.append(spill_dir)
+        self.in_flight += 1
         state = _Sequence(seq, spill_dir, self.pool.progress.add_task(f"extract {seq.name}", total=0, unit="msg"))
         state.drone, state.class_id = sequence_drone(seq, self.params)
         self._submit_decodes(state)
@@ -194,7 +199,8 @@ class _Scheduler:
 
     def _take(self, done: Done) -> None:
         state = self.owner.pop(done.handle)
-        if done.error is not None and not (isinstance(done.error, InputError) and self._salvaging(state.seq)):
+        if done.error is not None and not (isinstance(done.error, InputError)
+                                           and _salvage_applies(self.params, state.seq)):
             raise done.error
         if done.handle not in state.decoding:  # the finish task
             if done.error is not None:
@@ -202,6 +208,7 @@ class _Scheduler:
                 return
             self.summaries[state.seq.name] = done.value
             shutil.rmtree(state.spill_dir, ignore_errors=True)
+            self.in_flight -= 1
             return
         state.decoding.discard(done.handle)
         if done.error is not None:
@@ -217,9 +224,6 @@ class _Scheduler:
                         state.class_id, state.counts, tuple(s.report for s in state.scans.values()))
         handle = self.pool.submit(finish_sequence, Task(f"{state.seq.name}/write", 1, job), self.written_bar)
         self.owner[handle] = state
-
-    def _salvaging(self, seq: SequenceInput) -> bool:
-        return self.params.on_damaged_bag == OnDamagedBag.salvage and seq.kind == InputKind.bags
 
     def _redo(self, state: _Sequence, err: InputError) -> None:
         """Decode the sequence again from the intact parts of its damaged bags, or raise."""

@@ -122,9 +122,6 @@ class _ScanState:
         return self.topics.index(topic)
 
 
-SALVAGE_KINDS = tuple(BagKind)  # what `scan_bag` reads: every bag form
-
-
 def scan_bag(path: Path) -> BagScan:
     """Read a damaged ROS1 bag, MCAP file or rosbag2 sqlite3 database (or rosbag2 directory of
     them) from the start and index every intact chunk (sqlite3: every readable row)."""
@@ -390,6 +387,7 @@ def _resync_ros1(window: FileWindow, start: int, size: int, file_no: int) -> int
 
     return _next_intact(window, start, size, _ROS1_CHUNK_OP, record_at)
 
+
 def _mcap_record(stream_bytes: bytes | memoryview, op_pos: int, end: int) -> tuple[int, int, int]:
     """opcode, body start, body end of the MCAP record at `op_pos`, bounds-checked against `end`."""
     if op_pos + 9 > end:
@@ -531,6 +529,7 @@ def _resync_mcap(window: FileWindow, start: int, size: int, schemas: dict[int, s
     agree, its data decompresses to the declared size and CRC and its records parse), or None."""
     return _next_intact(window, start, size, _MCAP_CHUNK_OP,
                         lambda op_pos: op_pos if _is_mcap_chunk(window, op_pos, size, schemas, channels) else None)
+
 
 def _is_mcap_chunk(window: FileWindow, op_pos: int, size: int, schemas: dict[int, str],
                    channels: dict[int, tuple[str, int]]) -> bool:
