@@ -5,6 +5,7 @@ synth:
   format: ros1
   compression: bz2
   duration_s: null  # null: the preset's flight length (demo 60 s, full 180 s)
+  short_draws: 4  # demo: draws of the twelve short flights (every type near, mid, far), 0-4
   # topics / types / class_ids may be overridden here, e.g.
   # topics: {mid360: /livox/lidar, avia: /livox/avia, radar: /radar_enhanced_pcl, gt: /leica/point/relative}
 
@@ -87,18 +88,15 @@ train:
     # Doppler, kept clusters with the LSTM probability, the Avia median) as the drone or not, whose
     # probabilities weight the smoother's and the causal tracker's candidates; the LSTM filter is its baseline
     association: {epochs: 20, learning_rate: 0.002, association: {within_m: 1.0}}
-    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split);
-    # trained on one long flight and the near and far short flights of each type, tested on the
-    # other long flights and the mid-range short ones (a range it was not trained at)
+    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split):
+    # trained on one long flight per type and the short flights' first two draws (09:00-12:50),
+    # tested on the other long flights of the types and the last two draws (13:00-16:50)
     drone_type:
       classifier:
         train_flights: [2023-08-24-11-14-40_mavic2, 2023-08-24-11-31-05_mavic3, 2023-08-24-11-52-17_phantom4,
-                        2023-08-24-12-20-44_m300, 2023-08-25-09-00-00_mavic2, 2023-08-25-09-20-00_mavic2,
-                        2023-08-25-09-30-00_mavic3, 2023-08-25-09-50-00_mavic3, 2023-08-25-10-00-00_phantom4,
-                        2023-08-25-10-20-00_phantom4, 2023-08-25-10-30-00_m300, 2023-08-25-10-50-00_m300]
+                        2023-08-24-12-20-44_m300, '2023-08-25-09-*', '2023-08-25-1[0-2]-*']
         test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
-                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, 2023-08-25-09-10-00_mavic2,
-                       2023-08-25-09-40-00_mavic3, 2023-08-25-10-10-00_phantom4, 2023-08-25-10-40-00_m300]
+                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
 
 score:
   main: fusion_paper  # the paper's fusion (Table 2)

@@ -116,6 +116,7 @@ class SynthParams:
     format: SynthFormat = SynthFormat.ros1
     compression: Compression = Compression.bz2
     duration_s: float | None = None  # None: the preset's flight length
+    short_draws: int = 4  # demo: draws of the twelve short flights (pipeline.synth.config.SHORT_PLAN), 0-4
     topics: dict[str, str] = field(default_factory=dict)  # overrides of DEFAULT_TOPICS
     types: dict[str, str] = field(default_factory=dict)  # overrides of the message types
     class_ids: dict[str, int] = field(default_factory=dict)  # overrides of DEFAULT_CLASS_IDS

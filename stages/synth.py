@@ -45,7 +45,8 @@ TRUTH_DIR = "world_truth"  # the truth directory's default place, inside the out
 
 def world_from_params(params: SynthParams) -> WorldConfig:
     """The preset, with topics / message types / class ids overridden from params."""
-    world = preset_config(params.preset, seed=params.seed, duration_s=params.duration_s)
+    world = preset_config(params.preset, seed=params.seed, duration_s=params.duration_s,
+                          short_draws=params.short_draws)
     if params.topics:
         world = replace(world, topics=Topics(**{**Topics().__dict__, **params.topics}))
     if params.types:

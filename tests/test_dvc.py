@@ -29,6 +29,7 @@ def _run(args: list[str], cwd: Path, extra_env: dict[str, str] | None = None) ->
 def _tiny_params(path: Path) -> None:
     params = yaml.safe_load(path.read_text())
     params["synth"]["duration_s"] = 6.0
+    params["synth"]["short_draws"] = 1  # the CPU-check reruns everything twice: one draw of the short flights
     params["cluster"]["filter"]["epochs"] = 5
     params["train"]["epochs"] = 2
     path.write_text(yaml.safe_dump(params, sort_keys=False))

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from pipeline.config import BagFormat, Compression, Preset, SynthParams
+from pipeline.errors import ConfigError
 from pipeline.synth import exactmath as xm
 from pipeline.synth.airframe import directions_to_body, intersect, to_body
-from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, FlightConfig, preset_config
+from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, SHORT_DRAWS, FlightConfig, preset_config
 from pipeline.synth.flight import Pattern
 from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
@@ -190,13 +191,23 @@ def test_full_preset_has_real_density():
     assert replace(world.lidar).mid360_rows % 96 == 0
 
 
-def test_the_short_flights_fly_every_type_near_mid_and_far():
+def test_the_short_flights_fly_every_type_near_mid_and_far_in_every_draw():
     world = preset_config(Preset.demo, seed=0)
     short = [f for f in world.flights if f.split == "types"]
-    assert {f.duration_s for f in short} == {12.0}
-    for drone in ("mavic2", "mavic3", "phantom4", "m300"):
-        assert {f.pattern for f in short if f.drone == drone} == {Pattern.close_hover, Pattern.rooftop,
-                                                                   Pattern.carpark}
+    assert len(short) == 12 * SHORT_DRAWS and {f.duration_s for f in short} == {12.0}
+    assert len({f.name for f in short}) == len(short)
+    for draw in range(SHORT_DRAWS):
+        flights = short[12 * draw: 12 * (draw + 1)]
+        for drone in ("mavic2", "mavic3", "phantom4", "m300"):
+            assert {f.pattern for f in flights if f.drone == drone} == {Pattern.close_hover, Pattern.rooftop,
+                                                                         Pattern.carpark}
+    # the passes of each draw are cut from another part of the pattern
+    assert len({f.window for f in short if f.pattern == Pattern.rooftop}) == SHORT_DRAWS
+    # the first draw is the twelve flights the demo always had (same names, same seeds)
+    assert [f.name for f in preset_config(Preset.demo, seed=0, short_draws=1).flights] == \
+        [f.name for f in world.flights[: len(world.flights) - 12 * (SHORT_DRAWS - 1)]]
+    with pytest.raises(ConfigError, match=r"synth\.short_draws"):
+        preset_config(Preset.demo, short_draws=SHORT_DRAWS + 1)
 
 
 # --- the same bytes on any CPU -------------------------------------------------------------------

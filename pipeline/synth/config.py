@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from pipeline.config import CHALLENGE_CLASS_IDS, DEFAULT_CLASS_IDS, DEFAULT_TOPICS, Preset
+from pipeline.errors import ConfigError
 from pipeline.synth.airframe import Airframe, quadcopter
 from pipeline.synth.flight import Dynamics, Pattern
 from pipeline.synth.stats import FlightStatistics
@@ -241,20 +242,30 @@ def demo_flights(duration_s: float | None = None) -> tuple[FlightConfig, ...]:
 # Short sequences as the UG2+ challenge release has them (MMAUD.md: 102 training sequences of
 # about 20 s over four drone types, validation ones of 5-9 s): every type near (a close hover),
 # mid (a rooftop pass) and far (a Carpark pass) on a second day, so that a drone-type classifier
-# meets each type at every range. They sit in a split of their own (`types`).
+# meets each type at every range. They sit in a split of their own (`types`). The plan is drawn
+# `short_draws` times; each draw cuts its passes from another part of the pattern (as the
+# challenge's sequences are cut from whole flights), so a classifier can be trained on some draws
+# and tested on at least 20 flights of the others (issue 23).
 SHORT_FLIGHT_S = 12.0
-SHORT_PLAN = tuple((drone, pattern, window) for drone in ("mavic2", "mavic3", "phantom4", "m300")
-                   for pattern, window in ((Pattern.close_hover, 0.0), (Pattern.rooftop, 0.45),
-                                           (Pattern.carpark, 0.55)))
+SHORT_DRAWS = 4
+_SHORT_WINDOWS = {Pattern.close_hover: (0.0, 0.0, 0.0, 0.0), Pattern.rooftop: (0.45, 0.25, 0.65, 0.35),
+                  Pattern.carpark: (0.55, 0.30, 0.75, 0.40)}  # per draw: where in the pattern the cut starts
+SHORT_PLAN = tuple((drone, pattern, windows[draw % len(windows)])
+                   for draw in range(SHORT_DRAWS) for drone in ("mavic2", "mavic3", "phantom4", "m300")
+                   for pattern, windows in _SHORT_WINDOWS.items())
 _DAY1_NS = _DAY0_NS + 86_400 * 1_000_000_000
 
 
-def short_flights(duration_s: float) -> tuple[FlightConfig, ...]:
-    """`SHORT_PLAN` as 2023-08-25 flights ten minutes apart from 09:00, each `duration_s` long."""
+def short_flights(duration_s: float, draws: int = SHORT_DRAWS) -> tuple[FlightConfig, ...]:
+    """The first `draws` draws of `SHORT_PLAN` as 2023-08-25 flights ten minutes apart from 09:00
+    (a draw every two hours), each `duration_s` long."""
+    per_draw = len(SHORT_PLAN) // SHORT_DRAWS
+    if not 0 <= draws <= SHORT_DRAWS:
+        raise ConfigError(f"params synth.short_draws must be 0-{SHORT_DRAWS}, got {draws}")
     return tuple(
         FlightConfig(name=f"2023-08-25-{9 + i // 6:02d}-{i % 6 * 10:02d}-00_{drone}", drone=drone, split="types",
                      duration_s=duration_s, start_ns=_DAY1_NS + i * 600_000_000_000, pattern=pattern, window=window)
-        for i, (drone, pattern, window) in enumerate(SHORT_PLAN)
+        for i, (drone, pattern, window) in enumerate(SHORT_PLAN[: draws * per_draw])
     )
 
 
@@ -279,9 +290,10 @@ def challenge_flights(duration_s: float | None = None) -> tuple[FlightConfig, ..
     return tuple(flights)
 
 
-def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None) -> WorldConfig:
+def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None,
+                  short_draws: int = SHORT_DRAWS) -> WorldConfig:
     """`demo`: the 17 flights of `DEMO_PLAN` (20-40 s each; all `duration_s` long when given),
-    then twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`), at half Mid-360 / quarter
+    then `short_draws` x twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`), at half Mid-360 / quarter
     Avia row density, so the whole demo pipeline runs in minutes. `full`: real density (19,968 /
     24,000 rows), four 180 s flights, for benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
     `synth --format challenge`.
@@ -292,7 +304,8 @@ def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None
     """
     demo_density = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
     if preset == Preset.demo:
-        flights = demo_flights(duration_s) + short_flights(min(SHORT_FLIGHT_S, duration_s or SHORT_FLIGHT_S))
+        short_s = min(SHORT_FLIGHT_S, duration_s or SHORT_FLIGHT_S)
+        flights = demo_flights(duration_s) + short_flights(short_s, short_draws)
         return WorldConfig(flights=flights, seed=seed, lidar=demo_density)
     if preset == Preset.challenge:  # demo density: the release's full rows would be ~1 MB a frame
         clocks = {**WorldConfig(flights=()).clocks, "gt": Clock(20.0, 0.003, (0.005, 0.020))}
