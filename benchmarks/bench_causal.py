@@ -27,11 +27,11 @@ import torch
 
 from benchmarks.bench_cluster import frames_full_density
 from benchmarks.common import OUT, report
-from pipeline import mapping
 from pipeline.cluster.lstm_filter import ClusterLSTM
 from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
-from pipeline.config import AssociationParams, ClusterParams, SmootherParams
+from pipeline.config import ClusterParams, SmootherParams
 from pipeline.dataset import sequences_of, truth_mean
+from pipeline.learning.variant import association_params
 from pipeline.tracking.evidence import candidate_track
 from stages.formats.shards import load_split
 
@@ -80,7 +80,7 @@ def bench_association(shards: Path, models: Path) -> dict:
     from stages.formats.models import load_model
 
     model, record = load_model(models / "association")
-    params = mapping.build(AssociationParams, record.association, "association", ValueError)
+    params = association_params(record)
     test, train = load_split(shards, "test"), load_split(shards, "train")
     prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
     flights = sequences_of(test)

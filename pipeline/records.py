@@ -394,6 +394,20 @@ class EpochRecord(Record):
 
 
 @dataclass(frozen=True)
+class ClassifierCalibration(Record):
+    """The drone-type classifier on its training flights, each held out (scored by a model trained
+    without it): the temperatures fitted there and the calibration that remains."""
+
+    flights: int  # training flights that could be held out
+    frame_temperature: float
+    flight_temperature: float
+    frame_ece: float  # expected calibration error of the frames' confidence (10 bins)
+    flight_ece: float  # of the flights' confidence
+    flight_accuracy: float  # held-out flight accuracy (the novelty check aside)
+    novelty_threshold: float  # the largest held-out flight's distance: beyond it a flight is unknown
+
+
+@dataclass(frozen=True)
 class ModelRecord(Record):
     """`data/models/<variant>/config.json`: what built the weights beside it."""
 
@@ -406,6 +420,7 @@ class ModelRecord(Record):
     classifier: dict[str, Any] | None = None  # the drone-type classifier's config (ClassifierParams)
     association: dict[str, Any] | None = None  # the learned association's config (AssociationParams)
     class_ids: dict[str, int] | None = None  # classifier: drone type -> the class id the recordings use
+    calibration: dict[str, Any] | None = None  # classifier: its held-out calibration (ClassifierCalibration)
     prior_m: list[float] | None = None  # the training flights' mean position (a temporal model starts there)
     world_size: int = 1  # training processes: each step's effective batch is world_size x train.batch_size
 
@@ -542,16 +557,26 @@ class ClassificationScores(Record):
     classes: list[str]
     train_flights: list[str]
     test_flights: dict[str, str]  # flight -> its drone type (from the recording's name)
-    predicted: dict[str, str]  # flight -> the predicted type
-    confidence: dict[str, float]
-    flight_accuracy: float
+    predicted: dict[str, str]  # flight -> the predicted type, or "unknown" (novel: no type claimed)
+    confidence: dict[str, float]  # the most likely type's tempered share (also for an unknown flight)
+    novelty: dict[str, float]  # distance to the nearest type's training flights
+    frames_lidar_saw: dict[str, int]  # frames with a LiDAR point within 1.5 m of the truth (a diagnostic)
+    flight_accuracy: float  # an unknown flight counts as wrong
     flight_accuracy_ci95: list[float]  # Wilson interval over the flights
+    majority_flight_share: float  # the test flights' most common type's share
+    unknown_flights: int
+    committed_accuracy: float | None  # over the flights given a type
+    flight_ece: float  # expected calibration error of the flights' confidence (10 bins)
+    flights_lidar_saw: int  # test flights with at least one such frame
+    accuracy_where_lidar_saw: float | None
+    accuracy_where_lidar_saw_ci95: list[float] | None
+    heldout_calibration: dict[str, Any] | None  # ClassifierCalibration on the training flights, held out
     frame_accuracy: float
     frame_accuracy_ci95: list[float]  # bootstrap over whole flights
     frames: int
     chance_accuracy: float  # 1 / number of classes
     majority_frame_share: float  # the frames of the test flights' most common type
-    confusion_flights: list[list[int]]  # rows: true class, columns: predicted
+    confusion_flights: list[list[int]]  # rows: true class, columns: predicted, the last one unknown
     confusion_frames: list[list[int]]
 
 

@@ -174,18 +174,41 @@ def _classification(summary: ScoreSummary) -> list[str]:
     lo, hi = c.flight_accuracy_ci95
     f_lo, f_hi = c.frame_accuracy_ci95
     above = f_lo > max(c.chance_accuracy, c.majority_frame_share)
+    flights_above = lo > max(c.chance_accuracy, c.majority_flight_share)
+    committed = (f"; {len(c.test_flights) - c.unknown_flights} given a type, {c.committed_accuracy:.2f} of them right"
+                 if c.committed_accuracy is not None else "")
     lines = ["## Drone-type classification (held-out flights, every type on both sides)", "",
              f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} "
-             f"flights. Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson); frame accuracy "
-             f"{c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
+             f"flights. Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson; an unknown flight counts "
+             f"as wrong), the most common test type's share of flights {c.majority_flight_share:.2f}"
+             + (" (the interval lies above it and chance)" if flights_above else
+                " (**the interval is not above it and chance**)")
+             + f"; {c.unknown_flights} flights unknown (unlike every type's training flights){committed}. Frame "
+             f"accuracy {c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
              f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
              + ("The frame accuracy's interval lies above both." if above else
-                "**The frame accuracy is not above both chance levels.**"), "",
-             "| flight | type | predicted | confidence |", "|---|---|---|---|"]
-    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} |" for f, t in c.test_flights.items()]
-    for what, confusion in (("Flights", c.confusion_flights), ("Frames", c.confusion_frames)):
+                "**The frame accuracy is not above both chance levels.**"), ""]
+    if c.flights_lidar_saw < len(c.test_flights) and c.accuracy_where_lidar_saw_ci95 is not None:
+        s_lo, s_hi = c.accuracy_where_lidar_saw_ci95
+        lines += [f"On {len(c.test_flights) - c.flights_lidar_saw} of the test flights no LiDAR point came within "
+                  f"1.5 m of the drone in any frame (from the truth, a diagnostic): nothing showed its shape. On the "
+                  f"{c.flights_lidar_saw} others the flight accuracy is {c.accuracy_where_lidar_saw:.2f} "
+                  f"[{s_lo:.2f}, {s_hi:.2f}].", ""]
+    held = c.heldout_calibration
+    lines += [f"Calibration: the flights' confidence has an expected calibration error of {c.flight_ece:.2f} here"
+              + (f"; on the {held['flights']} training flights, each held out, {held['flight_ece']:.2f} (frames "
+                 f"{held['frame_ece']:.2f}; temperatures {held['frame_temperature']:.3g} for frames, "
+                 f"{held['flight_temperature']:.3g} for flights; held-out flight accuracy "
+                 f"{held['flight_accuracy']:.2f}; unknown beyond novelty {held['novelty_threshold']:.2f})"
+                 if held else "") + ".", "",
+              "| flight | type | predicted | confidence | novelty | frames the LiDAR saw it |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} | {c.novelty[f]:.2f} | "
+              f"{c.frames_lidar_saw[f]} |" for f, t in c.test_flights.items()]
+    for what, confusion, columns in (("Flights", c.confusion_flights, [*c.classes, "unknown"]),
+                                     ("Frames", c.confusion_frames, c.classes)):
         lines += ["", f"{what} (rows: true type, columns: predicted):", "",
-                  "| | " + " | ".join(c.classes) + " |", "|---|" + "---|" * len(c.classes)]
+                  "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
         lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |"
                   for name, row in zip(c.classes, confusion, strict=True)]
     return lines

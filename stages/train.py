@@ -18,7 +18,7 @@ from pipeline.learning.classify import TypeClassifier, train_classifier, trainin
 from pipeline.learning.distributed import ProcessRank
 from pipeline.learning.temporal import train_temporal
 from pipeline.learning.train import TrainingRun, train
-from pipeline.records import EpochRecord, ShardManifest, TrainSummary
+from pipeline.records import ClassifierCalibration, EpochRecord, ShardManifest, TrainSummary
 from pipeline.schema import SHARD_MANIFEST
 from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, sha256_file
@@ -35,13 +35,14 @@ def shard_facts(params: ClassifierParams, manifest: ShardManifest) -> Classifier
 
 
 def _train_classifier(everything: SampleBatch, prior_m: np.ndarray, params: ClassifierParams
-                      ) -> TrainingRun[TypeClassifier]:
-    """The drone-type classifier on its training flights, from any split."""
+                      ) -> tuple[TrainingRun[TypeClassifier], ClassifierCalibration | None]:
+    """The drone-type classifier on its training flights, from any split, and its held-out calibration."""
     data = training_set(everything, prior_m, params)
-    model, losses = train_classifier(data.features, data.labels, len(params.classes), params, data.flight_index)
+    model, losses, calibration = train_classifier(data.features, data.labels, len(params.classes), params,
+                                                  data.flight_index)
     curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
              for k, loss in enumerate(losses)]
-    return TrainingRun(model, curve, len(curve))
+    return TrainingRun(model, curve, len(curve)), calibration
 
 
 def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = False, nproc: int = 1) -> TrainSummary:
@@ -82,12 +83,13 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
             progress.update(task, completed=epoch, description=f"train {variant.name} val {val_rmse:.2f} m")
 
         prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
-        class_ids = None
+        class_ids, calibration = None, None
         if variant.classifier is not None:
             classifier = shard_facts(variant.classifier, manifest)
             variant = replace(variant, classifier=classifier)  # saved with the model
             everything = load_all(shards_dir)
-            trained: TrainingRun[Any] = _train_classifier(everything, prior, classifier)
+            trained: TrainingRun[Any]
+            trained, calibration = _train_classifier(everything, prior, classifier)
             class_ids = {str(d): int(c) for d, c in zip(everything.drone, everything.class_id, strict=True)
                          if d is not None}
         elif variant.association is not None:
@@ -107,7 +109,7 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
         with disk_full_as_error(model_dir):
             files = save_model(trained.model, variant, manifest_sha256, trained.curve, trained.best_epoch, png,
                                model_dir, prior_m=[float(v) for v in prior], class_ids=class_ids,
-                               world_size=process.size)
+                               calibration=calibration, world_size=process.size)
     files = distributed.broadcast_object(files, process)  # the other ranks wait here until the files are in place
     return TrainSummary(variant=variant.name, samples=len(batch),
                         validation_samples=len(validation) if validation is not None else 0,

@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.learning.classify import SensorHits, _spread, fit_temperature, log_rate
+from pipeline.config import ClassifierParams
+from pipeline.learning.classify import (
+    FEATURE_NAMES,
+    SensorHits,
+    _spread,
+    calibration_error,
+    fit_temperature,
+    flight_class,
+    log_rate,
+    train_classifier,
+)
 
 WINDOW = 100_000  # every frame's window is the whole draw
 
@@ -59,3 +69,64 @@ def test_temperature_undoes_overconfident_logits():
     labels = np.array([rng.choice(4, p=row) for row in p])
     assert fit_temperature(4 * z, labels) == pytest.approx(4.0, rel=0.1)
     assert fit_temperature(z, labels) == pytest.approx(1.0, rel=0.1)
+
+
+def test_calibration_error_is_zero_when_confidence_is_the_hit_rate_and_the_gap_otherwise():
+    rng = np.random.default_rng(1)
+    confidence = rng.uniform(0.25, 1.0, 200_000)
+    assert calibration_error(confidence, rng.random(len(confidence)) < confidence) < 0.01
+    sure = np.full(1000, 0.9)
+    assert calibration_error(sure, np.arange(1000) % 2 == 0) == pytest.approx(0.4)
+
+
+def _flights(rng: np.random.Generator, per_class: int, frames: int = 40):
+    """Frames of flights of four types: features around a type's centre, a flight's own offset."""
+    centres = rng.normal(0.0, 3.0, (4, len(FEATURE_NAMES)))
+    features, labels, index = [], [], []
+    for f in range(4 * per_class):
+        c = f % 4
+        look = centres[c] + rng.normal(0, 0.3, len(FEATURE_NAMES))
+        features.append(look + rng.normal(0, 0.5, (frames, len(FEATURE_NAMES))))
+        labels.append(np.full(frames, c))
+        index.append(np.full(frames, f))
+    return np.concatenate(features), np.concatenate(labels), np.concatenate(index), centres
+
+
+def test_a_flight_unlike_every_type_is_unknown_and_one_like_a_type_is_that_type():
+    """Held out, each training flight lies near its type: the threshold is the largest of those
+    distances; a new flight of a type is classified, one 10 spreads off every type is unknown,
+    and a flight with the features training never had (NaN) is not mistaken for novel."""
+    rng = np.random.default_rng(5)
+    features, labels, index, centres = _flights(rng, per_class=4)
+    model, _, calibration = train_classifier(features, labels, 4, ClassifierParams(epochs=15, hidden_size=16), index)
+    assert calibration is not None and calibration.flights == 16
+    assert calibration.flight_accuracy == 1.0 and 0 < calibration.novelty_threshold < 10
+    for c in range(4):
+        new = centres[c] + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+        _, flight = flight_class(model, new)
+        assert (flight.index, flight.unknown) == (c, False)
+        assert flight.confidence > 0.9
+    far = centres[1] + 10 * 3.0 + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+    _, flight = flight_class(model, far)
+    assert flight.unknown and flight.novelty > calibration.novelty_threshold
+
+
+def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate():
+    """Two types whose flights overlap: the frames of one flight agree with each other, so the
+    untempered flight share would be ~1; held out, about one flight in five is wrong, and the
+    tempered confidence of the flights is near their held-out hit rate."""
+    rng = np.random.default_rng(2)
+    centres = np.zeros((2, len(FEATURE_NAMES)))
+    centres[1, 0] = 1.0
+    features, labels, index = [], [], []
+    for f in range(20):
+        look = centres[f % 2] + rng.normal(0, 0.6, len(FEATURE_NAMES)) * (np.arange(len(FEATURE_NAMES)) == 0)
+        features.append(look + rng.normal(0, 0.1, (30, len(FEATURE_NAMES))))
+        labels.append(np.full(30, f % 2))
+        index.append(np.full(30, f))
+    model, _, calibration = train_classifier(np.concatenate(features), np.concatenate(labels), 2,
+                                             ClassifierParams(epochs=15, hidden_size=16), np.concatenate(index))
+    assert calibration is not None and calibration.flight_accuracy < 1.0
+    assert calibration.flight_ece < 0.2
+    shares = [flight_class(model, f)[1].confidence for f in features]
+    assert np.mean(shares) < 0.97

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import (
+    DEFAULT_CLASS_IDS,
     BagFormat,
     ClusterFilterParams,
     ClusterParams,
@@ -28,9 +29,9 @@ from pipeline.config import (
     train_variant,
 )
 from pipeline.dataset import sequences_of
-from pipeline.evaluation.classification import classifier_test_flights, score_classification
+from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
 from pipeline.evaluation.methods import training_prior, trajectory_methods
-from pipeline.learning.classify import flight_drones
+from pipeline.learning.classify import UNKNOWN, flight_drones
 from pipeline.learning.variant import classifier_params, classify
 from pipeline.records import ScoreSummary
 from pipeline.synth.config import preset_config
@@ -206,12 +207,15 @@ def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_cla
                 quiet=True, filter_dir=small_shards / "filter")
     queries = tmp_path / "queries.csv"
     queries.write_text("Sequence,Timestamp\nval-seq0001,1706255621.650227\nval-seq0001,1706255621.750227\n")
-    predict.run(PredictParams(method="candidates:smoother"), ScoreParams(), tmp_path / "shards", tiny_models,
-                tmp_path / "out", stamps_file=queries)
+    summary = predict.run(PredictParams(method="candidates:smoother"), ScoreParams(), tmp_path / "shards",
+                          tiny_models, tmp_path / "out", stamps_file=queries)
     rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert [r[:2] for r in rows[1:]] == [["val-seq0001", "1706255621.650227"], ["val-seq0001", "1706255621.750227"]]
     classes = {r[3] for r in rows[1:]}
-    assert len(classes) == 1 and int(classes.pop()) in (0, 1, 2, 3, 4)  # a predicted type, not "no label" (-1)
+    # a predicted type, or -1 where the classifier found the flight unlike its training flights
+    predicted = summary.flights["val-seq0001"].drone_type
+    assert len(classes) == 1 and int(classes.pop()) == (-1 if predicted == UNKNOWN else
+                                                        DEFAULT_CLASS_IDS[str(predicted)])
 
 
 def test_cluster_refuses_to_train_a_filter_without_a_training_split(small_extracted, tmp_path):
@@ -250,7 +254,8 @@ def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights
     flights = classifier_test_flights(batch, params)
     typed_flights = classify(classifier, batch, flights)
     scores = score_classification({n: typed_flights[n].result for n in flights}, flight_drones(batch), params,
-                                  ScoreParams().bootstrap)
+                                  ScoreParams().bootstrap, {n: frames_lidar_saw(batch, r) for n, r in flights.items()},
+                                  None)
     print(f"two-type classifier: flights {scores.predicted}, frame accuracy {scores.frame_accuracy} "
           f"{scores.frame_accuracy_ci95}")
     assert scores.frame_accuracy_ci95[0] > scores.chance_accuracy

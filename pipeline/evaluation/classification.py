@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline import mapping
 from pipeline.config import BootstrapParams, ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.metrics import wilson_interval
-from pipeline.learning.classify import FlightTypes, flight_drones, matching_flights
-from pipeline.records import ClassificationScores
+from pipeline.learning.classify import NEAR_M, UNKNOWN, FlightTypes, calibration_error, flight_drones, matching_flights
+from pipeline.records import ClassificationScores, ClassifierCalibration
 
 
 def classifier_test_flights(batch: SampleBatch, params: ClassifierParams) -> dict[str, np.ndarray]:
@@ -36,30 +37,62 @@ def _flight_bootstrap(correct: list[np.ndarray], bootstrap: BootstrapParams) -> 
     return float(lo), float(hi)
 
 
+def frames_lidar_saw(batch: SampleBatch, rows: np.ndarray, within_m: float = NEAR_M) -> int:
+    """How many of the flight's frames hold a LiDAR point within `within_m` of its ground truth:
+    a flight without one shows no classifier the drone's shape, whatever its track (a
+    diagnostic of what the sensors gave, from the truth; never an input)."""
+    seen = 0
+    for i in rows:
+        count = int(batch.lidar_mask[i].sum())
+        if not bool(batch.gt_valid[i]) or not count:
+            continue
+        points = batch.lidar[i, :count].numpy().astype(np.float64)
+        seen += bool(np.linalg.norm(points - batch.target[i].numpy().astype(np.float64), axis=1).min() <= within_m)
+    return seen
+
+
 def score_classification(results: dict[str, FlightTypes], drones: dict[str, str | None], params: ClassifierParams,
-                         bootstrap: BootstrapParams) -> ClassificationScores:
+                         bootstrap: BootstrapParams, saw_frames: dict[str, int],
+                         calibration: ClassifierCalibration | None) -> ClassificationScores:
     """Accuracy per flight and per frame of the classified test flights (`results`, each with its
-    drone type in `drones`), intervals, chance and confusion."""
+    drone type in `drones`), intervals, chance, confusion (an unknown flight counts as wrong: its
+    own column), the flights' calibration error, and accuracy where the LiDAR saw the drone."""
     k = len(params.classes)
-    confusion_flights, confusion_frames = np.zeros((k, k), np.int64), np.zeros((k, k), np.int64)
+    confusion_flights, confusion_frames = np.zeros((k, k + 1), np.int64), np.zeros((k, k), np.int64)
     correct_frames = []
     for name, result in results.items():
         truth = params.classes.index(str(drones[name]))
-        confusion_flights[truth, result.flight.index] += 1
+        confusion_flights[truth, k if result.flight.unknown else result.flight.index] += 1
         frame_pred = result.frame_probabilities.argmax(axis=1)
         np.add.at(confusion_frames[truth], frame_pred, 1)
         correct_frames.append((frame_pred == truth).astype(np.float64))
     lengths = [len(c) for c in correct_frames]
     frames_total = int(sum(lengths))
-    flight_hits = int(np.trace(confusion_flights))
+    flight_hits = int(np.trace(confusion_flights[:, :k]))
     true_counts = confusion_frames.sum(axis=1)
+    right = {n: not r.flight.unknown and params.classes[r.flight.index] == drones[n] for n, r in results.items()}
+    best_right = np.array([params.classes[r.flight.index] == drones[n] for n, r in results.items()])
+    committed = [n for n, r in results.items() if not r.flight.unknown]
+    seen = [n for n in results if saw_frames.get(n, 0) > 0]
+    seen_hits = sum(right[n] for n in seen)
+    flight_counts = confusion_flights.sum(axis=1)
     return ClassificationScores(
         classes=list(params.classes), train_flights=list(params.train_flights),
         test_flights={n: str(drones[n]) for n in results},
-        predicted={n: params.classes[r.flight.index] for n, r in results.items()},
+        predicted={n: UNKNOWN if r.flight.unknown else params.classes[r.flight.index] for n, r in results.items()},
         confidence={n: r.flight.confidence for n, r in results.items()},
+        novelty={n: r.flight.novelty for n, r in results.items()},
+        frames_lidar_saw={n: saw_frames.get(n, 0) for n in results},
         flight_accuracy=round(flight_hits / len(results), 4),
         flight_accuracy_ci95=[round(v, 4) for v in wilson_interval(flight_hits, len(results))],
+        majority_flight_share=round(float(flight_counts.max() / len(results)), 4),
+        unknown_flights=len(results) - len(committed),
+        committed_accuracy=round(sum(right[n] for n in committed) / len(committed), 4) if committed else None,
+        flight_ece=round(calibration_error(np.array([r.flight.confidence for r in results.values()]), best_right), 4),
+        flights_lidar_saw=len(seen),
+        accuracy_where_lidar_saw=round(seen_hits / len(seen), 4) if seen else None,
+        accuracy_where_lidar_saw_ci95=[round(v, 4) for v in wilson_interval(seen_hits, len(seen))] if seen else None,
+        heldout_calibration=mapping.plain(calibration) if calibration else None,
         frame_accuracy=round(float(np.concatenate(correct_frames).mean()), 4),
         frame_accuracy_ci95=[round(v, 4) for v in _flight_bootstrap(correct_frames, bootstrap)],
         frames=frames_total, chance_accuracy=round(1.0 / k, 4),

@@ -7,8 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline import mapping
-from pipeline.config import AssociationParams, Modalities, ScoreParams
+from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, FormatError
 from pipeline.evaluation.evaluate import (
@@ -25,7 +24,7 @@ from pipeline.learning.association import CandidateScorer, drone_probability, va
 from pipeline.learning.model import FusionNet, has_evidence
 from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
 from pipeline.learning.train import predict_distribution
-from pipeline.learning.variant import TrainedVariant
+from pipeline.learning.variant import TrainedVariant, association_params
 from pipeline.records import MethodKind, ModelRecord
 
 
@@ -107,7 +106,7 @@ def _association_methods(name: str, model: CandidateScorer, record: ModelRecord,
                          sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
     """The smoother and the causal tracker over the classical candidates, each weighted by the
     learned association's probability that it is the drone."""
-    config = mapping.build(AssociationParams, record.association, f"variant {name}: association", FormatError)
+    config = association_params(record)
     scale = variance_scale(drone_probability(model, batch), config)
     what = (f"learned association {name}: the classical candidates, each weighted by a self-attention "
             "scorer's probability that it is the drone (trained on the training flights' truth)")

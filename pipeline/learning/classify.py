@@ -21,7 +21,14 @@ drone is seen farther out: that much is the type's).
 
 A small MLP (standardised features -> classes) is trained on the training flights' frames; a
 flight's class is the one with the largest mean log-probability over its frames, its
-confidence that class's share of the softmax over those means.
+confidence that class's share of the softmax over those means. Both the frames' and the
+flights' softmax are tempered on held-out training flights (each scored by a model trained
+without it), and their calibration error there is kept with the model.
+
+A flight whose mean features lie farther from every type's training flights than any held-out
+training flight did (a Mahalanobis distance over the pooled within-type spread) is "unknown":
+another rig's beam density, a track on clutter, anything training never showed, is never given
+a certain type.
 """
 
 from __future__ import annotations
@@ -36,12 +43,14 @@ from torch.nn import functional as F
 from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
+from pipeline.records import ClassifierCalibration
 from pipeline.tracking.evidence import candidate_track
 
 FEATURE_NAMES = ("log_avia_rate", "log_mid360_rate", "vertical_spread_m", "horizontal_spread_m",
                  "avia_unseen", "mid360_unseen", "radar_hits_per_frame", "speed_mps", "speed_p90_mps",
                  "accel_mps2")  # no range: not the type's
 NEAR_M = 1.5  # points within this of the track belong to the drone
+UNKNOWN = "unknown"  # the type given a flight unlike every type's training flights
 RATE_GRID = np.linspace(np.log(1.0), np.log(1e5), 241)  # log c, steps of 4.9 %
 
 
@@ -140,18 +149,30 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
 
 class TypeClassifier(nn.Module):
     """Standardised frame features -> drone-type logits, divided by a temperature fitted on
-    held-out flights (dividing never changes a frame's or a flight's argmax)."""
+    held-out flights (dividing never changes a frame's or a flight's argmax); with the flights'
+    temperature and the novelty reference (type centroids of flight-mean features, the pooled
+    precision, the largest held-out distance)."""
 
     feature_mean: torch.Tensor
     feature_std: torch.Tensor
     temperature: torch.Tensor
+    flight_temperature: torch.Tensor
+    novelty_centroids: torch.Tensor
+    novelty_precision: torch.Tensor
+    novelty_threshold: torch.Tensor
 
     def __init__(self, classes: int, hidden: int) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(len(FEATURE_NAMES), hidden), nn.ReLU(), nn.Linear(hidden, classes))
-        self.register_buffer("feature_mean", torch.zeros(len(FEATURE_NAMES)))
-        self.register_buffer("feature_std", torch.ones(len(FEATURE_NAMES)))
+        features = len(FEATURE_NAMES)
+        self.net = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, classes))
+        self.register_buffer("feature_mean", torch.zeros(features))
+        self.register_buffer("feature_std", torch.ones(features))
         self.register_buffer("temperature", torch.ones(()))
+        self.register_buffer("flight_temperature", torch.ones((), dtype=torch.float64))
+        # a type without training flights has NaN centroids (never the nearest); inf: nothing is unknown
+        self.register_buffer("novelty_centroids", torch.full((classes, features), float("nan"), dtype=torch.float64))
+        self.register_buffer("novelty_precision", torch.eye(features, dtype=torch.float64))
+        self.register_buffer("novelty_threshold", torch.full((), float("inf"), dtype=torch.float64))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         standard = (features - self.feature_mean) / self.feature_std
@@ -159,39 +180,130 @@ class TypeClassifier(nn.Module):
 
 
 TEMPERATURES = np.exp(np.linspace(np.log(0.5), np.log(200.0), 121))
+FLIGHT_TEMPERATURES = np.exp(np.linspace(np.log(0.02), np.log(50.0), 121))  # of mean log-probabilities
+ECE_BINS = 10
 
 
-def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
-    """The temperature (of `TEMPERATURES`) with the lowest cross-entropy of held-out logits."""
+def fit_temperature(logits: np.ndarray, labels: np.ndarray, grid: np.ndarray = TEMPERATURES) -> float:
+    """The temperature (of `grid`) with the lowest cross-entropy of held-out logits."""
     z = torch.as_tensor(logits, dtype=torch.float64)
     y = torch.as_tensor(labels, dtype=torch.int64)
-    losses = [float(F.cross_entropy(z / t, y)) for t in TEMPERATURES]
-    return float(TEMPERATURES[int(np.argmin(losses))])
+    losses = [float(F.cross_entropy(z / t, y)) for t in grid]
+    return float(grid[int(np.argmin(losses))])
+
+
+def calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = ECE_BINS) -> float:
+    """Expected calibration error: |accuracy - mean confidence| per equal-width confidence bin,
+    weighted by the bin's share of the predictions (0: the confidences are the hit rates)."""
+    confidence, correct = np.asarray(confidence, np.float64), np.asarray(correct, np.float64)
+    which = np.minimum((confidence * bins).astype(np.int64), bins - 1)
+    total = 0.0
+    for b in np.unique(which):
+        inside = which == b
+        total += inside.sum() * abs(correct[inside].mean() - confidence[inside].mean())
+    return float(total / max(len(confidence), 1))
+
+
+def flight_summary(model: TypeClassifier, features: np.ndarray) -> np.ndarray:
+    """(F,) a flight's mean standardised features; a feature no frame has is the training mean (0)."""
+    z = (features - model.feature_mean.numpy().astype(np.float64)) / model.feature_std.numpy().astype(np.float64)
+    known = ~np.isnan(z)
+    return np.where(known.any(axis=0), np.where(known, z, 0.0).sum(axis=0) / np.maximum(known.sum(axis=0), 1), 0.0)
+
+
+@dataclass(frozen=True)
+class NoveltyReference:
+    centroids: np.ndarray  # (classes, F) mean flight summary per type (NaN: no flight of it)
+    precision: np.ndarray  # (F, F) inverse of the pooled within-type covariance (Ledoit-Wolf shrunk)
+
+
+def fit_novelty(summaries: np.ndarray, labels: np.ndarray, classes: int) -> NoveltyReference:
+    from sklearn.covariance import LedoitWolf  # type: ignore[import-untyped]
+
+    centroids = np.full((classes, summaries.shape[1]), np.nan)
+    for c in np.unique(labels):
+        centroids[c] = summaries[labels == c].mean(axis=0)
+    residuals = summaries - centroids[labels]
+    return NoveltyReference(centroids, LedoitWolf(assume_centered=True).fit(residuals).precision_)
+
+
+def novelty(summary: np.ndarray, centroids: np.ndarray, precision: np.ndarray) -> float:
+    """The Mahalanobis distance of a flight summary to the nearest type's centroid (0 without a
+    reference: a model trained on fewer than three flights)."""
+    d = summary[None, :] - centroids
+    d2 = np.einsum("ci,ij,cj->c", d, precision, d)
+    return float(np.sqrt(np.nanmin(d2))) if np.isfinite(d2).any() else 0.0
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Each training flight scored by a model trained without it (and its novelty reference)."""
+
+    frame_logits: np.ndarray  # (N, classes)
+    scored: np.ndarray  # (N,) bool: the frame's flight could be held out
+    novelty: dict[int, float]  # flight index -> its distance to the others' reference
 
 
 def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
-                     flight_index: np.ndarray | None = None) -> tuple[TypeClassifier, list[float]]:
+                     flight_index: np.ndarray | None = None
+                     ) -> tuple[TypeClassifier, list[float], ClassifierCalibration | None]:
     """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU).
 
-    With `flight_index` (each frame's flight) and three flights or more, the frames of each
-    flight are scored by a model trained without it, and the temperature that makes those
-    held-out probabilities honest is kept: frames of one flight share its range and look, so
-    a model fitted on them is sure of itself far beyond what it knows about a new flight."""
+    With `flight_index` (each frame's flight) and three flights or more, each flight's frames are
+    scored by a model trained without it, and from those held-out scores: the frames' temperature
+    that makes their probabilities honest (frames of one flight share its range and look, so a
+    model fitted on them is sure of itself far beyond what it knows about a new flight), then the
+    flights' temperature, the novelty threshold (the largest held-out distance) and the
+    calibration errors that remain."""
     model, losses = _fit(features, labels, classes, params)
     flights = np.unique(flight_index) if flight_index is not None else np.empty(0)
-    if flight_index is not None and len(flights) >= 3:
-        held_logits, scored = np.zeros((len(labels), classes)), np.zeros(len(labels), bool)
-        for f in flights:
-            out = flight_index == f
-            if len(set(labels[~out].tolist())) < 2:
-                continue  # the others hold one type only: nothing to score this flight with
-            fold, _ = _fit(features[~out], labels[~out], classes, params)
-            with torch.no_grad():
-                held_logits[out] = fold(torch.as_tensor(features[out], dtype=torch.float32)).numpy()
-            scored |= out
-        if scored.any():
-            model.temperature.fill_(fit_temperature(held_logits[scored], labels[scored]))
-    return model, losses
+    if flight_index is None or len(flights) < 3:
+        return model, losses, None
+    summaries = np.stack([flight_summary(model, features[flight_index == f]) for f in flights])
+    flight_labels = np.array([labels[flight_index == f][0] for f in flights])
+    reference = fit_novelty(summaries, flight_labels, classes)
+    model.novelty_centroids.copy_(torch.as_tensor(reference.centroids))
+    model.novelty_precision.copy_(torch.as_tensor(reference.precision))
+    held = _held_out(features, labels, flight_index, flights, summaries, flight_labels, classes, params)
+    if not held.scored.any():
+        return model, losses, None
+    model.temperature.fill_(fit_temperature(held.frame_logits[held.scored], labels[held.scored]))
+    frame_p = torch.softmax(torch.as_tensor(held.frame_logits) / float(model.temperature), dim=1).numpy()
+    kept = sorted(held.novelty)
+    scores = np.stack([flight_scores(frame_p[flight_index == flights[k]]) for k in kept])
+    truth = flight_labels[kept]
+    model.flight_temperature.fill_(fit_temperature(scores, truth, FLIGHT_TEMPERATURES))
+    model.novelty_threshold.fill_(max(held.novelty.values()))
+    shares = [flight_shares(s, float(model.flight_temperature)) for s in scores]
+    frame_conf = frame_p[held.scored].max(axis=1)
+    frame_hit = frame_p[held.scored].argmax(axis=1) == labels[held.scored]
+    flight_hit = np.array([int(np.argmax(s)) == t for s, t in zip(shares, truth, strict=True)])
+    calibration = ClassifierCalibration(
+        flights=len(kept), frame_temperature=round(float(model.temperature), 4),
+        flight_temperature=round(float(model.flight_temperature), 4),
+        frame_ece=round(calibration_error(frame_conf, frame_hit), 4),
+        flight_ece=round(calibration_error(np.array([s.max() for s in shares]), flight_hit), 4),
+        flight_accuracy=round(float(flight_hit.mean()), 4),
+        novelty_threshold=round(float(model.novelty_threshold), 4))
+    return model, losses, calibration
+
+
+def _held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray, flights: np.ndarray,
+              summaries: np.ndarray, flight_labels: np.ndarray, classes: int, params: ClassifierParams) -> HeldOut:
+    logits, scored = np.zeros((len(labels), classes)), np.zeros(len(labels), bool)
+    distances = {}
+    for k, f in enumerate(flights):
+        out = flight_index == f
+        if len(set(labels[~out].tolist())) < 2:
+            continue  # the others hold one type only: nothing to score this flight with
+        fold, _ = _fit(features[~out], labels[~out], classes, params)
+        with torch.no_grad():
+            logits[out] = fold(torch.as_tensor(features[out], dtype=torch.float32)).numpy()
+        scored |= out
+        others = np.arange(len(flights)) != k
+        reference = fit_novelty(summaries[others], flight_labels[others], classes)
+        distances[k] = novelty(summaries[k], reference.centroids, reference.precision)
+    return HeldOut(logits, scored, distances)
 
 
 def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams
@@ -236,17 +348,33 @@ def frame_probabilities(model: TypeClassifier, features: np.ndarray) -> np.ndarr
 
 @dataclass(frozen=True)
 class FlightClass:
-    index: int  # into the class names
-    confidence: float
+    index: int  # into the class names: the most likely type
+    confidence: float  # its tempered share
+    novelty: float  # distance to the nearest type's training flights (`novelty`)
+    unknown: bool  # farther than any held-out training flight was: no type is claimed
 
 
-def flight_class(probabilities: np.ndarray) -> FlightClass:
-    """The class with the largest mean log-probability over the flight's frames."""
-    score = np.log(np.maximum(probabilities, 1e-6)).mean(axis=0)
-    share = np.exp(score - score.max())
-    share /= share.sum()
-    best = int(np.argmax(score))
-    return FlightClass(best, round(float(share[best]), 4))
+def flight_scores(probabilities: np.ndarray) -> np.ndarray:
+    """(classes,) mean log-probability of each class over a flight's frames."""
+    return np.log(np.maximum(probabilities, 1e-6)).mean(axis=0)
+
+
+def flight_shares(scores: np.ndarray, temperature: float) -> np.ndarray:
+    share = np.exp((scores - scores.max()) / temperature)
+    return share / share.sum()
+
+
+def flight_class(model: TypeClassifier, features: np.ndarray) -> tuple[np.ndarray, FlightClass]:
+    """Per-frame probabilities and the flight's class: the largest mean log-probability over its
+    frames, unless the flight is novel."""
+    probabilities = frame_probabilities(model, features)
+    scores = flight_scores(probabilities)
+    share = flight_shares(scores, float(model.flight_temperature))
+    best = int(np.argmax(scores))
+    distance = novelty(flight_summary(model, features), model.novelty_centroids.numpy(),
+                       model.novelty_precision.numpy())
+    return probabilities, FlightClass(best, round(float(share[best]), 4), round(distance, 4),
+                                      bool(distance > float(model.novelty_threshold)))
 
 
 @dataclass(frozen=True)
@@ -268,8 +396,8 @@ def classify_flights(model: TypeClassifier, batch: SampleBatch, flights: dict[st
                      params: ClassifierParams) -> dict[str, FlightTypes]:
     out = {}
     for name, rows in flights.items():
-        probabilities = frame_probabilities(model, flight_features(batch, rows, prior_m, params))
-        out[name] = FlightTypes(probabilities, flight_class(probabilities))
+        probabilities, flight = flight_class(model, flight_features(batch, rows, prior_m, params))
+        out[name] = FlightTypes(probabilities, flight)
     return out
 
 

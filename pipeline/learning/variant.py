@@ -8,11 +8,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import mapping
-from pipeline.config import ClassifierParams
+from pipeline.config import AssociationParams, ClassifierParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import FormatError
 from pipeline.learning.association import CandidateScorer
-from pipeline.learning.classify import FlightTypes, TypeClassifier, classify_flights
+from pipeline.learning.classify import UNKNOWN, FlightTypes, TypeClassifier, classify_flights
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
 from pipeline.records import ModelRecord
@@ -33,17 +33,22 @@ def classifier_params(record: ModelRecord) -> ClassifierParams:
     return mapping.build(ClassifierParams, record.classifier, f"variant {record.variant}: classifier", FormatError)
 
 
+def association_params(record: ModelRecord) -> AssociationParams:
+    return mapping.build(AssociationParams, record.association, f"variant {record.variant}: association",
+                         FormatError)
+
+
 @dataclass(frozen=True)
 class TypedFlight:
     """A flight's predicted drone type."""
 
     classes: list[str]
     result: FlightTypes
-    class_id: int  # the predicted type as the class id the recordings use (-1: not in the map)
+    class_id: int  # the predicted type as the class id the recordings use (-1: unknown, or not in the map)
 
     @property
     def drone_type(self) -> str:
-        return self.classes[self.result.flight.index]
+        return UNKNOWN if self.result.flight.unknown else self.classes[self.result.flight.index]
 
     def frame_types(self) -> list[str]:
         return [self.classes[k] for k in self.result.frame_probabilities.argmax(axis=1)]
@@ -61,5 +66,6 @@ def classify(classifier: TrainedVariant, batch: SampleBatch, sequences: dict[str
     params = classifier_params(classifier.record)
     ids = classifier.record.class_ids or {}
     results = classify_flights(classifier.model, batch, sequences, classifier_prior(classifier.record), params)
-    return {name: TypedFlight(params.classes, r, int(ids.get(params.classes[r.flight.index], -1)))
+    return {name: TypedFlight(params.classes, r, -1 if r.flight.unknown else int(ids.get(params.classes[r.flight.index],
+                                                                                            -1)))
             for name, r in results.items()}

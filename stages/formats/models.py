@@ -22,7 +22,7 @@ from pipeline.learning.classify import TypeClassifier
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
 from pipeline.learning.variant import TrainedVariant
-from pipeline.records import EpochRecord, ModelRecord
+from pipeline.records import ClassifierCalibration, EpochRecord, ModelRecord
 from pipeline.schema import MODEL_CONFIG, MODEL_CURVE, MODEL_CURVE_PLOT, MODEL_WEIGHTS
 from stages.formats.atomic import TMP_PREFIX, atomic_path, sha256_file
 
@@ -36,8 +36,8 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer, variant: Variant,
                manifest_sha256: str, curve: list[EpochRecord], best_epoch: int, curve_png: bytes, model_dir: Path,
-               prior_m: list[float] | None = None, class_ids: dict[str, int] | None = None, world_size: int = 1
-               ) -> dict[str, str]:
+               prior_m: list[float] | None = None, class_ids: dict[str, int] | None = None,
+               calibration: ClassifierCalibration | None = None, world_size: int = 1) -> dict[str, str]:
     """Weights, config, curve and its plot, replacing `model_dir` whole: a killed run never
     pairs new weights with an old config. Returns the sha256 of weights and config."""
     from safetensors.torch import save_file
@@ -47,7 +47,8 @@ def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer
                          temporal=mapping.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
                          classifier=mapping.plain(variant.classifier) if variant.classifier else None,
                          association=mapping.plain(variant.association) if variant.association else None,
-                         class_ids=class_ids, world_size=world_size)
+                         class_ids=class_ids, calibration=mapping.plain(calibration) if calibration else None,
+                         world_size=world_size)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
         tmp.mkdir()
