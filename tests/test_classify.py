@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from pipeline.config import ClassifierParams
 from pipeline.learning.classify import (
@@ -130,3 +131,18 @@ def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate
     assert calibration.flight_ece < 0.2
     shares = [flight_class(model, f)[1].confidence for f in features]
     assert np.mean(shares) < 0.97
+
+
+def test_frames_the_lidar_saw_count_only_points_on_the_drone_where_the_truth_is():
+    from pipeline.evaluation.classification import frames_lidar_saw
+    from tests.test_association import clutter_world
+
+    batch = clutter_world(12, 0)
+    rows = np.arange(12)
+    assert frames_lidar_saw(batch, rows) == 0  # radar and cluster centroids are not LiDAR points
+    for i, offset_m in ((3, 0.5), (7, 1.4), (9, 2.0), (10, 0.0)):
+        batch.lidar[i, 0] = batch.target[i] + torch.tensor([offset_m, 0.0, 0.0])
+        batch.lidar_mask[i, 0] = True
+    batch.gt_valid[10] = False  # on the drone, but no truth to say so
+    assert frames_lidar_saw(batch, rows) == 2
+    assert frames_lidar_saw(batch, rows, within_m=2.5) == 3
