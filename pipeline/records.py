@@ -401,10 +401,13 @@ class ClassifierCalibration(Record):
     flights: int  # training flights that could be held out
     frame_temperature: float
     flight_temperature: float
-    frame_ece: float  # expected calibration error of the frames' confidence (10 bins)
-    flight_ece: float  # of the flights' confidence
+    frame_ece: float  # expected calibration error of the frames' confidence (10 bins), tempered
+    frame_ece_untempered: float  # ... with temperature 1
+    flight_ece: float  # of the flights' confidence, both temperatures applied
+    flight_ece_untempered: float  # ... with neither
     flight_accuracy: float  # held-out flight accuracy (the novelty check aside)
-    novelty_threshold: float  # the largest held-out flight's distance: beyond it a flight is unknown
+    novelty_flights: int  # held-out flights whose novelty could be measured (two more of their type)
+    novelty_threshold: float | None  # the largest of those distances: beyond it a flight is unknown (None: never)
 
 
 @dataclass(frozen=True)
@@ -420,7 +423,7 @@ class ModelRecord(Record):
     classifier: dict[str, Any] | None = None  # the drone-type classifier's config (ClassifierParams)
     association: dict[str, Any] | None = None  # the learned association's config (AssociationParams)
     class_ids: dict[str, int] | None = None  # classifier: drone type -> the class id the recordings use
-    calibration: dict[str, Any] | None = None  # classifier: its held-out calibration (ClassifierCalibration)
+    calibration: ClassifierCalibration | None = None  # classifier: its held-out calibration
     prior_m: list[float] | None = None  # the training flights' mean position (a temporal model starts there)
     world_size: int = 1  # training processes: each step's effective batch is world_size x train.batch_size
 
@@ -570,7 +573,8 @@ class ClassificationScores(Record):
     flights_lidar_saw: int  # test flights with at least one such frame
     accuracy_where_lidar_saw: float | None
     accuracy_where_lidar_saw_ci95: list[float] | None
-    heldout_calibration: dict[str, Any] | None  # ClassifierCalibration on the training flights, held out
+    heldout_calibration: ClassifierCalibration | None  # on the training flights, each held out
+    named_as_training: int  # scored flights whose name a training flight's pattern matches (see the report)
     frame_accuracy: float
     frame_accuracy_ci95: list[float]  # bootstrap over whole flights
     frames: int

@@ -1,8 +1,8 @@
 """How much of the drone-type classifier's error is its track and how much the sensors'.
 
 On the classifier's training flights only (never its test flights), each flight held out in
-turn (a model trained on the others, as `train` does for calibration), the flight accuracy of
-the same features and model along three tracks:
+turn (a model trained on the others, the loop `train` runs for calibration), the flight
+accuracy of the same features and model along two tracks:
 - `classical`: the classical smoother's track, as `train`, `score` and `predict` use;
 - `truth`: the ground truth (interpolated over its gaps): what a perfect tracker would give;
 and the flights on which no LiDAR point came within 1.5 m of the truth in any frame, where no
@@ -28,36 +28,32 @@ from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of, truth_mean
 from pipeline.evaluation.classification import frames_lidar_saw
 from pipeline.learning.classify import (
-    flight_class,
     flight_drones,
     flight_features,
     frame_features,
+    held_out,
     matching_flights,
-    train_classifier,
 )
-from pipeline.tracking.postprocess import track_velocity
+from pipeline.tracking.postprocess import fill_gaps, track_velocity
 from stages.formats.shards import load_all, load_split
 
 
 def truth_track(batch: SampleBatch, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The ground truth at every frame (held / interpolated over frames without it)."""
-    valid = batch.gt_valid.numpy()[rows]
-    truth = batch.target.numpy()[rows].astype(np.float64)
-    k = np.arange(len(rows))
-    position = np.stack([np.interp(k, k[valid], truth[valid, a]) for a in range(3)], axis=1)
-    return position, track_velocity(batch.stamp_ns[rows], position, causal=False)
+    """The ground truth at every frame (interpolated in time over frames without it)."""
+    stamps = batch.stamp_ns[rows]
+    position = fill_gaps(stamps, batch.target.numpy()[rows], batch.gt_valid.numpy()[rows])
+    return position, track_velocity(stamps, position, causal=False)
 
 
-def held_out_accuracy(features: dict[str, np.ndarray], labels: dict[str, int], classes: int,
-                      params: ClassifierParams) -> tuple[float, dict[str, bool]]:
-    right = {}
-    for held in features:
-        others = [n for n in features if n != held]
-        x = np.concatenate([features[n] for n in others])
-        y = np.concatenate([np.full(len(features[n]), labels[n]) for n in others])
-        model, _, _ = train_classifier(x, y, classes, params)  # no flight index: one fit, no calibration
-        right[held] = flight_class(model, features[held])[1].index == labels[held]
-    return float(np.mean(list(right.values()))), right
+def held_out_hits(features: dict[str, np.ndarray], labels: dict[str, int], classes: int,
+                  params: ClassifierParams) -> dict[str, bool]:
+    """Flight -> whether the model trained without it gives it its type (the novelty check aside)."""
+    names = list(features)
+    index = np.concatenate([np.full(len(features[n]), k) for k, n in enumerate(names)])
+    held = held_out(np.concatenate([features[n] for n in names]),
+                    np.concatenate([np.full(len(features[n]), labels[n]) for n in names]), index, classes, params)
+    scores = held.flight_scores(1.0)
+    return {names[k]: int(np.argmax(scores[k])) == labels[names[k]] for k in scores}
 
 
 def main() -> None:
@@ -84,14 +80,12 @@ def main() -> None:
         along["truth"][n] = frame_features(batch, r, position, velocity, batch.stamp_ns[r], params)
     unseen = sorted(n for n, r in flights.items() if frames_lidar_saw(batch, r) == 0)
     print(f"{len(flights)} training flights of {params.classes}; each held out in turn")
-    results = {}
     for track, features in along.items():
-        accuracy, right = held_out_accuracy(features, labels, len(params.classes), params)
-        results[track] = right
-        seen = [n for n in flights if n not in unseen]
-        print(f"  along the {track} track: flight accuracy {accuracy:.2f} "
-              f"({sum(right.values())} of {len(right)}); on the {len(seen)} flights the LiDAR saw: "
-              f"{np.mean([right[n] for n in seen]):.2f}")
+        right = held_out_hits(features, labels, len(params.classes), params)
+        seen = [n for n in right if n not in unseen]
+        on_seen = f"{np.mean([right[n] for n in seen]):.2f}" if seen else "-"
+        print(f"  along the {track} track: flight accuracy {np.mean(list(right.values())):.2f} "
+              f"({sum(right.values())} of {len(right)} held out); on the {len(seen)} flights the LiDAR saw: {on_seen}")
     print(f"  flights with no LiDAR point within 1.5 m of the drone in any frame: {len(unseen)} "
           f"({', '.join(unseen) or 'none'})")
 

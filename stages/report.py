@@ -177,13 +177,19 @@ def _classification(summary: ScoreSummary) -> list[str]:
     flights_above = lo > max(c.chance_accuracy, c.majority_flight_share)
     committed = (f"; {len(c.test_flights) - c.unknown_flights} given a type, {c.committed_accuracy:.2f} of them right"
                  if c.committed_accuracy is not None else "")
-    lines = ["## Drone-type classification (held-out flights, every type on both sides)", "",
+    seen_in_training = (f" {c.named_as_training} of them carry a training flight's name: on the classifier's own "
+                        "shards they are not held out; on another draw of the world (`scripts/replicate.sh`) they are "
+                        "new recordings." if c.named_as_training else "")
+    lines = ["## Drone-type classification (" + ("held-out flights, " if not c.named_as_training else "")
+             + "every type on both sides)", "",
              f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} "
-             f"flights. Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson; an unknown flight counts "
-             f"as wrong), the most common test type's share of flights {c.majority_flight_share:.2f}"
+             f"flights.{seen_in_training} Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson; an "
+             f"unknown flight counts as wrong), the most common test type's share of flights "
+             f"{c.majority_flight_share:.2f}"
              + (" (the interval lies above it and chance)" if flights_above else
                 " (**the interval is not above it and chance**)")
-             + f"; {c.unknown_flights} flights unknown (unlike every type's training flights){committed}. Frame "
+             + f"; {c.unknown_flights} {'flight' if c.unknown_flights == 1 else 'flights'} unknown (unlike every "
+             f"type's training flights){committed}. Frame "
              f"accuracy {c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
              f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
              + ("The frame accuracy's interval lies above both." if above else
@@ -195,12 +201,15 @@ def _classification(summary: ScoreSummary) -> list[str]:
                   f"{c.flights_lidar_saw} others the flight accuracy is {c.accuracy_where_lidar_saw:.2f} "
                   f"[{s_lo:.2f}, {s_hi:.2f}].", ""]
     held = c.heldout_calibration
+    threshold = (f"unknown beyond novelty {held.novelty_threshold:.2f}, the largest of {held.novelty_flights} "
+                 "held-out flights' distances" if held and held.novelty_threshold is not None
+                 else "no flight could be measured for novelty, so none is unknown")
     lines += [f"Calibration: the flights' confidence has an expected calibration error of {c.flight_ece:.2f} here"
-              + (f"; on the {held['flights']} training flights, each held out, {held['flight_ece']:.2f} (frames "
-                 f"{held['frame_ece']:.2f}; temperatures {held['frame_temperature']:.3g} for frames, "
-                 f"{held['flight_temperature']:.3g} for flights; held-out flight accuracy "
-                 f"{held['flight_accuracy']:.2f}; unknown beyond novelty {held['novelty_threshold']:.2f})"
-                 if held else "") + ".", "",
+              + (f"; on the {held.flights} training flights, each held out, {held.flight_ece:.2f} "
+                 f"({held.flight_ece_untempered:.2f} untempered; frames {held.frame_ece:.2f}, "
+                 f"{held.frame_ece_untempered:.2f} untempered; temperatures {held.frame_temperature:.3g} for frames, "
+                 f"{held.flight_temperature:.3g} for flights; held-out flight accuracy {held.flight_accuracy:.2f}; "
+                 f"{threshold})" if held else "") + ".", "",
               "| flight | type | predicted | confidence | novelty | frames the LiDAR saw it |",
               "|---|---|---|---|---|---|"]
     lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} | {c.novelty[f]:.2f} | "

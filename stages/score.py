@@ -16,7 +16,7 @@ import numpy as np
 from pipeline import mapping
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
-from pipeline.errors import FormatError, InputError
+from pipeline.errors import InputError
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
 from pipeline.evaluation.evaluate import Method, Post
 from pipeline.evaluation.methods import training_prior, trajectory_methods
@@ -24,7 +24,7 @@ from pipeline.evaluation.scoring import WorldTruth, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
-from pipeline.records import ClassificationScores, ClassifierCalibration, ScoreSummary, VariantInfo
+from pipeline.records import ClassificationScores, ScoreSummary, VariantInfo
 from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_FILE, TRAJECTORY_PLOT
 from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
@@ -135,11 +135,9 @@ def _classification(classifier: TrainedVariant, everything: SampleBatch, traject
     scored = classifier_test_flights(everything, flights)
     rows = sequences_of(everything)
     typed_flights = classify(classifier, everything, {**scored, **{s: rows[s] for s in trajectory_flights}})
-    calibration = classifier.record.calibration
     scores = score_classification({n: typed_flights[n].result for n in scored}, flight_drones(everything), flights,
                                   params.bootstrap, {n: frames_lidar_saw(everything, r) for n, r in scored.items()},
-                                  mapping.build(ClassifierCalibration, calibration, "classifier calibration",
-                                                FormatError) if calibration else None)
+                                  classifier.record.calibration, own.train_flights)
     return scores, {s: typed_flights[s].class_id for s in trajectory_flights}
 
 

@@ -96,26 +96,41 @@ def _flights(rng: np.random.Generator, per_class: int, frames: int = 40):
 def test_a_flight_unlike_every_type_is_unknown_and_one_like_a_type_is_that_type():
     """Held out, each training flight lies near its type: the threshold is the largest of those
     distances; a new flight of a type is classified, one 10 spreads off every type is unknown,
-    and a flight with the features training never had (NaN) is not mistaken for novel."""
+    and one missing a feature in every frame (NaN: read as the training mean) is not."""
     rng = np.random.default_rng(5)
     features, labels, index, centres = _flights(rng, per_class=4)
     model, _, calibration = train_classifier(features, labels, 4, ClassifierParams(epochs=15, hidden_size=16), index)
-    assert calibration is not None and calibration.flights == 16
-    assert calibration.flight_accuracy == 1.0 and 0 < calibration.novelty_threshold < 10
+    assert calibration is not None and calibration.flights == 16 and calibration.novelty_flights == 16
+    assert calibration.flight_accuracy == 1.0
+    assert calibration.novelty_threshold is not None and 0 < calibration.novelty_threshold < 10
     for c in range(4):
         new = centres[c] + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
         _, flight = flight_class(model, new)
-        assert (flight.index, flight.unknown) == (c, False)
-        assert flight.confidence > 0.9
+        assert (flight.index, flight.unknown, flight.confidence > 0.9) == (c, False, True)
+        new[:, 0] = np.nan
+        assert not flight_class(model, new)[1].unknown
     far = centres[1] + 10 * 3.0 + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
     _, flight = flight_class(model, far)
-    assert flight.unknown and flight.novelty > calibration.novelty_threshold
+    assert flight.unknown and flight.novelty > 10
+
+
+def test_with_too_few_flights_of_a_type_nothing_is_measured_for_novelty_and_nothing_is_unknown():
+    """Two flights of one type and one of another: no held-out flight keeps two more of its type,
+    so no distance is measured and no threshold set (one measured against another type's centroid
+    would set a meaningless one)."""
+    rng = np.random.default_rng(6)
+    features, labels, index, centres = _flights(rng, per_class=2)
+    keep = np.isin(index, [0, 4, 1])  # type 0 twice, type 1 once
+    model, _, calibration = train_classifier(features[keep], labels[keep], 4, ClassifierParams(epochs=5), index[keep])
+    assert calibration is not None and calibration.novelty_flights == 0 and calibration.novelty_threshold is None
+    assert not flight_class(model, centres[1] + 10 * 3.0 + np.zeros((40, len(FEATURE_NAMES))))[1].unknown
 
 
 def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate():
     """Two types whose flights overlap: the frames of one flight agree with each other, so the
-    untempered flight share would be ~1; held out, about one flight in five is wrong, and the
-    tempered confidence of the flights is near their held-out hit rate."""
+    untempered flight share is near 1 for flights that are often wrong; held out, about one
+    flight in four is wrong, and tempering brings the flights' calibration error down (the
+    temperature minimises the held-out cross-entropy, so a lower calibration error is a check)."""
     rng = np.random.default_rng(2)
     centres = np.zeros((2, len(FEATURE_NAMES)))
     centres[1, 0] = 1.0
@@ -125,12 +140,10 @@ def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate
         features.append(look + rng.normal(0, 0.1, (30, len(FEATURE_NAMES))))
         labels.append(np.full(30, f % 2))
         index.append(np.full(30, f))
-    model, _, calibration = train_classifier(np.concatenate(features), np.concatenate(labels), 2,
-                                             ClassifierParams(epochs=15, hidden_size=16), np.concatenate(index))
-    assert calibration is not None and calibration.flight_accuracy < 1.0
-    assert calibration.flight_ece < 0.2
-    shares = [flight_class(model, f)[1].confidence for f in features]
-    assert np.mean(shares) < 0.97
+    _, _, calibration = train_classifier(np.concatenate(features), np.concatenate(labels), 2,
+                                         ClassifierParams(epochs=15, hidden_size=16), np.concatenate(index))
+    assert calibration is not None and 0.5 < calibration.flight_accuracy < 1.0
+    assert calibration.flight_ece < calibration.flight_ece_untempered - 0.05
 
 
 def test_frames_the_lidar_saw_count_only_points_on_the_drone_where_the_truth_is():

@@ -212,10 +212,10 @@ def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_cla
     rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert [r[:2] for r in rows[1:]] == [["val-seq0001", "1706255621.650227"], ["val-seq0001", "1706255621.750227"]]
     classes = {r[3] for r in rows[1:]}
-    # a predicted type, or -1 where the classifier found the flight unlike its training flights
-    predicted = summary.flights["val-seq0001"].drone_type
-    assert len(classes) == 1 and int(classes.pop()) == (-1 if predicted == UNKNOWN else
-                                                        DEFAULT_CLASS_IDS[str(predicted)])
+    # a predicted type, not "no label" (-1): the tiny classifier has one training flight per type, so
+    # no held-out flight can be measured for novelty and nothing is unknown
+    assert summary.flights["val-seq0001"].drone_type != UNKNOWN
+    assert len(classes) == 1 and int(classes.pop()) == DEFAULT_CLASS_IDS[str(summary.flights["val-seq0001"].drone_type)]
 
 
 def test_cluster_refuses_to_train_a_filter_without_a_training_split(small_extracted, tmp_path):
@@ -255,7 +255,7 @@ def test_the_classifier_tells_a_large_drone_from_a_small_one_on_held_out_flights
     typed_flights = classify(classifier, batch, flights)
     scores = score_classification({n: typed_flights[n].result for n in flights}, flight_drones(batch), params,
                                   ScoreParams().bootstrap, {n: frames_lidar_saw(batch, r) for n, r in flights.items()},
-                                  None)
+                                  None, params.train_flights)
     print(f"two-type classifier: flights {scores.predicted}, frame accuracy {scores.frame_accuracy} "
           f"{scores.frame_accuracy_ci95}")
     assert scores.frame_accuracy_ci95[0] > scores.chance_accuracy

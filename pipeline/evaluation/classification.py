@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline import mapping
 from pipeline.config import BootstrapParams, ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
@@ -53,10 +52,12 @@ def frames_lidar_saw(batch: SampleBatch, rows: np.ndarray, within_m: float = NEA
 
 def score_classification(results: dict[str, FlightTypes], drones: dict[str, str | None], params: ClassifierParams,
                          bootstrap: BootstrapParams, saw_frames: dict[str, int],
-                         calibration: ClassifierCalibration | None) -> ClassificationScores:
+                         calibration: ClassifierCalibration | None, trained_on: list[str]) -> ClassificationScores:
     """Accuracy per flight and per frame of the classified test flights (`results`, each with its
     drone type in `drones`), intervals, chance, confusion (an unknown flight counts as wrong: its
-    own column), the flights' calibration error, and accuracy where the LiDAR saw the drone."""
+    own column), the flights' calibration error, and accuracy where the LiDAR saw the drone.
+    `trained_on`: the classifier's training flight patterns (a scored flight matching one is
+    counted: on the same shards it is no held-out flight; on another draw it is a new recording)."""
     k = len(params.classes)
     confusion_flights, confusion_frames = np.zeros((k, k + 1), np.int64), np.zeros((k, k), np.int64)
     correct_frames = []
@@ -92,7 +93,8 @@ def score_classification(results: dict[str, FlightTypes], drones: dict[str, str 
         flights_lidar_saw=len(seen),
         accuracy_where_lidar_saw=round(seen_hits / len(seen), 4) if seen else None,
         accuracy_where_lidar_saw_ci95=[round(v, 4) for v in wilson_interval(seen_hits, len(seen))] if seen else None,
-        heldout_calibration=mapping.plain(calibration) if calibration else None,
+        heldout_calibration=calibration,
+        named_as_training=len(matching_flights({n: np.empty(0) for n in results}, drones, trained_on)),
         frame_accuracy=round(float(np.concatenate(correct_frames).mean()), 4),
         frame_accuracy_ci95=[round(v, 4) for v in _flight_bootstrap(correct_frames, bootstrap)],
         frames=frames_total, chance_accuracy=round(1.0 / k, 4),

@@ -149,16 +149,17 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
 
 class TypeClassifier(nn.Module):
     """Standardised frame features -> drone-type logits, divided by a temperature fitted on
-    held-out flights (dividing never changes a frame's or a flight's argmax); with the flights'
-    temperature and the novelty reference (type centroids of flight-mean features, the pooled
-    precision, the largest held-out distance)."""
+    held-out flights (dividing never changes a frame's argmax, and a flight's only where a
+    probability reaches the 1e-6 floor of `flight_scores`); with the flights' temperature and the
+    novelty reference (type centroids of flight-mean features, the pooled covariance, the largest
+    held-out distance)."""
 
     feature_mean: torch.Tensor
     feature_std: torch.Tensor
     temperature: torch.Tensor
     flight_temperature: torch.Tensor
     novelty_centroids: torch.Tensor
-    novelty_precision: torch.Tensor
+    novelty_covariance: torch.Tensor
     novelty_threshold: torch.Tensor
 
     def __init__(self, classes: int, hidden: int) -> None:
@@ -171,12 +172,16 @@ class TypeClassifier(nn.Module):
         self.register_buffer("flight_temperature", torch.ones((), dtype=torch.float64))
         # a type without training flights has NaN centroids (never the nearest); inf: nothing is unknown
         self.register_buffer("novelty_centroids", torch.full((classes, features), float("nan"), dtype=torch.float64))
-        self.register_buffer("novelty_precision", torch.eye(features, dtype=torch.float64))
+        self.register_buffer("novelty_covariance", torch.eye(features, dtype=torch.float64))
         self.register_buffer("novelty_threshold", torch.full((), float("inf"), dtype=torch.float64))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         standard = (features - self.feature_mean) / self.feature_std
         return self.net(torch.nan_to_num(standard, nan=0.0)) / self.temperature  # NaN: the training mean
+
+    def standardised(self, features: np.ndarray) -> np.ndarray:
+        """The features as `forward` standardises them (NaN kept), in float64."""
+        return (features - self.feature_mean.numpy().astype(np.float64)) / self.feature_std.numpy().astype(np.float64)
 
 
 TEMPERATURES = np.exp(np.linspace(np.log(0.5), np.log(200.0), 121))
@@ -205,91 +210,75 @@ def calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = E
 
 
 def flight_summary(model: TypeClassifier, features: np.ndarray) -> np.ndarray:
-    """(F,) a flight's mean standardised features; a feature no frame has is the training mean (0)."""
-    z = (features - model.feature_mean.numpy().astype(np.float64)) / model.feature_std.numpy().astype(np.float64)
+    """(F,) a flight's mean standardised features; NaN for a feature no frame of it has."""
+    z = model.standardised(features)
     known = ~np.isnan(z)
-    return np.where(known.any(axis=0), np.where(known, z, 0.0).sum(axis=0) / np.maximum(known.sum(axis=0), 1), 0.0)
+    return np.where(known.any(axis=0), np.where(known, z, 0.0).sum(axis=0) / np.maximum(known.sum(axis=0), 1),
+                    np.nan)
 
 
 @dataclass(frozen=True)
 class NoveltyReference:
     centroids: np.ndarray  # (classes, F) mean flight summary per type (NaN: no flight of it)
-    precision: np.ndarray  # (F, F) inverse of the pooled within-type covariance (Ledoit-Wolf shrunk)
+    covariance: np.ndarray  # (F, F) pooled within-type covariance (Ledoit-Wolf shrunk)
 
 
 def fit_novelty(summaries: np.ndarray, labels: np.ndarray, classes: int) -> NoveltyReference:
+    """Type centroids and the pooled spread of training flights' summaries; a feature a training
+    flight never had counts as the training mean, as the network reads it."""
     from sklearn.covariance import LedoitWolf  # type: ignore[import-untyped]
 
+    filled = np.nan_to_num(summaries, nan=0.0)
     centroids = np.full((classes, summaries.shape[1]), np.nan)
     for c in np.unique(labels):
-        centroids[c] = summaries[labels == c].mean(axis=0)
-    residuals = summaries - centroids[labels]
-    return NoveltyReference(centroids, LedoitWolf(assume_centered=True).fit(residuals).precision_)
+        centroids[c] = filled[labels == c].mean(axis=0)
+    residuals = filled - centroids[labels]
+    return NoveltyReference(centroids, LedoitWolf(assume_centered=True).fit(residuals).covariance_)
 
 
-def novelty(summary: np.ndarray, centroids: np.ndarray, precision: np.ndarray) -> float:
-    """The Mahalanobis distance of a flight summary to the nearest type's centroid (0 without a
-    reference: a model trained on fewer than three flights)."""
-    d = summary[None, :] - centroids
-    d2 = np.einsum("ci,ij,cj->c", d, precision, d)
-    return float(np.sqrt(np.nanmin(d2))) if np.isfinite(d2).any() else 0.0
+def novelty(summary: np.ndarray, centroids: np.ndarray, covariance: np.ndarray) -> float:
+    """The Mahalanobis distance of a flight summary to the nearest type's centroid, over the
+    features the flight has (a sensor that never saw the drone makes no flight novel: the
+    marginal of the others is used); 0 without a reference (a model trained on too few flights,
+    or on one per type, so no spread) or without a feature. A shrunk covariance that is not zero
+    is positive definite."""
+    types = ~np.isnan(centroids).any(axis=1)
+    known = ~np.isnan(summary)
+    if not types.any() or not known.any() or not np.any(covariance):
+        return 0.0
+    d = (summary[None, known] - centroids[types][:, known]).T  # (known, types)
+    d2 = (d * np.linalg.solve(covariance[np.ix_(known, known)], d)).sum(axis=0)
+    return float(np.sqrt(max(float(d2.min()), 0.0)))
 
 
 @dataclass(frozen=True)
 class HeldOut:
-    """Each training flight scored by a model trained without it (and its novelty reference)."""
+    """Each training flight scored by a model trained without it, against a novelty reference
+    of the others (both in the fold model's standardisation)."""
 
     frame_logits: np.ndarray  # (N, classes)
     scored: np.ndarray  # (N,) bool: the frame's flight could be held out
-    novelty: dict[int, float]  # flight index -> its distance to the others' reference
+    novelty: dict[int, float]  # flight (index into `flights`) -> distance to the others' reference
+    flights: np.ndarray  # the flight indices, in order
+    flight_labels: np.ndarray  # (flights,) each flight's type
+    frame_flight: np.ndarray  # (N,) each frame's flight index
+
+    def flight_scores(self, temperature: float) -> dict[int, np.ndarray]:
+        """Held-out flight (index into `flights`) -> its mean log-probabilities, its frames'
+        softmax tempered by `temperature`."""
+        p = torch.softmax(torch.as_tensor(self.frame_logits) / temperature, dim=1).numpy()
+        rows = {k: self.frame_flight == f for k, f in enumerate(self.flights)}
+        return {k: flight_scores(p[r]) for k, r in rows.items() if self.scored[r].all()}
 
 
-def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
-                     flight_index: np.ndarray | None = None
-                     ) -> tuple[TypeClassifier, list[float], ClassifierCalibration | None]:
-    """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU).
-
-    With `flight_index` (each frame's flight) and three flights or more, each flight's frames are
-    scored by a model trained without it, and from those held-out scores: the frames' temperature
-    that makes their probabilities honest (frames of one flight share its range and look, so a
-    model fitted on them is sure of itself far beyond what it knows about a new flight), then the
-    flights' temperature, the novelty threshold (the largest held-out distance) and the
-    calibration errors that remain."""
-    model, losses = _fit(features, labels, classes, params)
-    flights = np.unique(flight_index) if flight_index is not None else np.empty(0)
-    if flight_index is None or len(flights) < 3:
-        return model, losses, None
-    summaries = np.stack([flight_summary(model, features[flight_index == f]) for f in flights])
+def held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray, classes: int,
+             params: ClassifierParams) -> HeldOut:
+    """Every flight's frames scored by a model trained on the other flights (skipped where the
+    others hold one type only). Its novelty is measured only where at least two other flights
+    of its type remain, so the reference has the type's centroid and some spread of it; a
+    held-out flight of a type seen once would be measured against another type."""
+    flights = np.unique(flight_index)
     flight_labels = np.array([labels[flight_index == f][0] for f in flights])
-    reference = fit_novelty(summaries, flight_labels, classes)
-    model.novelty_centroids.copy_(torch.as_tensor(reference.centroids))
-    model.novelty_precision.copy_(torch.as_tensor(reference.precision))
-    held = _held_out(features, labels, flight_index, flights, summaries, flight_labels, classes, params)
-    if not held.scored.any():
-        return model, losses, None
-    model.temperature.fill_(fit_temperature(held.frame_logits[held.scored], labels[held.scored]))
-    frame_p = torch.softmax(torch.as_tensor(held.frame_logits) / float(model.temperature), dim=1).numpy()
-    kept = sorted(held.novelty)
-    scores = np.stack([flight_scores(frame_p[flight_index == flights[k]]) for k in kept])
-    truth = flight_labels[kept]
-    model.flight_temperature.fill_(fit_temperature(scores, truth, FLIGHT_TEMPERATURES))
-    model.novelty_threshold.fill_(max(held.novelty.values()))
-    shares = [flight_shares(s, float(model.flight_temperature)) for s in scores]
-    frame_conf = frame_p[held.scored].max(axis=1)
-    frame_hit = frame_p[held.scored].argmax(axis=1) == labels[held.scored]
-    flight_hit = np.array([int(np.argmax(s)) == t for s, t in zip(shares, truth, strict=True)])
-    calibration = ClassifierCalibration(
-        flights=len(kept), frame_temperature=round(float(model.temperature), 4),
-        flight_temperature=round(float(model.flight_temperature), 4),
-        frame_ece=round(calibration_error(frame_conf, frame_hit), 4),
-        flight_ece=round(calibration_error(np.array([s.max() for s in shares]), flight_hit), 4),
-        flight_accuracy=round(float(flight_hit.mean()), 4),
-        novelty_threshold=round(float(model.novelty_threshold), 4))
-    return model, losses, calibration
-
-
-def _held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray, flights: np.ndarray,
-              summaries: np.ndarray, flight_labels: np.ndarray, classes: int, params: ClassifierParams) -> HeldOut:
     logits, scored = np.zeros((len(labels), classes)), np.zeros(len(labels), bool)
     distances = {}
     for k, f in enumerate(flights):
@@ -301,9 +290,68 @@ def _held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray
             logits[out] = fold(torch.as_tensor(features[out], dtype=torch.float32)).numpy()
         scored |= out
         others = np.arange(len(flights)) != k
+        if (flight_labels[others] == flight_labels[k]).sum() < 2:
+            continue
+        summaries = np.stack([flight_summary(fold, features[flight_index == g]) for g in flights])
         reference = fit_novelty(summaries[others], flight_labels[others], classes)
-        distances[k] = novelty(summaries[k], reference.centroids, reference.precision)
-    return HeldOut(logits, scored, distances)
+        if not np.any(reference.covariance):
+            continue  # no spread among the others: no distance means anything
+        distances[k] = novelty(summaries[k], reference.centroids, reference.covariance)
+    return HeldOut(logits, scored, distances, flights, flight_labels, flight_index)
+
+
+def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
+                     flight_index: np.ndarray | None = None
+                     ) -> tuple[TypeClassifier, list[float], ClassifierCalibration | None]:
+    """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU).
+
+    With `flight_index` (each frame's flight) and three flights or more, each flight's frames are
+    scored by a model trained without it (one more fit per flight), and from those held-out
+    scores: the frames' temperature that makes their probabilities honest (frames of one flight
+    share its range and look, so a model fitted on them is sure of itself far beyond what it
+    knows about a new flight), then the flights' temperature, the novelty threshold (the largest
+    held-out distance; none, so nothing is unknown, where no flight could be measured) and the
+    calibration errors that remain."""
+    model, losses = _fit(features, labels, classes, params)
+    flights = np.unique(flight_index) if flight_index is not None else np.empty(0)
+    if flight_index is None or len(flights) < 3:
+        return model, losses, None
+    summaries = np.stack([flight_summary(model, features[flight_index == f]) for f in flights])
+    flight_labels = np.array([labels[flight_index == f][0] for f in flights])
+    reference = fit_novelty(summaries, flight_labels, classes)
+    model.novelty_centroids.copy_(torch.as_tensor(reference.centroids))
+    model.novelty_covariance.copy_(torch.as_tensor(reference.covariance))
+    held = held_out(features, labels, flight_index, classes, params)
+    if not held.scored.any():
+        return model, losses, None
+    model.temperature.fill_(fit_temperature(held.frame_logits[held.scored], labels[held.scored]))
+    raw = held.flight_scores(1.0)
+    tempered = held.flight_scores(float(model.temperature))
+    kept = sorted(tempered)
+    truth = flight_labels[kept]
+    model.flight_temperature.fill_(fit_temperature(np.stack([tempered[k] for k in kept]), truth,
+                                                   FLIGHT_TEMPERATURES))
+    if held.novelty:
+        model.novelty_threshold.fill_(max(held.novelty.values()))
+
+    def flight_ece(scores: dict[int, np.ndarray], temperature: float) -> float:
+        shares = [flight_shares(scores[k], temperature) for k in kept]
+        hit = np.array([int(np.argmax(s)) == t for s, t in zip(shares, truth, strict=True)])
+        return round(calibration_error(np.array([s.max() for s in shares]), hit), 4)
+
+    def frame_ece(temperature: float) -> float:
+        p = torch.softmax(torch.as_tensor(held.frame_logits[held.scored]) / temperature, dim=1).numpy()
+        return round(calibration_error(p.max(axis=1), p.argmax(axis=1) == labels[held.scored]), 4)
+
+    hits = [int(np.argmax(tempered[k])) == t for k, t in zip(kept, truth, strict=True)]
+    calibration = ClassifierCalibration(
+        flights=len(kept), frame_temperature=round(float(model.temperature), 4),
+        flight_temperature=round(float(model.flight_temperature), 4),
+        frame_ece=frame_ece(float(model.temperature)), frame_ece_untempered=frame_ece(1.0),
+        flight_ece=flight_ece(tempered, float(model.flight_temperature)), flight_ece_untempered=flight_ece(raw, 1.0),
+        flight_accuracy=round(float(np.mean(hits)), 4), novelty_flights=len(held.novelty),
+        novelty_threshold=round(float(model.novelty_threshold), 4) if held.novelty else None)
+    return model, losses, calibration
 
 
 def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams
@@ -372,7 +420,7 @@ def flight_class(model: TypeClassifier, features: np.ndarray) -> tuple[np.ndarra
     share = flight_shares(scores, float(model.flight_temperature))
     best = int(np.argmax(scores))
     distance = novelty(flight_summary(model, features), model.novelty_centroids.numpy(),
-                       model.novelty_precision.numpy())
+                       model.novelty_covariance.numpy())
     return probabilities, FlightClass(best, round(float(share[best]), 4), round(distance, 4),
                                       bool(distance > float(model.novelty_threshold)))
 

@@ -47,7 +47,7 @@ def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer
                          temporal=mapping.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
                          classifier=mapping.plain(variant.classifier) if variant.classifier else None,
                          association=mapping.plain(variant.association) if variant.association else None,
-                         class_ids=class_ids, calibration=mapping.plain(calibration) if calibration else None,
+                         class_ids=class_ids, calibration=calibration,
                          world_size=world_size)
     text = record.to_json()
     with atomic_path(model_dir) as tmp:
