@@ -345,6 +345,7 @@ class ClassifierParams:
     # (docs/EVALUATION.md)
     window_frames: int = 100
     mid360_min_hits: int = 3  # fewer Mid-360 hits never reach the shards; `train` sets it from theirs
+    rig_min_hits: int = 8  # a frame measures the Mid-360 beam spacing with this many hits on the drone
     hidden_size: int = 32
     epochs: int = 60
     batch_size: int = 128

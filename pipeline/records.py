@@ -408,6 +408,9 @@ class ClassifierCalibration(Record):
     flight_accuracy: float  # held-out flight accuracy (the novelty check aside)
     novelty_flights: int  # held-out flights whose novelty could be measured (two more of their type)
     novelty_threshold: float | None  # the largest of those distances: beyond it a flight is unknown (None: never)
+    rig_flights: int = 0  # training flights whose Mid-360 beam spacing could be measured (pipeline.learning.rig)
+    rig_spacing_rad: float | None = None  # their median spacing
+    rig_between_sd: float | None = None  # their log spacing's spread beyond each flight's own error (None: no check)
 
 
 @dataclass(frozen=True)
@@ -564,6 +567,8 @@ class ClassificationScores(Record):
     confidence: dict[str, float]  # the most likely type's tempered share (also for an unknown flight)
     novelty: dict[str, float]  # distance to the nearest type's training flights
     frames_lidar_saw: dict[str, int]  # frames with a LiDAR point within 1.5 m of the truth (a diagnostic)
+    beam_spacing_ratio: dict[str, float | None]  # Mid-360 beam spacing over the training rig's
+    other_rig: list[str]  # flights unknown because that ratio lies outside the training flights'
     flight_accuracy: float  # an unknown flight counts as wrong
     flight_accuracy_ci95: list[float]  # Wilson interval over the flights
     majority_flight_share: float  # the test flights' most common type's share

@@ -29,7 +29,7 @@ from pipeline.dataset import SampleBatch, sequences_of, truth_mean
 from pipeline.evaluation.classification import frames_lidar_saw
 from pipeline.learning.classify import (
     flight_drones,
-    flight_features,
+    flight_evidence,
     frame_features,
     held_out,
     matching_flights,
@@ -73,7 +73,7 @@ def main() -> None:
     flights = {n: r for n, r in matching_flights(sequences_of(batch), drones, params.train_flights).items()
                if drones[n] in params.classes}
     labels = {n: params.classes.index(str(drones[n])) for n in flights}
-    along = {"classical": {n: flight_features(batch, r, prior, params) for n, r in flights.items()},
+    along = {"classical": {n: flight_evidence(batch, r, prior, params).features for n, r in flights.items()},
              "truth": {}}
     for n, r in flights.items():
         position, velocity = truth_track(batch, r)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pipeline.evaluation.tables import ReportTables
+from pipeline.learning.rig import Z as RIG_Z
 from pipeline.records import MethodKind, MethodResult, ScoreSummary, TrajectoryFigures
 
 
@@ -203,16 +204,24 @@ def _classification(summary: ScoreSummary) -> list[str]:
     held = c.heldout_calibration
     threshold = (f"unknown beyond novelty {held.novelty_threshold:.2f}, the largest of {held.novelty_flights} "
                  "held-out flights' distances" if held and held.novelty_threshold is not None
-                 else "no flight could be measured for novelty, so none is unknown")
+                 else "no flight could be measured for novelty")
+    if held and held.rig_spacing_rad is not None:
+        threshold += (f"; the training rig's Mid-360 beam spacing {held.rig_spacing_rad * 1e3:.1f} mrad over "
+                      f"{held.rig_flights} flights, another rig's beyond {RIG_Z:g} standard errors")
     lines += [f"Calibration: the flights' confidence has an expected calibration error of {c.flight_ece:.2f} here"
               + (f"; on the {held.flights} training flights, each held out, {held.flight_ece:.2f} "
                  f"({held.flight_ece_untempered:.2f} untempered; frames {held.frame_ece:.2f}, "
                  f"{held.frame_ece_untempered:.2f} untempered; temperatures {held.frame_temperature:.3g} for frames, "
                  f"{held.flight_temperature:.3g} for flights; held-out flight accuracy {held.flight_accuracy:.2f}; "
                  f"{threshold})" if held else "") + ".", "",
-              "| flight | type | predicted | confidence | novelty | frames the LiDAR saw it |",
-              "|---|---|---|---|---|---|"]
-    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} | {c.novelty[f]:.2f} | "
+              "| flight | type | predicted | confidence | novelty | beam spacing / training rig's "
+              "| frames the LiDAR saw it |", "|---|---|---|---|---|---|---|"]
+
+    def ratio(f: str) -> str:
+        r = c.beam_spacing_ratio.get(f)
+        return "-" if r is None else f"{r:.2f}" + (" (another rig)" if f in c.other_rig else "")
+
+    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} | {c.novelty[f]:.2f} | {ratio(f)} | "
               f"{c.frames_lidar_saw[f]} |" for f, t in c.test_flights.items()]
     for what, confusion, columns in (("Flights", c.confusion_flights, [*c.classes, "unknown"]),
                                      ("Frames", c.confusion_frames, c.classes)):

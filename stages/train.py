@@ -39,7 +39,7 @@ def _train_classifier(everything: SampleBatch, prior_m: np.ndarray, params: Clas
     """The drone-type classifier on its training flights, from any split, and its held-out calibration."""
     data = training_set(everything, prior_m, params)
     model, losses, calibration = train_classifier(data.features, data.labels, len(params.classes), params,
-                                                  data.flight_index)
+                                                  data.flight_index, data.beam_spacings)
     curve = [EpochRecord(epoch=k + 1, train_loss=round(loss, 6), val_rmse_m=float("nan"))
              for k, loss in enumerate(losses)]
     return TrainingRun(model, curve, len(curve)), calibration

@@ -159,3 +159,66 @@ def test_frames_the_lidar_saw_count_only_points_on_the_drone_where_the_truth_is(
     batch.gt_valid[10] = False  # on the drone, but no truth to say so
     assert frames_lidar_saw(batch, rows) == 2
     assert frames_lidar_saw(batch, rows, within_m=2.5) == 3
+
+
+def _grid_hits(batch, i: int, centre_m: np.ndarray, pitch_rad: float, n: int = 5) -> None:
+    """n x n Mid-360 hits on the drone, `pitch_rad` apart as seen from the rig."""
+    r = float(np.linalg.norm(centre_m))
+    u = centre_m / r
+    e1 = np.cross(u, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    steps = (np.arange(n) - (n - 1) / 2) * pitch_rad
+    a, b = np.meshgrid(steps, steps)
+    directions = u + a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2  # a square grid on the tangent plane
+    points = r * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    batch.lidar[i, : len(points)] = torch.as_tensor(points, dtype=torch.float32)
+    batch.lidar_mask[i] = False
+    batch.lidar_mask[i, : len(points)] = True
+
+
+def test_the_beam_spacing_is_the_pitch_of_the_hits_and_sparse_frames_say_nothing():
+    from pipeline.learning.rig import MIN_FRAMES, beam_spacing
+    from tests.test_association import clutter_world
+
+    n = MIN_FRAMES + 2
+    batch = clutter_world(n, 0)
+    batch.lidar, batch.lidar_mask = torch.zeros(n, 32, 3), torch.zeros(n, 32, dtype=torch.bool)
+    position = batch.target.numpy().astype(np.float64)
+    for i in range(MIN_FRAMES):
+        _grid_hits(batch, i, position[i], 0.012, n=5)
+    _grid_hits(batch, MIN_FRAMES, position[MIN_FRAMES], 0.05, n=2)  # 4 hits: too few to read the beams from
+    rows = np.arange(n)
+    spacing = beam_spacing(batch, rows, position, min_hits=8, near_m=1.5)
+    assert spacing.frames == MIN_FRAMES and np.exp(spacing.log_rad) == pytest.approx(0.012, rel=0.02)
+    assert spacing.standard_error < 0.01  # every frame reads the same pitch
+    short = beam_spacing(batch, rows[1:], position[1:], min_hits=8, near_m=1.5)  # one measuring frame too few
+    assert short.frames == MIN_FRAMES - 1 and np.isnan(short.log_rad)
+
+
+def test_a_flight_from_a_rig_with_twice_the_beams_is_unknown_and_one_from_the_same_rig_is_not():
+    """Training flights' spacing scatters 5 % around 13.7 mrad, each read to 3 %; twice the rows
+    give 1/sqrt(2) of it."""
+    from pipeline.learning.rig import NO_SPACING, BeamSpacing, fit_rig, other_rig
+
+    rng = np.random.default_rng(4)
+    spacings = [BeamSpacing(float(np.log(0.0137) + rng.normal(0, 0.05)), 0.03, 40) for _ in range(12)]
+    spacings[3] = NO_SPACING  # a flight with no near frame measures nothing
+    rig = fit_rig(spacings)
+    assert rig.flights == 11 and 0.0 <= rig.between_sd < 0.1
+
+    def flight(ratio: float, error: float = 0.03) -> BeamSpacing:
+        return BeamSpacing(float(np.log(0.0137 * ratio)), error, 40)
+
+    assert not other_rig(flight(1.08), rig) and not other_rig(flight(0.93), rig)
+    assert other_rig(flight(1 / np.sqrt(2)), rig)
+    assert not other_rig(flight(1 / np.sqrt(2), error=0.2), rig)  # a flight read too loosely to say
+    assert not other_rig(NO_SPACING, rig)
+    assert np.isnan(fit_rig(spacings[:2]).log_spacing)  # two flights: no check
+    features, labels, index, centres = _flights(rng, per_class=3)
+    model, _, calibration = train_classifier(features, labels, 4, ClassifierParams(epochs=5), index, spacings)
+    assert calibration is not None and calibration.rig_flights == 11
+    same = centres[2] + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+    assert not flight_class(model, same, flight(1.02))[1].unknown
+    _, result = flight_class(model, same, flight(0.70))
+    assert result.unknown and result.other_rig and result.beam_spacing_ratio == pytest.approx(0.70, rel=0.1)

@@ -84,6 +84,8 @@ def score_classification(results: dict[str, FlightTypes], drones: dict[str, str 
         confidence={n: r.flight.confidence for n, r in results.items()},
         novelty={n: r.flight.novelty for n, r in results.items()},
         frames_lidar_saw={n: saw_frames.get(n, 0) for n in results},
+        beam_spacing_ratio={n: r.flight.beam_spacing_ratio for n, r in results.items()},
+        other_rig=[n for n, r in results.items() if r.flight.other_rig],
         flight_accuracy=round(flight_hits / len(results), 4),
         flight_accuracy_ci95=[round(v, 4) for v in wilson_interval(flight_hits, len(results))],
         majority_flight_share=round(float(flight_counts.max() / len(results)), 4),

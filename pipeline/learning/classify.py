@@ -26,9 +26,9 @@ flights' softmax are tempered on held-out training flights (each scored by a mod
 without it), and their calibration error there is kept with the model.
 
 A flight whose mean features lie farther from every type's training flights than any held-out
-training flight did (a Mahalanobis distance over the pooled within-type spread) is "unknown":
-another rig's beam density, a track on clutter, anything training never showed, is never given
-a certain type.
+training flight did (a Mahalanobis distance over the pooled within-type spread), or whose
+Mid-360 beam spacing is not the training rig's (`rig`), is "unknown": a track on clutter,
+another rig's beam density, anything training never showed, is never given a type.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ from torch.nn import functional as F
 from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
+from pipeline.learning.rig import NO_SPACING, BeamSpacing, RigReference, beam_spacing, fit_rig, other_rig, spacing_ratio
 from pipeline.records import ClassifierCalibration
 from pipeline.tracking.evidence import candidate_track
 
@@ -161,6 +162,7 @@ class TypeClassifier(nn.Module):
     novelty_centroids: torch.Tensor
     novelty_covariance: torch.Tensor
     novelty_threshold: torch.Tensor
+    rig_reference: torch.Tensor  # log spacing, between-flight sd, standard error
 
     def __init__(self, classes: int, hidden: int) -> None:
         super().__init__()
@@ -174,6 +176,8 @@ class TypeClassifier(nn.Module):
         self.register_buffer("novelty_centroids", torch.full((classes, features), float("nan"), dtype=torch.float64))
         self.register_buffer("novelty_covariance", torch.eye(features, dtype=torch.float64))
         self.register_buffer("novelty_threshold", torch.full((), float("inf"), dtype=torch.float64))
+        # the training rig's Mid-360 beam spacing (`rig.RigReference`): NaN, no check
+        self.register_buffer("rig_reference", torch.full((3,), float("nan"), dtype=torch.float64))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         standard = (features - self.feature_mean) / self.feature_std
@@ -301,7 +305,7 @@ def held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray,
 
 
 def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
-                     flight_index: np.ndarray | None = None
+                     flight_index: np.ndarray | None = None, beam_spacings: list[BeamSpacing] | None = None
                      ) -> tuple[TypeClassifier, list[float], ClassifierCalibration | None]:
     """Class-weighted cross-entropy on frame features, Adam, seeded (deterministic on CPU).
 
@@ -311,8 +315,12 @@ def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, par
     share its range and look, so a model fitted on them is sure of itself far beyond what it
     knows about a new flight), then the flights' temperature, the novelty threshold (the largest
     held-out distance; none, so nothing is unknown, where no flight could be measured) and the
-    calibration errors that remain."""
+    calibration errors that remain. `beam_spacings` (the training flights'): the training rig's
+    beam spacing (`rig.fit_rig`) that a flight from another rig is told by."""
     model, losses = _fit(features, labels, classes, params)
+    rig = fit_rig(beam_spacings or [])
+    model.rig_reference.copy_(torch.tensor([rig.log_spacing, rig.between_sd, rig.standard_error],
+                                           dtype=torch.float64))
     flights = np.unique(flight_index) if flight_index is not None else np.empty(0)
     if flight_index is None or len(flights) < 3:
         return model, losses, None
@@ -350,7 +358,10 @@ def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, par
         frame_ece=frame_ece(float(model.temperature)), frame_ece_untempered=frame_ece(1.0),
         flight_ece=flight_ece(tempered, float(model.flight_temperature)), flight_ece_untempered=flight_ece(raw, 1.0),
         flight_accuracy=round(float(np.mean(hits)), 4), novelty_flights=len(held.novelty),
-        novelty_threshold=round(float(model.novelty_threshold), 4) if held.novelty else None)
+        novelty_threshold=round(float(model.novelty_threshold), 4) if held.novelty else None,
+        rig_flights=rig.flights,
+        rig_spacing_rad=round(float(np.exp(rig.log_spacing)), 6) if np.isfinite(rig.log_spacing) else None,
+        rig_between_sd=round(rig.between_sd, 4) if np.isfinite(rig.between_sd) else None)
     return model, losses, calibration
 
 
@@ -399,7 +410,9 @@ class FlightClass:
     index: int  # into the class names: the most likely type
     confidence: float  # its tempered share
     novelty: float  # distance to the nearest type's training flights (`novelty`)
-    unknown: bool  # farther than any held-out training flight was: no type is claimed
+    beam_spacing_ratio: float | None  # its Mid-360 beam spacing over the training rig's (`rig`)
+    other_rig: bool  # that ratio lies farther out than any training flight's
+    unknown: bool  # novel or from another rig: no type is claimed
 
 
 def flight_scores(probabilities: np.ndarray) -> np.ndarray:
@@ -412,17 +425,23 @@ def flight_shares(scores: np.ndarray, temperature: float) -> np.ndarray:
     return share / share.sum()
 
 
-def flight_class(model: TypeClassifier, features: np.ndarray) -> tuple[np.ndarray, FlightClass]:
+def flight_class(model: TypeClassifier, features: np.ndarray, spacing: BeamSpacing = NO_SPACING
+                 ) -> tuple[np.ndarray, FlightClass]:
     """Per-frame probabilities and the flight's class: the largest mean log-probability over its
-    frames, unless the flight is novel."""
+    frames, unless the flight is novel or its beam spacing is another rig's."""
     probabilities = frame_probabilities(model, features)
     scores = flight_scores(probabilities)
     share = flight_shares(scores, float(model.flight_temperature))
     best = int(np.argmax(scores))
     distance = novelty(flight_summary(model, features), model.novelty_centroids.numpy(),
                        model.novelty_covariance.numpy())
+    log_spacing, between_sd, standard_error = (float(v) for v in model.rig_reference)
+    rig = RigReference(log_spacing, between_sd, standard_error, flights=0)
+    ratio = spacing_ratio(spacing, rig)
+    elsewhere = other_rig(spacing, rig)
     return probabilities, FlightClass(best, round(float(share[best]), 4), round(distance, 4),
-                                      bool(distance > float(model.novelty_threshold)))
+                                      None if ratio is None else round(ratio, 4), elsewhere,
+                                      bool(distance > float(model.novelty_threshold)) or elsewhere)
 
 
 @dataclass(frozen=True)
@@ -433,18 +452,28 @@ class FlightTypes:
     flight: FlightClass
 
 
-def flight_features(batch: SampleBatch, rows: np.ndarray, prior_m: np.ndarray, params: ClassifierParams
-                    ) -> np.ndarray:
-    """Features of one flight's frames, along its classical track (no ground truth used)."""
+@dataclass(frozen=True)
+class FlightEvidence:
+    features: np.ndarray  # (T, len(FEATURE_NAMES))
+    beam_spacing: BeamSpacing
+
+
+def flight_evidence(batch: SampleBatch, rows: np.ndarray, prior_m: np.ndarray, params: ClassifierParams
+                    ) -> FlightEvidence:
+    """Features of one flight's frames and its beam spacing, along its classical track (no
+    ground truth used)."""
     track = candidate_track(batch, rows, prior_m, params.track, causal=False)
-    return frame_features(batch, rows, track.position_m, track.velocity_mps, batch.stamp_ns[rows], params)
+    return FlightEvidence(
+        frame_features(batch, rows, track.position_m, track.velocity_mps, batch.stamp_ns[rows], params),
+        beam_spacing(batch, rows, track.position_m, params.rig_min_hits, NEAR_M))
 
 
 def classify_flights(model: TypeClassifier, batch: SampleBatch, flights: dict[str, np.ndarray], prior_m: np.ndarray,
                      params: ClassifierParams) -> dict[str, FlightTypes]:
     out = {}
     for name, rows in flights.items():
-        probabilities, flight = flight_class(model, flight_features(batch, rows, prior_m, params))
+        evidence = flight_evidence(batch, rows, prior_m, params)
+        probabilities, flight = flight_class(model, evidence.features, evidence.beam_spacing)
         out[name] = FlightTypes(probabilities, flight)
     return out
 
@@ -464,24 +493,27 @@ class TrainingSet:
     labels: np.ndarray  # (N,) index into the classes
     flight_index: np.ndarray  # (N,) index into `flights`
     flights: list[str]
+    beam_spacings: list[BeamSpacing]  # per flight
 
 
 def training_set(batch: SampleBatch, prior_m: np.ndarray, params: ClassifierParams) -> TrainingSet:
     """Frame features and labels of the training flights (those of a listed class)."""
     flights = matching_flights(sequences_of(batch), flight_drones(batch), params.train_flights)
-    xs, ys, used = [], [], []
+    xs, ys, used, spacing = [], [], [], []
     for name, rows in flights.items():
         drone = batch.drone[rows[0]]
         if drone not in params.classes:
             continue
-        xs.append(flight_features(batch, rows, prior_m, params))
+        evidence = flight_evidence(batch, rows, prior_m, params)
+        xs.append(evidence.features)
+        spacing.append(evidence.beam_spacing)
         ys.append(np.full(len(rows), params.classes.index(drone)))
         used.append(name)
     if not xs:
         raise InputError(f"no training flight for the classifier matches {params.train_flights}; check params "
                          "train.variants.<name>.classifier.train_flights")
     index = np.concatenate([np.full(len(x), k) for k, x in enumerate(xs)])
-    return TrainingSet(np.concatenate(xs), np.concatenate(ys), index, used)
+    return TrainingSet(np.concatenate(xs), np.concatenate(ys), index, used, spacing)
 
 
 def flight_drones(batch: SampleBatch) -> dict[str, str | None]:
