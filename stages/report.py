@@ -190,7 +190,8 @@ def _classification(summary: ScoreSummary) -> list[str]:
              + (" (the interval lies above it and chance)" if flights_above else
                 " (**the interval is not above it and chance**)")
              + f"; {c.unknown_flights} {'flight' if c.unknown_flights == 1 else 'flights'} unknown (unlike every "
-             f"type's training flights){committed}. Frame "
+             f"type's training flights, or {len(c.other_rig)} of them with another rig's beam spacing){committed}. "
+             f"Frame "
              f"accuracy {c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
              f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
              + ("The frame accuracy's interval lies above both." if above else
