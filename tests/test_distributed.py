@@ -5,9 +5,6 @@ the stage and command around it. Every process group here is gloo on CPU with tw
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -29,7 +26,8 @@ from stages import train as train_stage
 from stages.cli import app
 from stages.formats.models import load_model
 from stages.formats.shards import shard_rows, write_manifest, write_shards
-from stages.kernels import PORTABLE_KERNELS
+from stages.kernels import cpu_vendor
+from tests.pinned_training import PINNED_ENV, pinned_digests
 
 LIDAR_PAD, RADAR_PAD = 12, 6
 SMALL = FusionConfig(width=32, head_hidden=16, attention="token", uncertainty=True, radar_motion=True, dropout=0.0)
@@ -117,44 +115,30 @@ def test_the_world_comes_from_torchruns_environment():
 # --- training -----------------------------------------------------------------------------------
 
 
-# The stages' portable kernels (stages/kernels.py): under them a CPU's own instruction set does not
-# change the weights (the digests below differ under ATen's AVX2 and AVX-512 kernels on the same
-# machine).
-PINNED_ENV = {**PORTABLE_KERNELS, "OMP_NUM_THREADS": "1"}
+# The stages' portable kernels (stages/kernels.py) fix every instruction-set choice but one that
+# stays with the vendor: MKL's SGEMM gives other last bits on an Intel Xeon and an AMD EPYC under
+# the same settings (stages/kernels.py says what was measured), so the digests are pinned per
+# vendor, each measured on such a CPU. `python tests/pinned_training.py` prints them on this one.
 # sha256 (first 16 hex digits) of the state dicts that one process trains under PINNED_ENV.
 # They were checked against a frozen copy of the loop from before data parallelism (commit 60576bb)
 # at commit 34afadc, which these digests replaced; re-pinned once since, when the radar features
 # gained the Doppler-known channel (a wider first layer: other initial weights), no other change.
-PINNED_WEIGHTS = {"token": "1f54c52145d4bed3", "paper": "d1ae3865de47ae63"}
-_PINNED_RUN = """
-import hashlib, sys
-from dataclasses import replace
-sys.path.insert(0, sys.argv[1])
-from test_distributed import SMALL, tiny_batch
-from pipeline.config import TrainParams
-from pipeline.learning.distributed import ProcessRank
-from pipeline.learning.train import train
-params = TrainParams(epochs=3, batch_size=7, augment_yaw=True, threads=1)
-for config in (SMALL, replace(SMALL, attention="paper", uncertainty=False, dropout=0.1)):
-    for process in (None, ProcessRank()):
-        extra = {} if process is None else {"process": process}
-        run = train(tiny_batch(30), tiny_batch(12, seed=1), config, params, **extra)
-        h = hashlib.sha256()
-        for name, value in sorted(run.model.state_dict().items()):
-            h.update(name.encode())
-            h.update(value.detach().contiguous().numpy().tobytes())
-        print(config.attention, h.hexdigest()[:16], run.best_epoch)
-"""
+PINNED_WEIGHTS = {
+    "GenuineIntel": {"token": "1f54c52145d4bed3", "paper": "d1ae3865de47ae63"},  # Xeon, AVX-512 (2360fe1)
+    "AuthenticAMD": {"token": "e4df34f470d2d458", "paper": "e878a71ed19f4e1c"},  # EPYC, AVX2, no AVX-512
+}
 
 
 def test_one_process_trains_to_the_pinned_weights():
     """One process (no process group, or a group of one) trains bit for bit as before data
     parallelism: the same weights, digest for digest, under portable kernels."""
-    out = subprocess.run([sys.executable, "-c", _PINNED_RUN, str(Path(__file__).parent)], capture_output=True,
-                         text=True, env={**os.environ, **PINNED_ENV}, check=True)
-    runs = [line.split() for line in out.stdout.splitlines()]
+    vendor = cpu_vendor()
+    if vendor not in PINNED_WEIGHTS:
+        pytest.skip(f"no digest measured on a {vendor or 'unknown'} CPU yet: pin the output of "
+                    "`python tests/pinned_training.py` here")
+    runs = pinned_digests(PINNED_ENV)
     assert [(attention, digest) for attention, digest, _ in runs] == [
-        (a, PINNED_WEIGHTS[a]) for a in ("token", "token", "paper", "paper")]
+        (a, PINNED_WEIGHTS[vendor][a]) for a in ("token", "token", "paper", "paper")]
 
 
 @pytest.mark.distributed
