@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +22,17 @@ from pipeline.errors import ConfigError
 from pipeline.recording.rosmsg import Serialization, normalize_msgtype
 from pipeline.records import FlightRecord, SynthManifest
 from pipeline.schema import CLOUD_MODALITIES, GT_BAG_SUFFIX, SYNTH_MANIFEST
-from pipeline.synth.config import MessageTypes, Topics, WorldConfig, preset_config
+from pipeline.synth.config import (
+    DRONE_TYPES,
+    REAL_V1_DYNAMICS,
+    MessageTypes,
+    SceneConfig,
+    Topics,
+    WorldConfig,
+    preset_config,
+)
 from pipeline.synth.messages import serialize_frame
+from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import FlightSim
 from stages.executors import run_tasks
 from stages.formats import challenge
@@ -60,17 +69,13 @@ def world_from_params(params: SynthParams) -> WorldConfig:
 def dynamics_report(params: SynthParams, flights_per_type: int = 5) -> list[str]:
     """Whole synthetic rooftop flights of every type beside MMAUD's real V1 figures (MMAUD.md),
     computed the same way (10 Hz truth, 5-sample moving average, central differences)."""
-    from dataclasses import fields
-
-    from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS
-    from pipeline.synth.stats import whole_flight_statistics
-
     names = [f.name for f in fields(next(iter(REAL_V1_DYNAMICS.values())))]
     lines = [f"Whole rooftop flights ({flights_per_type} per type, seed {params.seed}) beside one real V1 "
              "flight per type (MMAUD.md); speed m/s, acceleration m/s^2, range and height m, hover share:",
              "| type | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for drone in DRONE_TYPES:
-        ours = whole_flight_statistics(drone, params.seed, flights_per_type)
+        ours = whole_flight_statistics(DRONE_TYPES[drone].dynamics, SceneConfig().ground_z_m, params.seed,
+                                       flights_per_type)
         real = REAL_V1_DYNAMICS[drone]
         lines.append(f"| {drone} world | " + " | ".join(f"{getattr(ours, n):.2f}" for n in names) + " |")
         lines.append(f"| {drone} real | " + " | ".join(f"{getattr(real, n):.2f}" for n in names) + " |")

@@ -17,7 +17,7 @@ from pipeline.config import BagFormat, Compression, Preset, SynthParams
 from pipeline.errors import ConfigError
 from pipeline.synth import exactmath as xm
 from pipeline.synth.airframe import directions_to_body, intersect, to_body
-from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, SHORT_DRAWS, FlightConfig, preset_config
+from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, SHORT_DRAWS, FlightConfig, SceneConfig, preset_config
 from pipeline.synth.flight import Pattern
 from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
@@ -264,7 +264,8 @@ def test_whole_flights_have_the_dynamics_of_real_v1_flights(drone):
     """Speed, acceleration, hover share, range and height of whole rooftop flights, computed as
     MMAUD.md computed them on the real V1 ground truth, against that type's real figures; the
     ranges and heights against the span of all five real flights (the pilots flew one pattern)."""
-    ours, real = whole_flight_statistics(drone, seed=0, flights=5), REAL_V1_DYNAMICS[drone]
+    ours = whole_flight_statistics(DRONE_TYPES[drone].dynamics, SceneConfig().ground_z_m, seed=0, flights=5)
+    real = REAL_V1_DYNAMICS[drone]
     assert abs(ours.speed_median_mps - real.speed_median_mps) <= 0.15
     assert abs(ours.speed_p90_mps - real.speed_p90_mps) <= 0.35
     assert abs(ours.speed_max_mps - real.speed_max_mps) <= 1.0

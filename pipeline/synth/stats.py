@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.synth.flight import Dynamics, Pattern, make_plan
+
 HOVER_MPS = 0.3
 
 
@@ -56,18 +58,15 @@ def flight_statistics(stamps_ns: np.ndarray, xyz_m: np.ndarray, ground_z_m: floa
         height_max_m=round(float(height.max()), 3), hover_share=round(float(np.mean(speed < HOVER_MPS)), 3))
 
 
-def whole_flight_statistics(drone: str, seed: int, flights: int = 5, rate_hz: float = 10.0,
-                            noise_m: float = 0.005) -> FlightStatistics:
-    """The median over `flights` whole rooftop flights of a type, sampled as the V1 Leica track
-    was (`rate_hz`, `noise_m` per axis), of each statistic."""
-    from pipeline.synth.config import DRONE_TYPES, SceneConfig
-    from pipeline.synth.flight import Pattern, make_plan
-
-    ground = SceneConfig().ground_z_m
+def whole_flight_statistics(dynamics: Dynamics, ground_z_m: float, seed: int, flights: int = 5,
+                            rate_hz: float = 10.0, noise_m: float = 0.005) -> FlightStatistics:
+    """The median over `flights` whole rooftop flights of a type's `dynamics` above the ground at
+    `ground_z_m`, sampled as the V1 Leica track was (`rate_hz`, `noise_m` per axis), of each statistic."""
+    ground = ground_z_m
     rows = []
     for k in range(flights):
         rng = np.random.default_rng([seed, k, 98])
-        plan = make_plan(Pattern.rooftop, DRONE_TYPES[drone].dynamics, ground, rng, 60.0)
+        plan = make_plan(Pattern.rooftop, dynamics, ground, rng, 60.0)
         t = np.arange(0.0, plan.duration_s, 1.0 / rate_hz)
         xyz = plan.position(t) + rng.normal(0, noise_m, (len(t), 3))
         rows.append(flight_statistics(np.round(t * 1e9).astype(np.int64), xyz, ground))

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from pipeline import mapping
-from pipeline.config import Variant
+from pipeline.config import AssociationParams, ClassifierParams, FusionConfig, TemporalConfig, Variant
 from pipeline.errors import FormatError, InputError
 from pipeline.learning.association import CandidateScorer
 from pipeline.learning.classify import TypeClassifier
@@ -70,8 +70,6 @@ def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifie
     TemporalNet when the record carries a temporal config, a TypeClassifier for a classifier,
     a CandidateScorer for a learned association."""
     from safetensors.torch import load_file
-
-    from pipeline.config import AssociationParams, ClassifierParams, FusionConfig, TemporalConfig
 
     where = str(model_dir / MODEL_CONFIG)
     try:
