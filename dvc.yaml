@@ -15,9 +15,8 @@ stages:
       - stages/cli.py
       - stages/executors.py
       - stages/formats/atomic.py
-      - stages/formats/bags.py
+      - stages/formats/bags
       - stages/formats/challenge.py
-      - stages/formats/chunks.py
       - stages/formats/world_truth.py
       - stages/kernels.py
       - stages/params.py
@@ -46,13 +45,10 @@ stages:
       - stages/executors.py
       - stages/extract.py
       - stages/formats/atomic.py
-      - stages/formats/bags.py
+      - stages/formats/bags
       - stages/formats/challenge.py
-      - stages/formats/chunks.py
       - stages/formats/decoded.py
       - stages/formats/extracted.py
-      - stages/formats/salvage.py
-      - stages/formats/sqlite_pages.py
       - stages/kernels.py
       - stages/params.py
       - stages/progress.py
@@ -107,7 +103,7 @@ stages:
       - cluster.splits
       - cluster.background
       - cluster.hdbscan
-      - cluster.tracks
+      - cluster.tracklets
       - cluster.filter
     outs:
       - data/shards
@@ -129,7 +125,9 @@ stages:
         - pipeline/padding.py
         - pipeline/records.py
         - pipeline/schema.py
+        - pipeline/tracking/detections.py
         - pipeline/tracking/evidence.py
+        - pipeline/tracking/motion.py
         - pipeline/tracking/smoother.py
         - stages/__init__.py
         - stages/cli.py
@@ -168,7 +166,8 @@ stages:
       - pipeline/records.py
       - pipeline/schema.py
       - pipeline/tracking
-      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/classical.py
+      - pipeline/evaluation/methods.py
       - pipeline/evaluation/metrics.py
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/tuning.py

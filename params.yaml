@@ -50,7 +50,7 @@ cluster:
   background: {voxel_m: 0.5, window_frames: 20, static_min_fraction: 0.5, static_min_windows: 3,
                ground_z_m: -1.5, ground_margin_m: 0.3, max_range_m: 90.0, compact_m: 2.5, enabled: true}
   hdbscan: {min_cluster_size: 3, min_samples: 2, cluster_selection_epsilon_m: 0.5, allow_single_cluster: true}
-  tracks: {block_frames: 20, gate_m: 1.0, max_speed_mps: 12.0, max_gap_frames: 2, label_distance_m: 1.5}
+  tracklets: {block_frames: 20, gate_m: 1.0, max_speed_mps: 12.0, max_gap_frames: 2, label_distance_m: 1.5}
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
            keep_threshold: 0.5, seed: 0}
 

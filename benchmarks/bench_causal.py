@@ -2,8 +2,8 @@
 
 (a) causal clustering (`cluster.causal`: the background map from past windows, refreshed once
 per window, its share counted per frame; HDBSCAN on the frame's foreground; the LSTM filter on
-every track prefix ending at the frame) against the paper's offline path (one map of the whole
-sequence, whole-block track probabilities) on the same full-density Mid-360 frames, same run;
+every tracklet prefix ending at the frame) against the paper's offline path (one map of the whole
+sequence, whole-block tracklet probabilities) on the same full-density Mid-360 frames, same run;
 (b) the causal tracker over the candidates of the demo's test shards against the offline
 smoother over the same frames (needs `dvc repro` first for data/shards);
 (c) the learned association live: scoring each test frame's candidates one frame at a time
@@ -28,7 +28,7 @@ import torch
 from benchmarks.bench_cluster import frames_full_density
 from benchmarks.common import OUT, report
 from pipeline.cluster.lstm_filter import ClusterLSTM
-from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
+from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
 from pipeline.config import ClusterParams, SmootherParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.learning.variant import association_params
@@ -43,8 +43,8 @@ def _clustering_ms(frames: list[np.ndarray], params: ClusterParams) -> float:
     start = time.perf_counter()
     static = static_background(frames, params)
     clusters = [c for _fg, c in foreground_clusters(frames, static, params)]
-    seq = label_tracks("s", None, stamps, clusters, np.zeros((len(frames), 3)), np.zeros(len(frames), bool), 0, 0, 0,
-                       params)
+    seq = label_tracklets("s", None, stamps, clusters, np.zeros((len(frames), 3)), np.zeros(len(frames), bool), 0, 0,
+                          0, params)
     apply_cluster_filter(model, [seq], {"s": "test"}, params)
     return (time.perf_counter() - start) / len(frames) * 1e3
 

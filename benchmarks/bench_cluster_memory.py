@@ -26,7 +26,7 @@ def extracted_sequences(count: int, seconds: float) -> Path:
     if (out / "extracted" / "extract_summary.json").exists():
         return out / "extracted"
     base = preset_config(Preset.demo, seed=0, duration_s=seconds)
-    near = min(f.distance_m for f in base.flights)  # every set, even of 2, needs a training flight with drone tracks
+    near = min(f.distance_m for f in base.flights)  # every set, even of 2, needs a training flight with drone tracklets
     template = [f for f in base.flights if f.distance_m == near]
     flights = tuple(replace(template[i % len(template)], name=f"2023-08-24-{10 + i:02d}-00-00_{DRONES[i % 4]}",
                             drone=DRONES[i % 4], split="test" if DRONES[i % 4] == "m300" else "train",

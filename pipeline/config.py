@@ -203,12 +203,12 @@ class HdbscanParams:
 
 
 @dataclass(frozen=True)
-class TrackParams:
+class TrackletParams:
     block_frames: int = 20  # K of the paper
     gate_m: float = 1.0
     max_speed_mps: float = 12.0
     max_gap_frames: int = 2
-    label_distance_m: float = 1.5  # a track is "drone" when its median distance to GT is below this
+    label_distance_m: float = 1.5  # a tracklet is "drone" when its median distance to GT is below this
 
 
 @dataclass(frozen=True)
@@ -226,14 +226,14 @@ class ClusterFilterParams:
 class ClusterParams:
     background: BackgroundParams = field(default_factory=BackgroundParams)
     hdbscan: HdbscanParams = field(default_factory=HdbscanParams)
-    tracks: TrackParams = field(default_factory=TrackParams)
+    tracklets: TrackletParams = field(default_factory=TrackletParams)
     filter: ClusterFilterParams = field(default_factory=ClusterFilterParams)
     lidar_pad: int = 64
     radar_pad: int = 32
     radar_max_range_m: float = 80.0  # range gate: the radar's far ghosts (100-400 m) never reach a shard
     # True: every step reads past frames only (the background map from the windows before a
-    # frame's own, the LSTM filter over a track's frames up to each frame), so a tracker over
-    # these shards could run live; False: the paper's (whole-sequence map, whole-block tracks)
+    # frame's own, the LSTM filter over a tracklet's frames up to each frame), so a tracker over
+    # these shards could run live; False: the paper's (whole-sequence map, whole-block tracklets)
     causal: bool = False
     # split -> drone names or sequence-name globs; unmatched sequences go to "other"
     splits: dict[str, list[str]] = field(default_factory=lambda: {
@@ -504,6 +504,8 @@ class PredictParams:
 
 SECTIONS: dict[str, type] = {"synth": SynthParams, "extract": ExtractParams, "cluster": ClusterParams,
                              "score": ScoreParams, "predict": PredictParams, "tune": TuneParams}
+# (section, old key) -> new key: an old params file gets the rename named, not "unknown key"
+RENAMED_KEYS: dict[tuple[str, str], str] = {("cluster", "tracks"): "tracklets"}
 
 
 def section(name: str, values: Any, **overrides: Any) -> Any:
@@ -512,6 +514,9 @@ def section(name: str, values: Any, **overrides: Any) -> Any:
     if values is not None and not isinstance(values, dict):
         raise ConfigError(f"params {name}: expected a mapping, got {values!r}")
     merged = {**(values or {}), **{k: v for k, v in overrides.items() if v is not None}}
+    for (section_name, old), new in RENAMED_KEYS.items():
+        if section_name == name and old in merged:
+            raise ConfigError(f"params {name}.{old} is now {name}.{new} (the same keys): rename it in the params file")
     return mapping.build(SECTIONS[name], merged, f"params {name}", ConfigError)
 
 

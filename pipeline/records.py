@@ -285,7 +285,7 @@ class ExtractSummary:
 
 @dataclass(frozen=True)
 class FilterMetrics(Record):
-    tracks: int  # labelled tracks; with cluster.causal, labelled track frames (each decided as it arrives)
+    tracks: int  # labelled tracklets; with cluster.causal, labelled tracklet frames (each decided as it arrives)
     positives: int
     tp: int
     fp: int
@@ -313,7 +313,7 @@ class SequenceClusterStats(Record):
     clusters_per_frame: float
     frames_with_gt: int
     frames_drone_cluster_found: int
-    tracks: int
+    tracks: int  # tracklets (the metrics keep their first name)
     tracks_drone: int
     tracks_unlabelled: int
 
@@ -376,7 +376,7 @@ class ClusterSummary(Record):
 
     def lines(self) -> list[str]:
         test = self.filter.get("test")
-        quality = (f"precision {test.precision}, recall {test.recall}, F1 {test.f1}" if test else "no test tracks")
+        quality = (f"precision {test.precision}, recall {test.recall}, F1 {test.f1}" if test else "no test tracklets")
         return [f"{self.samples} samples in {self.shards} shards; filter on test: {quality}; "
                 f"overflow {mapping.plain(self.overflow)}"]
 

@@ -1,8 +1,8 @@
 """cluster stage: extracted sequences -> LSTM-filtered, zero-padded Parquet shards.
 
-Phase 1 (per sequence, in parallel): clustering and tracks (`pipeline.cluster.sequence`);
+Phase 1 (per sequence, in parallel): clustering and tracklets (`pipeline.cluster.sequence`);
 each worker spills its sequence's foreground points to a temporary file and hands back only
-the track features. Then the LSTM filter is trained on the training split's tracks, scored
+the tracklet features. Then the LSTM filter is trained on the training split's tracklets, scored
 on every split and applied everywhere. Phase 2 (per sequence): shard rows from the spill.
 The main process holds one sequence's points at a time, however many sequences there are.
 """
@@ -20,10 +20,10 @@ import pyarrow.parquet as pq
 from pipeline import mapping
 from pipeline.cluster.sequence import (
     ClusterFilterResult,
-    SequenceTracks,
+    SequenceTracklets,
     apply_cluster_filter,
     foreground_clusters,
-    label_tracks,
+    label_tracklets,
     model_inputs,
     split_of,
     static_background,
@@ -40,7 +40,19 @@ from pipeline.records import (
     ShardManifest,
     SplitSequenceStats,
 )
-from pipeline.schema import FILTER_DIR, MAX_CLUSTERS, SHARD_FORMAT, SHARD_MANIFEST, SHARD_VERSION, shard_schema
+from pipeline.schema import (
+    AVIA_COLUMNS,
+    FILTER_DIR,
+    GT_COLUMNS,
+    GT_POSITION_COLUMNS,
+    MAX_CLUSTERS,
+    MID360_COLUMNS,
+    RADAR_COLUMNS,
+    SHARD_FORMAT,
+    SHARD_MANIFEST,
+    SHARD_VERSION,
+    shard_schema,
+)
 from stages.executors import run_tasks
 from stages.formats.atomic import (
     TMP_PREFIX,
@@ -66,16 +78,16 @@ class ClusterJob:
     params: ClusterParams
 
 
-def cluster_sequence(job: ClusterJob, ticker: Ticker) -> SequenceTracks:
-    """Phase 1 of one sequence: clusters, tracks, labels; its points go to the spill."""
-    table = read_extracted(job.extracted, [*CARRIED, "mid360_xyz"])
+def cluster_sequence(job: ClusterJob, ticker: Ticker) -> SequenceTracklets:
+    """Phase 1 of one sequence: clusters, tracklets, labels; its points go to the spill."""
+    table = read_extracted(job.extracted, [*CARRIED, MID360_COLUMNS.xyz])
     if table.num_rows == 0:
         raise InputError(f"{job.extracted}: no frames; rerun extract on its bags")
     name = table.column("sequence")[0].as_py()
     drone = table.column("drone")[0].as_py()
-    frames = list_column_frames(table.column("mid360_xyz"), 3)
-    gt_valid = table.column("gt_valid").to_numpy(zero_copy_only=False)
-    gt = np.stack([table.column(f"gt_{a}_m").to_numpy(zero_copy_only=False) for a in "xyz"], axis=1)
+    frames = list_column_frames(table.column(MID360_COLUMNS.xyz), 3)
+    gt_valid = table.column(GT_COLUMNS.valid).to_numpy(zero_copy_only=False)
+    gt = np.stack([table.column(name).to_numpy(zero_copy_only=False) for name in GT_POSITION_COLUMNS], axis=1)
     gt = np.nan_to_num(gt.astype(np.float64), nan=0.0)
     static = static_background(frames, job.params)
     foreground, clusters = [], []
@@ -85,24 +97,24 @@ def cluster_sequence(job: ClusterJob, ticker: Ticker) -> SequenceTracks:
         ticker.tick()
     write_foreground(foreground_file(job.spill_dir, name), table, foreground, [c.labels for c in clusters])
     static_count = len(static[-1]) if static else 0  # the map the last frame is cleaned with
-    result = label_tracks(name, drone, table.column("stamp_ns").to_numpy(), clusters, gt, gt_valid,
-                          sum(len(f) for f in frames), sum(len(f) for f in foreground), static_count, job.params)
+    result = label_tracklets(name, drone, table.column("stamp_ns").to_numpy(), clusters, gt, gt_valid,
+                             sum(len(f) for f in frames), sum(len(f) for f in foreground), static_count, job.params)
     ticker.flush()
     return result
 
 
-def _write_sequence_shards(seq: SequenceTracks, split: str, keep_probability: list[np.ndarray], spill_dir: Path,
+def _write_sequence_shards(seq: SequenceTracklets, split: str, keep_probability: list[np.ndarray], spill_dir: Path,
                            shards_dir: Path, params: ClusterParams, overflow: Overflow) -> list[ShardEntry]:
     """Phase 2 of one sequence: shard rows from its spill."""
     spill = Foreground(foreground_file(spill_dir, seq.name))
     try:
-        inputs = model_inputs(spill.frames("avia_xyz", 3), spill.frames("foreground_xyz", 3), spill.labels(),
-                              seq.centroids, keep_probability, spill.frames("radar_xyz", 3),
-                              spill.optional_frames("radar_doppler", 1), spill.integers("radar_age_ns"), params,
-                              overflow)
+        inputs = model_inputs(spill.frames(AVIA_COLUMNS.xyz, 3), spill.foreground(), spill.labels(),
+                              seq.centroids, keep_probability, spill.frames(RADAR_COLUMNS.xyz, 3),
+                              spill.optional_frames(RADAR_COLUMNS.doppler, 1), spill.integers(RADAR_COLUMNS.age_ns),
+                              params, overflow)
         rows = shard_rows(spill.table, split, inputs, params.lidar_pad, params.radar_pad)
         return write_shards(rows, seq.name, split, shards_dir, params.lidar_pad, params.radar_pad,
-                            fingerprint(params))
+                            fingerprint(_recorded_params(params)))
     finally:
         spill.close()
 
@@ -122,6 +134,13 @@ def _move_into_place(staged: Path, shards_dir: Path, entries: list[ShardEntry]) 
             remove(stale)
 
 
+def _recorded_params(params: ClusterParams) -> dict[str, Any]:
+    """The params as the shards record them (the manifest, and their fingerprint in every
+    shard). The shard format names `cluster.tracklets` by its old key `tracks`: renaming it
+    there would change every shard's bytes for no change in content."""
+    return {("tracks" if key == "tracklets" else key): value for key, value in mapping.plain(params).items()}
+
+
 def _without_runtime(values: dict[str, Any]) -> dict[str, Any]:
     """The params as the manifest records them: where and how widely the run went left out."""
     return values | dict.fromkeys(k for k in RUNTIME_ONLY if k in values)
@@ -136,7 +155,7 @@ def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics
         return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet, filter_dir=filter_dir)
 
 
-def _filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams, filter_dir: Path | None
+def _filter(sequences: list[SequenceTracklets], splits: dict[str, str], params: ClusterParams, filter_dir: Path | None
             ) -> tuple[ClusterFilterResult, ClusterFilterParams, bool]:
     """(result, the filter's params, whether it was trained here)."""
     if filter_dir is None:
@@ -172,7 +191,7 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
             format=SHARD_FORMAT, format_version=SHARD_VERSION,
             schema=[SchemaField(f.name, str(f.type)) for f in shard_schema(params.lidar_pad, params.radar_pad)],
             lidar_pad=params.lidar_pad, radar_pad=params.radar_pad, max_clusters=MAX_CLUSTERS,
-            params=_without_runtime(mapping.plain(params)), params_hash=fingerprint(params),
+            params=_without_runtime(_recorded_params(params)), params_hash=fingerprint(_recorded_params(params)),
             inputs={p.name: sha256_file(p) for p in files}, splits={name: splits[name] for name in sorted(splits)},
             shards=sorted(entries, key=lambda e: e.path), overflow=overflow,
             filter=FilterRecord(files=filter_files, metrics=result.metrics, trained=trained))

@@ -11,15 +11,15 @@ import torch
 from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
 from pipeline.cluster.clusters import cluster_features, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, drone_probability, train_filter
-from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracks, static_background
-from pipeline.cluster.tracks import build_tracks, track_features
+from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
+from pipeline.cluster.tracklets import build_tracklets, tracklet_features
 from pipeline.config import (
     BackgroundParams,
     ClusterFilterParams,
     ClusterParams,
     HdbscanParams,
     Preset,
-    TrackParams,
+    TrackletParams,
 )
 from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
@@ -35,17 +35,17 @@ def test_features_are_mean_std_and_extent():
     np.testing.assert_allclose(f[0, 6:], [2, 4, 0])
 
 
-def test_tracks_follow_a_moving_cluster_and_respect_blocks():
+def test_tracklets_follow_a_moving_cluster_and_respect_blocks():
     stamps = np.arange(30) * 100_000_000
     centroids = [np.array([[0.5 * f, 0.0, 5.0], [20.0, 20.0, 0.0]]) for f in range(30)]
     centroids[5] = centroids[5][1:]  # the mover is missed once: the gap is bridged
-    tracks = build_tracks(centroids, stamps, TrackParams(block_frames=20))
-    movers = [t for t in tracks if centroids[t.frames[0]][t.clusters[0]][0] < 15]
+    tracklets = build_tracklets(centroids, stamps, TrackletParams(block_frames=20))
+    movers = [t for t in tracklets if centroids[t.frames[0]][t.clusters[0]][0] < 15]
     assert [t.length for t in movers] == [19, 10]  # block 0 (one miss), block 1
-    assert all(t.frames[-1] < 20 for t in tracks if t.block == 0)
+    assert all(t.frames[-1] < 20 for t in tracklets if t.block == 0)
 
 
-def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, tp: TrackParams):
+def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, tp: TrackletParams):
     frames = list(sim.frames("mid360"))
     real = [f.xyz[f.xyz.any(axis=1)] for f in frames]
     sources = [f.source[f.xyz.any(axis=1)] for f in frames]
@@ -57,10 +57,10 @@ def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, 
         feats.append(c.features)
         cents.append(c.centroids)
         majority.append([np.bincount(src[keep][c.labels == k], minlength=12).argmax() for k in range(len(c.features))])
-    tracks = build_tracks(cents, np.array([f.stamp_ns for f in frames]), tp)
-    seqs = [track_features(t, feats) for t in tracks]
+    tracklets = build_tracklets(cents, np.array([f.stamp_ns for f in frames]), tp)
+    seqs = [tracklet_features(t, feats) for t in tracklets]
     truth = [np.bincount([majority[f][c] for f, c in zip(t.frames, t.clusters, strict=True)]).argmax()
-             for t in tracks]
+             for t in tracklets]
     hits = np.array([(s == Source.drone).sum() for s in sources])
     found = [any(m == Source.drone for m in majority[f]) for f in range(len(frames))]
     return seqs, np.array(truth), hits, np.array(found)
@@ -71,7 +71,7 @@ def labelled():
     world = preset_config(Preset.demo, seed=0, duration_s=25.0)
     # close hovers, so that enough frames carry a drone cluster to measure rates on
     world = replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0) for f in world.flights))
-    bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackParams()
+    bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackletParams()
     # flights 0-2: the training split's mavic2, mavic3 and phantom4; flight 3: the test split's m300
     return {world.flights[i].drone: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i in range(4)}
 
@@ -95,8 +95,8 @@ def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled):
     drone = truth_t == Source.drone
     distractor = np.isin(truth_t, [Source.person, Source.car, Source.bird])
     assert drone.sum() >= 5 and distractor.sum() >= 5
-    assert kept[drone].mean() >= 0.8  # recall on drone tracks
-    assert (~kept[distractor]).mean() >= 0.8  # person, car and bird tracks rejected
+    assert kept[drone].mean() >= 0.8  # recall on drone tracklets
+    assert (~kept[distractor]).mean() >= 0.8  # person, car and bird tracklets rejected
 
 
 def test_padding_is_zero_and_reduction_is_deterministic():
@@ -129,7 +129,7 @@ def _clustered(frames: list[np.ndarray], stamps: np.ndarray, params: ClusterPara
     static = static_background(frames, params)
     foreground, clusters = zip(*foreground_clusters(frames, static, params), strict=True)
     gt = np.zeros((len(frames), 3))
-    seq = label_tracks("s", None, stamps, list(clusters), gt, np.zeros(len(frames), bool), 0, 0, 0, params)
+    seq = label_tracklets("s", None, stamps, list(clusters), gt, np.zeros(len(frames), bool), 0, 0, 0, params)
     torch.manual_seed(0)
     model = ClusterLSTM(8, 1)  # untrained: any fixed function of the features will do
     keep = apply_cluster_filter(model, [seq], {"s": "test"}, params).keep_probability["s"]
@@ -138,7 +138,7 @@ def _clustered(frames: list[np.ndarray], stamps: np.ndarray, params: ClusterPara
 
 def test_causal_clustering_never_reads_a_later_frame():
     """Frames after t replaced by others: with cluster.causal every output up to frame t is the
-    same, bit for bit; the paper's whole-sequence map and whole-block tracks do change."""
+    same, bit for bit; the paper's whole-sequence map and whole-block tracklets do change."""
     world = preset_config(Preset.demo, seed=0, duration_s=12.0)
     sim = FlightSim(world, 3)
     frames = [f.xyz[f.xyz.any(axis=1)] for f in sim.frames("mid360")]

@@ -87,6 +87,19 @@ def test_the_cli_prints_one_line_naming_the_key_and_exits_2(tmp_path):
     assert not (tmp_path / "shards").exists()
 
 
+def test_the_old_tracks_key_is_named_with_its_new_name(tmp_path):
+    with pytest.raises(ConfigError, match=r"^params cluster.tracks is now cluster.tracklets "):
+        config.section("cluster", {"tracks": {"block_frames": 20}})
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"cluster": {"tracks": {"block_frames": 20}}}))
+    (tmp_path / "extracted").mkdir()
+    result = CliRunner().invoke(app, ["cluster", str(tmp_path / "extracted"), str(tmp_path / "shards"),
+                                      "--params", str(params)])
+    assert result.exit_code == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "params cluster.tracks is now cluster.tracklets" in lines[0]
+
+
 def test_records_read_back_checked(tmp_path):
     with pytest.raises(FormatError, match=r"manifest.json.lidar_pad: expected an integer"):
         ShardManifest.from_json('{"lidar_pad": "64"}', "manifest.json")

@@ -65,6 +65,7 @@ def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shar
     manifest = json.loads((small_shards / "manifest.json").read_text())
     assert set(manifest["splits"].values()) == {"train", "test"}
     assert manifest["filter"]["metrics"]["test"]["tracks"] > 0
+    assert "tracks" in manifest["params"] and "tracklets" not in manifest["params"]  # the format's key, bytes kept
 
 
 def test_verify_passes_and_names_each_difference(small_shards, tmp_path):

@@ -1,1 +1,1 @@
-"""The paper's LiDAR-360 pre-processing: background removal, HDBSCAN, tracks, LSTM filter."""
+"""The paper's LiDAR-360 pre-processing: background removal, HDBSCAN, tracklets, LSTM filter."""

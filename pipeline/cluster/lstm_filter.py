@@ -1,4 +1,4 @@
-"""The LSTM cluster filter: a track's 9-D feature sequence -> drone or not (two classes)."""
+"""The LSTM cluster filter: a tracklet's 9-D feature sequence -> drone or not (two classes)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from pipeline.records import FilterMetrics
 
 
 class ClusterLSTM(nn.Module):
-    """LSTM(9 -> hidden, layers) over a track, last hidden state -> 2 logits."""
+    """LSTM(9 -> hidden, layers) over a tracklet, last hidden state -> 2 logits."""
 
-    feature_mean: torch.Tensor  # (9,) buffers: the training tracks' feature statistics
+    feature_mean: torch.Tensor  # (9,) buffers: the training tracklets' feature statistics
     feature_std: torch.Tensor
 
     def __init__(self, hidden_size: int, num_layers: int) -> None:

@@ -1,9 +1,9 @@
 """The paper's LiDAR-360 pre-processing over whole sequences, and the model inputs it feeds.
 
-Phase 1, per sequence: static-background removal, HDBSCAN per Mid-360 frame, tracks through
+Phase 1, per sequence: static-background removal, HDBSCAN per Mid-360 frame, tracklets through
 K-frame blocks, ground-truth labels (`cluster_sequence`). Between the phases only the
-tracks' 9-D feature sequences are needed (`SequenceTracks`). The LSTM filter is trained on
-the training split's labelled tracks and scored on every split
+tracklets' 9-D feature sequences are needed (`SequenceTracklets`). The LSTM filter is trained on
+the training split's labelled tracklets and scored on every split
 (`train_and_score_cluster_filter`). Phase 2, per frame: the LiDAR input is the Avia points plus the
 Mid-360 points of the kept clusters, and everything is zero-padded (`model_inputs`).
 """
@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
 from pipeline.cluster.clusters import FrameClusters, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, classification_metrics, drone_probability, train_filter
-from pipeline.cluster.tracks import Track, build_tracks, track_features, track_label
+from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_features, tracklet_label
 from pipeline.config import ClusterParams
 from pipeline.dataset import ModelInputs
 from pipeline.errors import ConfigError, InputError
@@ -57,87 +57,88 @@ def foreground_clusters(frames: list[np.ndarray], static: list[np.ndarray], para
 
 
 @dataclass(frozen=True)
-class SequenceTracks:
+class SequenceTracklets:
     """What phase 2 needs of a sequence's clustering: small, whatever the point counts."""
 
     name: str
     drone: str | None
     features: list[np.ndarray]  # per frame (C, 9)
     centroids: list[np.ndarray]  # per frame (C, 3)
-    tracks: list[Track]
-    track_labels: np.ndarray  # 1 drone, 0 not, -1 no ground truth
+    tracklets: list[Tracklet]
+    tracklet_labels: np.ndarray  # 1 drone, 0 not, -1 no ground truth
     stats: SequenceClusterStats
 
-    def track_features(self) -> list[np.ndarray]:
-        return [track_features(t, self.features) for t in self.tracks]
+    def tracklet_features(self) -> list[np.ndarray]:
+        return [tracklet_features(t, self.features) for t in self.tracklets]
 
 
-def label_tracks(name: str, drone: str | None, stamps_ns: np.ndarray, clusters: list[FrameClusters],
-                 gt_xyz: np.ndarray, gt_valid: np.ndarray, points_raw: int, points_foreground: int,
-                 static_voxel_count: int, params: ClusterParams) -> SequenceTracks:
-    """Tracks through the blocks, their ground-truth labels and the sequence's statistics."""
+def label_tracklets(name: str, drone: str | None, stamps_ns: np.ndarray, clusters: list[FrameClusters],
+                    gt_xyz: np.ndarray, gt_valid: np.ndarray, points_raw: int, points_foreground: int,
+                    static_voxel_count: int, params: ClusterParams) -> SequenceTracklets:
+    """Tracklets through the blocks, their ground-truth labels and the sequence's statistics."""
     centroids = [c.centroids for c in clusters]
     features = [c.features for c in clusters]
     recovered = 0
     for f, cents in enumerate(centroids):
         if gt_valid[f] and len(cents) and np.linalg.norm(cents - gt_xyz[f], axis=1).min() <= \
-                params.tracks.label_distance_m:
+                params.tracklets.label_distance_m:
             recovered += 1
-    tracks = build_tracks(centroids, stamps_ns, params.tracks)
-    labels = np.array([track_label(t, centroids, gt_xyz, gt_valid, params.tracks) for t in tracks], np.int64)
+    tracklets = build_tracklets(centroids, stamps_ns, params.tracklets)
+    labels = np.array([tracklet_label(t, centroids, gt_xyz, gt_valid, params.tracklets) for t in tracklets],
+                      np.int64)
     n_clusters = sum(len(c) for c in centroids)
     stats = SequenceClusterStats(
         frames=len(clusters), points_raw=int(points_raw), points_foreground=int(points_foreground),
         static_voxels=int(static_voxel_count), clusters=int(n_clusters),
         clusters_per_frame=round(n_clusters / max(len(clusters), 1), 3), frames_with_gt=int(np.sum(gt_valid)),
-        frames_drone_cluster_found=recovered, tracks=len(tracks), tracks_drone=int((labels == 1).sum()),
+        frames_drone_cluster_found=recovered, tracks=len(tracklets), tracks_drone=int((labels == 1).sum()),
         tracks_unlabelled=int((labels == -1).sum()))
-    return SequenceTracks(name, drone, features, centroids, tracks, labels, stats)
+    return SequenceTracklets(name, drone, features, centroids, tracklets, labels, stats)
 
 
 @dataclass(frozen=True)
 class ClusterFilterResult:
     model: ClusterLSTM
     keep_probability: dict[str, list[np.ndarray]]  # sequence -> per frame, per cluster
-    metrics: dict[str, FilterMetrics]  # per split, on the labelled tracks
+    metrics: dict[str, FilterMetrics]  # per split, on the labelled tracklets
 
 
-def train_and_score_cluster_filter(sequences: list[SequenceTracks], splits: dict[str, str], params: ClusterParams
+def train_and_score_cluster_filter(sequences: list[SequenceTracklets], splits: dict[str, str], params: ClusterParams
                            ) -> ClusterFilterResult:
-    """The LSTM trained on the training split's labelled tracks only, then applied everywhere."""
+    """The LSTM trained on the training split's labelled tracklets only, then applied everywhere."""
     if "train" not in splits.values() and "train" not in params.splits:
         raise ConfigError("params cluster.splits needs a 'train' split to train the LSTM filter (or pass a trained "
                           "one with `mmaud-pipe cluster --filter DIR`)")
-    features = {s.name: s.track_features() for s in sequences}
+    features = {s.name: s.tracklet_features() for s in sequences}
     train_x, train_y = [], []
     for s in sequences:
         if splits[s.name] == "train":
-            for feats, label in zip(features[s.name], s.track_labels, strict=True):
+            for feats, label in zip(features[s.name], s.tracklet_labels, strict=True):
                 if label >= 0:
                     train_x.append(feats)
                     train_y.append(label)
     if not train_x or len(set(train_y)) < 2:
-        raise InputError("the training split has no labelled drone and non-drone tracks; check the split "
+        raise InputError("the training split has no labelled drone and non-drone tracklets; check the split "
                          f"params ({params.splits}) and that the training sequences have ground truth")
     return apply_cluster_filter(train_filter(train_x, np.array(train_y), params.filter), sequences, splits, params)
 
 
-def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], splits: dict[str, str],
+def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracklets], splits: dict[str, str],
                          params: ClusterParams) -> ClusterFilterResult:
-    """A trained LSTM over every track: per-cluster keep probabilities, and its precision and
-    recall per split on the tracks that have ground-truth labels. Offline (the paper) a cluster
-    gets its whole track's probability; with `params.causal` the probability of the track's
+    """A trained LSTM over every tracklet: per-cluster keep probabilities, and its precision and
+    recall per split on the tracklets that have ground-truth labels. Offline (the paper) a cluster
+    gets its whole tracklet's probability; with `params.causal` the probability of the tracklet's
     frames up to the cluster's own (each frame decided when it arrives, scored as such)."""
     keep: dict[str, list[np.ndarray]] = {}
     buckets: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     for s in sequences:
         per_frame = [np.zeros(len(c), np.float32) for c in s.centroids]
         labels, predicted = buckets.setdefault(splits[s.name], ([], []))
-        for t, label, prob in zip(s.tracks, s.track_labels, _track_probabilities(model, s, params.causal),
+        for t, label, prob in zip(s.tracklets, s.tracklet_labels, _tracklet_probabilities(model, s, params.causal),
                                   strict=True):
             for f, c, p in zip(t.frames, t.clusters, prob, strict=True):
                 per_frame[f][c] = p
-            if label >= 0:  # offline one decision per track; causal one per frame, as it arrives
+            if label >= 0:  # offline one decision per tracklet; causal one per frame, as it arrives
                 decisions = prob if params.causal else prob[:1]
                 labels.append(np.full(len(decisions), label))
                 predicted.append(decisions >= params.filter.keep_threshold)
@@ -148,19 +149,19 @@ def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracks], sp
     return ClusterFilterResult(model, keep, metrics)
 
 
-def _track_probabilities(model: ClusterLSTM, seq: SequenceTracks, causal: bool) -> list[np.ndarray]:
-    """Per track, the drone probability at each of its frames: the whole track's at every frame,
+def _tracklet_probabilities(model: ClusterLSTM, seq: SequenceTracklets, causal: bool) -> list[np.ndarray]:
+    """Per tracklet, the drone probability at each of its frames: the whole tracklet's at every frame,
     or (causal) the probability of its prefix ending there. Causal prefixes are scored one frame
     at a time, as a live system would: a batch holds only the prefixes ending at that frame, so
     no later frame can change one of them, not even in the last bit (batch sizes do)."""
-    features = seq.track_features()
+    features = seq.tracklet_features()
     if not causal:
         return [np.full(len(f), p, np.float32) for f, p in zip(features, drone_probability(model, features),
                                                                  strict=True)]
     out = [np.zeros(len(f), np.float32) for f in features]
-    ending: dict[int, list[tuple[int, int]]] = {}  # frame -> (track, position in it)
-    for t, track in enumerate(seq.tracks):
-        for k, f in enumerate(track.frames):
+    ending: dict[int, list[tuple[int, int]]] = {}  # frame -> (tracklet, position in it)
+    for t, tracklet in enumerate(seq.tracklets):
+        for k, f in enumerate(tracklet.frames):
             ending.setdefault(f, []).append((t, k))
     for f in sorted(ending):
         prob = drone_probability(model, [features[t][: k + 1] for t, k in ending[f]])
