@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import pyarrow as pa
 
@@ -10,6 +11,48 @@ from pipeline.errors import FormatError
 
 MODALITIES = ("mid360", "avia", "radar", "gt")  # column families of the extracted format
 CLOUD_MODALITIES = ("mid360", "avia", "radar")
+
+
+# --- column names shared by several files: every reader and writer takes them from here ------
+def position_columns(prefix: str) -> tuple[str, str, str]:
+    """`<prefix>x_m`, `<prefix>y_m`, `<prefix>z_m`: a position in metres, one column per axis."""
+    return (f"{prefix}x_m", f"{prefix}y_m", f"{prefix}z_m")
+
+
+def velocity_columns(prefix: str) -> tuple[str, str, str]:
+    """`<prefix>vx_mps`, `<prefix>vy_mps`, `<prefix>vz_mps`: a velocity in m/s, one column per axis."""
+    return (f"{prefix}vx_mps", f"{prefix}vy_mps", f"{prefix}vz_mps")
+
+
+class ModalityColumns(NamedTuple):
+    """The extracted columns of one modality, `<modality>_<field>`. Not every modality has every
+    field (EXTRACT_SCHEMA says which): the truth has no points, only radar has Doppler and ages."""
+
+    stamp_ns: str
+    offset_ns: str
+    valid: str
+    num_points: str
+    xyz: str
+    intensity: str
+    time_offset_ns: str
+    doppler: str
+    age_ns: str
+
+
+def modality_columns(modality: str) -> ModalityColumns:
+    return ModalityColumns(*(f"{modality}_{field}" for field in ModalityColumns._fields))
+
+
+MID360_COLUMNS = modality_columns("mid360")
+AVIA_COLUMNS = modality_columns("avia")
+RADAR_COLUMNS = modality_columns("radar")
+GT_COLUMNS = modality_columns("gt")
+GT_POSITION_COLUMNS = position_columns("gt_")  # the truth at the frame stamp
+GT_VELOCITY_COLUMNS = velocity_columns("gt_")
+# A frame's identity and label: the first columns of an extracted row, copied into its shard row.
+FRAME_COLUMNS = ("sequence", "frame_index", "stamp_ns", "drone", "class_id")
+# The truth at a frame as the shards and cluster's spill carry it (from the extracted row).
+FRAME_TRUTH_COLUMNS = (GT_COLUMNS.valid, GT_COLUMNS.stamp_ns, *GT_POSITION_COLUMNS, *GT_VELOCITY_COLUMNS)
 
 # --- synth: the recordings it writes ------------------------------------------------------
 SYNTH_MANIFEST = "manifest.json"
@@ -21,8 +64,8 @@ WORLD_TRUTH_VERSION = 1
 WORLD_TRUTH_FILE = "{sequence}.parquet"
 WORLD_TRUTH_SCHEMA = pa.schema([
     pa.field("stamp_ns", pa.int64()),
-    *(pa.field(f"{a}_m", pa.float64()) for a in "xyz"),
-    *(pa.field(f"v{a}_mps", pa.float64()) for a in "xyz"),
+    *(pa.field(name, pa.float64()) for name in position_columns("")),
+    *(pa.field(name, pa.float64()) for name in velocity_columns("")),
 ])
 
 # --- extracted: one Parquet file per sequence, one row per reference (Mid-360) frame --------
@@ -40,19 +83,20 @@ _TIMES = pa.list_(pa.int32())  # per point, ns after the frame's stamp (a 100 ms
 def _cloud_fields(modality: str, doppler: bool, timed: bool) -> list[pa.Field]:
     """A cloud's columns. Lists of a field the source does not carry (intensity, Doppler, point
     times) are null, not empty and never zeros."""
+    columns = modality_columns(modality)
     fields = [
-        pa.field(f"{modality}_stamp_ns", pa.int64(), nullable=True),
-        pa.field(f"{modality}_offset_ns", pa.int64()),
-        pa.field(f"{modality}_valid", pa.bool_()),
-        pa.field(f"{modality}_num_points", pa.int32()),
-        pa.field(f"{modality}_xyz", _POINTS),
-        pa.field(f"{modality}_intensity", pa.list_(pa.float32()), nullable=True),
+        pa.field(columns.stamp_ns, pa.int64(), nullable=True),
+        pa.field(columns.offset_ns, pa.int64()),
+        pa.field(columns.valid, pa.bool_()),
+        pa.field(columns.num_points, pa.int32()),
+        pa.field(columns.xyz, _POINTS),
+        pa.field(columns.intensity, pa.list_(pa.float32()), nullable=True),
     ]
     if timed:
-        fields.append(pa.field(f"{modality}_time_offset_ns", _TIMES, nullable=True))
+        fields.append(pa.field(columns.time_offset_ns, _TIMES, nullable=True))
     if doppler:
-        fields.append(pa.field(f"{modality}_doppler", pa.list_(pa.float32()), nullable=True))
-        fields.append(pa.field(f"{modality}_age_ns", pa.list_(pa.int64())))  # time since the point first appeared
+        fields.append(pa.field(columns.doppler, pa.list_(pa.float32()), nullable=True))
+        fields.append(pa.field(columns.age_ns, pa.list_(pa.int64())))  # time since the point first appeared
     return fields
 
 
@@ -66,15 +110,10 @@ EXTRACT_SCHEMA = pa.schema(
         *_cloud_fields("mid360", doppler=False, timed=True),
         *_cloud_fields("avia", doppler=False, timed=True),
         *_cloud_fields("radar", doppler=True, timed=False),
-        pa.field("gt_stamp_ns", pa.int64(), nullable=True),
-        pa.field("gt_offset_ns", pa.int64()),
-        pa.field("gt_valid", pa.bool_()),
-        pa.field("gt_x_m", pa.float64(), nullable=True),
-        pa.field("gt_y_m", pa.float64(), nullable=True),
-        pa.field("gt_z_m", pa.float64(), nullable=True),
-        pa.field("gt_vx_mps", pa.float64(), nullable=True),
-        pa.field("gt_vy_mps", pa.float64(), nullable=True),
-        pa.field("gt_vz_mps", pa.float64(), nullable=True),
+        pa.field(GT_COLUMNS.stamp_ns, pa.int64(), nullable=True),
+        pa.field(GT_COLUMNS.offset_ns, pa.int64()),
+        pa.field(GT_COLUMNS.valid, pa.bool_()),
+        *(pa.field(name, pa.float64(), nullable=True) for name in (*GT_POSITION_COLUMNS, *GT_VELOCITY_COLUMNS)),
     ]
 )
 
@@ -93,7 +132,7 @@ SPILL_CLOUD_SCHEMA = pa.schema(
 )
 SPILL_GT_SCHEMA = pa.schema(
     [pa.field("stamp_ns", pa.int64()), pa.field("bag_ns", pa.int64()),
-     pa.field("x_m", pa.float64()), pa.field("y_m", pa.float64()), pa.field("z_m", pa.float64())]
+     *(pa.field(name, pa.float64()) for name in position_columns(""))]
 )
 
 
@@ -139,8 +178,8 @@ TRAJECTORY_FILE = "trajectories/{sequence}.parquet"
 TRAJECTORY_SCHEMA = pa.schema([
     pa.field("sequence", pa.string()),
     pa.field("stamp_ns", pa.int64()),
-    *(pa.field(f"{a}_m", pa.float64()) for a in "xyz"),
-    *(pa.field(f"v{a}_mps", pa.float64()) for a in "xyz"),
+    *(pa.field(name, pa.float64()) for name in position_columns("")),
+    *(pa.field(name, pa.float64()) for name in velocity_columns("")),
     pa.field("has_lidar", pa.bool_()),  # the frame had LiDAR points (Avia or kept Mid-360 clusters)
     pa.field("has_radar", pa.bool_()),
     pa.field("drone_type", pa.string(), nullable=True),  # the flight's predicted type (null: no classifier)
@@ -149,7 +188,24 @@ TRAJECTORY_SCHEMA = pa.schema([
 ])
 
 # --- score ----------------------------------------------------------------------------------
+# predictions.parquet, one row per sample: sequence, stamp_ns, the truth (gt_valid, then each axis's
+# GT_POSITION_COLUMNS and GT_VELOCITY_COLUMNS), then each method's columns below.
 PREDICTIONS_FILE = "predictions.parquet"
+
+
+def method_position_columns(method: str) -> tuple[str, str, str]:
+    return position_columns(f"{method}.")
+
+
+def method_velocity_columns(method: str) -> tuple[str, str, str]:
+    return velocity_columns(f"{method}.")
+
+
+def method_sigma_columns(method: str) -> tuple[str, str, str]:
+    """The method's own 1-sigma per axis, in metres (only a method that has one)."""
+    return position_columns(f"{method}.std_")
+
+
 SUBMISSION_FILE = "mmaud_results.csv"  # the UG2+ challenge's name
 PLOTS_DIR = "plots"
 TRAJECTORY_PLOT = "{sequence}-trajectory.png"
@@ -177,14 +233,10 @@ def shard_schema(lidar_pad: int, radar_pad: int) -> pa.Schema:
         pa.field("split", pa.string()),
         pa.field("drone", pa.string()),
         pa.field("class_id", pa.int16()),
-        pa.field("gt_valid", pa.bool_()),
-        pa.field("gt_stamp_ns", pa.int64()),  # the ground truth's own stamp (0 when invalid)
-        pa.field("gt_x_m", pa.float64()),  # zeros when invalid
-        pa.field("gt_y_m", pa.float64()),
-        pa.field("gt_z_m", pa.float64()),
-        pa.field("gt_vx_mps", pa.float64()),  # truth velocity, NaN where unknown
-        pa.field("gt_vy_mps", pa.float64()),
-        pa.field("gt_vz_mps", pa.float64()),
+        pa.field(GT_COLUMNS.valid, pa.bool_()),
+        pa.field(GT_COLUMNS.stamp_ns, pa.int64()),  # the ground truth's own stamp (0 when invalid)
+        *(pa.field(name, pa.float64()) for name in GT_POSITION_COLUMNS),  # zeros when invalid
+        *(pa.field(name, pa.float64()) for name in GT_VELOCITY_COLUMNS),  # NaN where unknown
         pa.field("lidar_count", pa.int16()),
         pa.field("lidar_avia_count", pa.int16()),
         points("lidar_points"),

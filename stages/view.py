@@ -12,6 +12,7 @@ from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import FormatError, InputError
 from pipeline.evaluation.scoring import recorded_truth_m
 from pipeline.records import ViewSummary
+from pipeline.schema import position_columns
 from stages.formats.flight_mcap import FlightFrames, write_flight_mcap
 from stages.formats.shards import load_all
 from stages.formats.trajectories import read_trajectory
@@ -62,13 +63,14 @@ def _tracks(path: Path, sequence: str, stamps_ns: np.ndarray, wanted: list[str] 
     except (OSError, pa.ArrowInvalid) as err:
         raise FormatError(f"{path}: not a readable Parquet file ({err}); give score's predictions.parquet or a "
                           "trajectory of predict") from err
-    if "x_m" in names:  # predict's trajectory: one method, named in its metadata
+    x_m = position_columns("")[0]
+    if x_m in names:  # predict's trajectory: one method, named in its metadata
         table = read_trajectory(path)
         method = (table.schema.metadata or {}).get(b"method", b"predict").decode()
         prefixes = {method: ""}
-    elif any(n.endswith(".x_m") for n in names):
+    elif any(n.endswith(f".{x_m}") for n in names):  # score's predictions: `<method>.x_m` ...
         table = pq.read_table(path)
-        prefixes = {n[: -len(".x_m")]: n[: -len("x_m")] for n in names if n.endswith(".x_m")}
+        prefixes = {n[: -len(f".{x_m}")]: n[: -len(x_m)] for n in names if n.endswith(f".{x_m}")}
     else:
         raise FormatError(f"{path}: neither score's predictions nor a predict trajectory (no x_m columns)")
     if wanted:
@@ -89,7 +91,7 @@ def _tracks(path: Path, sequence: str, stamps_ns: np.ndarray, wanted: list[str] 
             values[where[hit]] = np.stack([table.column(c).to_numpy()[rows][hit] for c in columns], axis=1)
         return values
 
-    positions = {method: at_frames([f"{p}{a}_m" for a in "xyz"]) for method, p in prefixes.items()}
+    positions = {method: at_frames(list(position_columns(p))) for method, p in prefixes.items()}
     # score's `<method>.std_<axis>_m` where the method has an uncertainty (a predict trajectory has none)
-    sigmas = {method: at_frames([f"{p}std_{a}_m" for a in "xyz"] if p else ["-"]) for method, p in prefixes.items()}
+    sigmas = {method: at_frames(list(position_columns(f"{p}std_")) if p else ["-"]) for method, p in prefixes.items()}
     return positions, sigmas

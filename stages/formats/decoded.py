@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.recording.codec import Cloud, GroundTruthPoint
-from pipeline.schema import MODALITIES, SPILL_CLOUD_SCHEMA, SPILL_FILE, SPILL_GT_SCHEMA
+from pipeline.schema import MODALITIES, SPILL_CLOUD_SCHEMA, SPILL_FILE, SPILL_GT_SCHEMA, position_columns
 
 SPILL_BATCH_FRAMES = 32
 
@@ -53,8 +53,8 @@ class DecodedWriter:
 
     def add(self, modality: str, bag_ns: int, frame: Cloud | GroundTruthPoint) -> None:
         if isinstance(frame, GroundTruthPoint):
-            x, y, z = frame.xyz_m
-            row: dict[str, Any] = {"stamp_ns": frame.stamp_ns, "bag_ns": bag_ns, "x_m": x, "y_m": y, "z_m": z}
+            row: dict[str, Any] = {"stamp_ns": frame.stamp_ns, "bag_ns": bag_ns,
+                                   **dict(zip(position_columns(""), frame.xyz_m, strict=True))}
         else:
             row = {"stamp_ns": frame.stamp_ns, "bag_ns": bag_ns, "xyz": frame.xyz.reshape(-1),
                    "intensity": frame.intensity, "doppler": frame.doppler, "time_offset_ns": frame.time_offset_ns}

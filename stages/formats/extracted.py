@@ -27,8 +27,12 @@ from pipeline.schema import (
     EXTRACT_SCHEMA,
     EXTRACT_SUMMARY_FILE,
     EXTRACT_VERSION,
+    GT_COLUMNS,
+    GT_POSITION_COLUMNS,
+    GT_VELOCITY_COLUMNS,
     MODALITIES,
     check_format,
+    modality_columns,
     with_format_metadata,
 )
 from stages.formats.atomic import atomic_path, write_json
@@ -82,29 +86,31 @@ def _row_group(sequence: str, drone: str | None, class_id: int, first_index: int
         picked, offset = match.rows[rows], match.offset_ns[rows]
         valid = picked >= 0
         stream = streams[modality]
-        cols[f"{modality}_stamp_ns"] = pa.array(stream.scalar("stamp_ns", picked), pa.int64(), mask=~valid)
-        cols[f"{modality}_offset_ns"] = pa.array(offset, pa.int64())
-        if modality == "gt":  # the truth at the row stamp; gt_stamp_ns is the nearest sample's
+        columns = modality_columns(modality)
+        cols[columns.stamp_ns] = pa.array(stream.scalar("stamp_ns", picked), pa.int64(), mask=~valid)
+        cols[columns.offset_ns] = pa.array(offset, pa.int64())
+        if columns == GT_COLUMNS:  # the truth at the row stamp; gt_stamp_ns is the nearest sample's
             known = truth.valid[rows]
-            cols["gt_valid"] = pa.array(known)
-            for a, axis in enumerate("xyz"):
-                cols[f"gt_{axis}_m"] = pa.array(truth.xyz_m[rows, a], pa.float64(), mask=~known)
+            cols[GT_COLUMNS.valid] = pa.array(known)
+            for a, (position, velocity_column) in enumerate(zip(GT_POSITION_COLUMNS, GT_VELOCITY_COLUMNS,
+                                                                 strict=True)):
+                cols[position] = pa.array(truth.xyz_m[rows, a], pa.float64(), mask=~known)
                 velocity = truth.velocity_mps[rows, a]
-                cols[f"gt_v{axis}_mps"] = pa.array(velocity, pa.float64(), mask=~np.isfinite(velocity))
+                cols[velocity_column] = pa.array(velocity, pa.float64(), mask=~np.isfinite(velocity))
             continue
-        cols[f"{modality}_valid"] = pa.array(valid)
+        cols[columns.valid] = pa.array(valid)
         xyz = stream.lists("xyz", picked)
-        cols[f"{modality}_num_points"] = pa.array((np.diff(np.asarray(xyz.offsets)) // 3).astype(np.int32))
-        cols[f"{modality}_xyz"] = xyz
-        cols[f"{modality}_intensity"] = stream.lists("intensity", picked)
-        if f"{modality}_time_offset_ns" in schema.names:
-            cols[f"{modality}_time_offset_ns"] = stream.lists("time_offset_ns", picked)
-        if f"{modality}_doppler" in schema.names:
-            cols[f"{modality}_doppler"] = stream.lists("doppler", picked)
+        cols[columns.num_points] = pa.array((np.diff(np.asarray(xyz.offsets)) // 3).astype(np.int32))
+        cols[columns.xyz] = xyz
+        cols[columns.intensity] = stream.lists("intensity", picked)
+        if columns.time_offset_ns in schema.names:
+            cols[columns.time_offset_ns] = stream.lists("time_offset_ns", picked)
+        if columns.doppler in schema.names:
+            cols[columns.doppler] = stream.lists("doppler", picked)
             ages = [radar_age_ns[r] if r >= 0 else np.zeros(0, np.int64) for r in picked]
             offsets = np.concatenate([[0], np.cumsum([len(a) for a in ages])]).astype(np.int32)
             values = np.concatenate(ages) if ages else np.zeros(0, np.int64)
-            cols[f"{modality}_age_ns"] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, pa.int64()))
+            cols[columns.age_ns] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, pa.int64()))
     return pa.table([cols[name] for name in schema.names], schema=schema)
 
 

@@ -13,13 +13,23 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.schema import CLUSTER_SPILL_FILE
+from pipeline.schema import (
+    AVIA_COLUMNS,
+    CLUSTER_SPILL_FILE,
+    FRAME_COLUMNS,
+    FRAME_TRUTH_COLUMNS,
+    RADAR_COLUMNS,
+)
 from stages.formats.decoded import list_array
 from stages.formats.extracted import list_column_frames
 
-# Columns copied from the extracted file as they are (their Arrow types are kept).
-CARRIED = ["sequence", "frame_index", "stamp_ns", "drone", "class_id", "gt_valid", "gt_stamp_ns", "gt_x_m", "gt_y_m",
-           "gt_z_m", "gt_vx_mps", "gt_vy_mps", "gt_vz_mps", "avia_xyz", "radar_xyz", "radar_doppler", "radar_age_ns"]
+# Columns copied from the extracted file as they are (their Arrow types are kept): what phase 2
+# builds a shard row from besides the foreground.
+CARRIED = [*FRAME_COLUMNS, *FRAME_TRUTH_COLUMNS, AVIA_COLUMNS.xyz, RADAR_COLUMNS.xyz, RADAR_COLUMNS.doppler,
+           RADAR_COLUMNS.age_ns]
+# The spill's own columns: each frame's Mid-360 foreground points (flat xyz) and their HDBSCAN labels.
+_FOREGROUND_XYZ = "foreground_xyz"
+_FOREGROUND_LABEL = "foreground_label"
 
 
 def foreground_file(directory: Path, sequence: str) -> Path:
@@ -28,10 +38,10 @@ def foreground_file(directory: Path, sequence: str) -> Path:
 
 def write_foreground(path: Path, extracted: pa.Table, foreground: list[np.ndarray], labels: list[np.ndarray]) -> None:
     """The carried columns of `extracted` plus each frame's foreground points and labels."""
-    table = extracted.select(CARRIED).append_column("foreground_xyz", list_array([f.reshape(-1) for f in foreground]))
+    table = extracted.select(CARRIED).append_column(_FOREGROUND_XYZ, list_array([f.reshape(-1) for f in foreground]))
     offsets = np.concatenate([[0], np.cumsum([len(x) for x in labels])]).astype(np.int32)
     values = np.concatenate(labels).astype(np.int32) if labels else np.empty(0, np.int32)
-    table = table.append_column("foreground_label", pa.ListArray.from_arrays(pa.array(offsets), pa.array(values)))
+    table = table.append_column(_FOREGROUND_LABEL, pa.ListArray.from_arrays(pa.array(offsets), pa.array(values)))
     with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, table.schema) as writer:
         writer.write_table(table)
 
@@ -51,8 +61,12 @@ class Foreground:
         missing = self.table.column(column).is_null().to_numpy(zero_copy_only=False)
         return [None if gone else f for f, gone in zip(self.frames(column, width), missing, strict=True)]
 
+    def foreground(self) -> list[np.ndarray]:
+        """Each frame's Mid-360 foreground points, (n, 3)."""
+        return self.frames(_FOREGROUND_XYZ, 3)
+
     def labels(self) -> list[np.ndarray]:
-        return self.integers("foreground_label")
+        return self.integers(_FOREGROUND_LABEL)
 
     def integers(self, column: str) -> list[np.ndarray]:
         """An integer list column, one int64 array per frame."""

@@ -21,6 +21,10 @@ from pipeline.errors import FormatError
 from pipeline.padding import mask
 from pipeline.records import ShardEntry, ShardManifest
 from pipeline.schema import (
+    FRAME_COLUMNS,
+    GT_COLUMNS,
+    GT_POSITION_COLUMNS,
+    GT_VELOCITY_COLUMNS,
     SHARD_FILE,
     SHARD_FORMAT,
     SHARD_MANIFEST,
@@ -38,9 +42,6 @@ FIX = "rebuild the shards with `mmaud-pipe cluster` (or `dvc repro cluster`)"
 
 
 # --- a shard row: the codec ----------------------------------------------------------------
-
-# Columns that travel from the extracted file as they are (the rest are derived below).
-_CARRIED = ("sequence", "frame_index", "stamp_ns", "drone", "class_id")
 
 
 def _encode_fixed(values: np.ndarray, shape: tuple[int, ...], rows: int) -> pa.Array:
@@ -66,17 +67,19 @@ def shard_rows(carried: pa.Table, split: str, inputs: ModelInputs, lidar_pad: in
     def column(name: str) -> pa.Array | pa.ChunkedArray:
         if name in fixed:
             return _encode_fixed(getattr(inputs, name), fixed[name], n)
-        if name in _CARRIED:
+        if name in FRAME_COLUMNS:  # as the extracted file has them
             return carried.column(name)
         if name == "split":
             return pa.array([split] * n, pa.string())
-        if name == "gt_valid":
-            return pa.array(carried.column("gt_valid").to_numpy(zero_copy_only=False))
-        if name == "gt_stamp_ns":
-            return pa.array(carried.column("gt_stamp_ns").fill_null(0).to_numpy(), pa.int64())
-        if name.startswith("gt_"):  # positions zero where unknown, velocities NaN
-            values = carried.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
-            return pa.array(values if name.endswith("_mps") else np.nan_to_num(values, nan=0.0))
+        if name == GT_COLUMNS.valid:
+            return pa.array(carried.column(name).to_numpy(zero_copy_only=False))
+        if name == GT_COLUMNS.stamp_ns:
+            return pa.array(carried.column(name).fill_null(0).to_numpy(), pa.int64())
+        if name in GT_POSITION_COLUMNS:  # zero where unknown
+            return pa.array(np.nan_to_num(carried.column(name).to_numpy(zero_copy_only=False).astype(np.float64),
+                                          nan=0.0))
+        if name in GT_VELOCITY_COLUMNS:  # NaN where unknown
+            return pa.array(carried.column(name).to_numpy(zero_copy_only=False).astype(np.float64))
         return pa.array(getattr(inputs, name))  # the counts
 
     return pa.table([column(f.name) for f in schema], schema=schema)
@@ -99,12 +102,12 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         radar=points["radar_points"], radar_mask=torch.from_numpy(mask(ints("radar_count"), radar_pad)),
         radar_doppler=points["radar_doppler"], radar_age_s=points["radar_age_s"],
         radar_doppler_known=torch.from_numpy(table.column("radar_doppler_known").to_numpy(zero_copy_only=False).copy()),
-        target=floats("gt_x_m", "gt_y_m", "gt_z_m"),
-        gt_valid=torch.from_numpy(table.column("gt_valid").to_numpy(zero_copy_only=False).copy()),
-        target_velocity=floats("gt_vx_mps", "gt_vy_mps", "gt_vz_mps"),
+        target=floats(*GT_POSITION_COLUMNS),
+        gt_valid=torch.from_numpy(table.column(GT_COLUMNS.valid).to_numpy(zero_copy_only=False).copy()),
+        target_velocity=floats(*GT_VELOCITY_COLUMNS),
         clusters=points["clusters"], cluster_count=torch.from_numpy(ints("cluster_count")),
         stamp_ns=table.column("stamp_ns").to_numpy().copy(),
-        gt_stamp_ns=table.column("gt_stamp_ns").to_numpy().copy(),
+        gt_stamp_ns=table.column(GT_COLUMNS.stamp_ns).to_numpy().copy(),
         sequence=np.asarray(table.column("sequence").to_pylist(), dtype=object),
         drone=np.asarray(table.column("drone").to_pylist(), dtype=object),
         class_id=table.column("class_id").to_numpy().copy(),

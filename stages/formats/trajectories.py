@@ -15,6 +15,8 @@ from pipeline.schema import (
     TRAJECTORY_SCHEMA,
     TRAJECTORY_VERSION,
     check_format,
+    position_columns,
+    velocity_columns,
     with_format_metadata,
 )
 from stages.formats.atomic import atomic_path
@@ -32,8 +34,8 @@ def write_trajectory(path: Path, sequence: str, method: str, stamps_ns: np.ndarr
     schema = with_format_metadata(TRAJECTORY_SCHEMA, TRAJECTORY_FORMAT, TRAJECTORY_VERSION,
                                   {"sequence": sequence, "method": method})
     cols = {"sequence": pa.array([sequence] * n, pa.string()), "stamp_ns": pa.array(stamps_ns, pa.int64()),
-            **{f"{a}_m": pa.array(position_m[:, k]) for k, a in enumerate("xyz")},
-            **{f"v{a}_mps": pa.array(velocity_mps[:, k]) for k, a in enumerate("xyz")},
+            **{name: pa.array(position_m[:, k]) for k, name in enumerate(position_columns(""))},
+            **{name: pa.array(velocity_mps[:, k]) for k, name in enumerate(velocity_columns(""))},
             "has_lidar": pa.array(has_lidar), "has_radar": pa.array(has_radar),
             "drone_type": pa.array([drone_type] * n, pa.string()),
             "frame_type": pa.array(frame_type, pa.string()) if frame_type is not None else pa.nulls(n, pa.string()),

@@ -18,6 +18,8 @@ from pipeline.schema import (
     WORLD_TRUTH_SCHEMA,
     WORLD_TRUTH_VERSION,
     check_format,
+    position_columns,
+    velocity_columns,
     with_format_metadata,
 )
 from stages.formats.atomic import atomic_path
@@ -54,8 +56,8 @@ def read_world_truth(path: Path) -> WorldTruthFile:
         raise FormatError(f"{path}: unreadable world truth ({err}); {FIX}") from err
     check_format(table.schema.metadata, WORLD_TRUTH_FORMAT, WORLD_TRUTH_VERSION, str(path), FIX)
     stamps = table.column("stamp_ns").to_numpy()
-    position = np.stack([table.column(f"{a}_m").to_numpy() for a in "xyz"], axis=1)
-    velocity = np.stack([table.column(f"v{a}_mps").to_numpy() for a in "xyz"], axis=1)
+    position = np.stack([table.column(name).to_numpy() for name in position_columns("")], axis=1)
+    velocity = np.stack([table.column(name).to_numpy() for name in velocity_columns("")], axis=1)
     meta = table.schema.metadata or {}
     return WorldTruthFile(stamps, position, velocity, int(meta.get(b"seed", b"-1")))
 
