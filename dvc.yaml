@@ -136,8 +136,8 @@ stages:
         - stages/formats/shards.py
         - stages/kernels.py
         - stages/params.py
-        - stages/plots.py
         - stages/progress.py
+        - stages/render/plots.py
         - stages/train.py
       params:
         - train.epochs
@@ -226,8 +226,8 @@ stages:
       - stages/formats/world_truth.py
       - stages/kernels.py
       - stages/params.py
-      - stages/plots.py
-      - stages/report.py
+      - stages/render/plots.py
+      - stages/render/score_markdown.py
       - stages/score.py
     params:
       - score
@@ -261,8 +261,8 @@ stages:
       - stages/formats/atomic.py
       - stages/formats/predictions.py
       - stages/formats/score_page.py
-      - stages/html_report.py
       - stages/kernels.py
+      - stages/report.py
     outs:
       - metrics/score.html
 

@@ -286,7 +286,7 @@ def score(
     summary = _run(lambda: stage.run(section, shards_dir, models_dir, out_dir, metrics_path=metrics,
                                      report_path=report, plots_dir=plots_dir, world_truth_dir=world_truth,
                                      tum_dir=tum_dir))
-    OUT.print(stage.report_text(summary, section))
+    OUT.print(stage.markdown_text(summary, section))
 
 
 @app.command()
@@ -299,7 +299,7 @@ def report(
 ) -> None:
     """score's report as one self-contained HTML page: the verdict and tables, and per test flight
     interactive 3-D trajectories and errors over time (plotly; the `[view]` extra)."""
-    from stages import html_report as stage
+    from stages import report as stage
 
     _print(_run(lambda: stage.run(metrics, markdown, predictions, out_path)))
 

@@ -22,13 +22,13 @@ from pipeline.learning.classify import TypeClassifier
 from pipeline.learning.variant import TrainedVariant, TypedFlight, classify
 from pipeline.records import PredictedFlight, PredictSummary
 from pipeline.schema import PLOTS_DIR, SUBMISSION_FILE, TRAJECTORY_PLOT
-from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic
 from stages.formats.models import load_variants
 from stages.formats.predictions import read_query_stamps, write_submission_rows
 from stages.formats.shards import load_all, load_split
 from stages.formats.trajectories import trajectory_file, write_trajectory
 from stages.formats.tum import TUM_SUFFIX, write_tum
+from stages.render import plots
 
 
 def run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *,

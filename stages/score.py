@@ -26,14 +26,14 @@ from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
 from pipeline.records import ClassificationScores, ScoreSummary, VariantInfo
 from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_FILE, TRAJECTORY_PLOT
-from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
 from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
 from stages.formats.shards import concat_splits, load_all_splits, read_manifest, split_of_batches
 from stages.formats.tum import TRUTH_NAME, method_file, write_tum
 from stages.formats.world_truth import read_world_truth, truth_at_frames, truth_file
-from stages.report import render_report
+from stages.render import plots
+from stages.render.score_markdown import render_score_markdown
 
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
@@ -105,7 +105,7 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     if metrics_path:
         write_json(metrics_path, summary)
     if report_path:
-        write_bytes_atomic(report_path, report_text(summary, params).encode())
+        write_bytes_atomic(report_path, markdown_text(summary, params).encode())
     _plots(batch, sequences, by_name, summary, plots_dir or out_dir / PLOTS_DIR)
     return summary
 
@@ -120,9 +120,9 @@ def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarra
             write_tum(method_file(tum_dir, name, m.name), batch.stamp_ns[idx], m.position_m[idx])
 
 
-def report_text(summary: ScoreSummary, params: ScoreParams) -> str:
+def markdown_text(summary: ScoreSummary, params: ScoreParams) -> str:
     """metrics/score.md of `summary`."""
-    return render_report(summary, report_tables(summary, params))
+    return render_score_markdown(summary, report_tables(summary, params))
 
 
 def _classification(classifier: TrainedVariant, everything: SampleBatch, trajectory_flights: dict[str, np.ndarray],

@@ -20,11 +20,11 @@ from pipeline.learning.temporal import train_temporal
 from pipeline.learning.train import TrainingRun, train
 from pipeline.records import ClassifierCalibration, EpochRecord, ShardManifest, TrainSummary
 from pipeline.schema import SHARD_MANIFEST
-from stages import plots
 from stages.formats.atomic import disk_full_as_error, output_lock, sha256_file
 from stages.formats.models import save_model
 from stages.formats.shards import load_all, load_split, read_manifest
 from stages.progress import make_progress
+from stages.render import plots
 
 
 def shard_facts(params: ClassifierParams, manifest: ShardManifest) -> ClassifierParams:

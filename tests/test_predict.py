@@ -321,10 +321,10 @@ def test_the_html_report_loads_in_a_browser_with_its_plots_and_score_json_number
     numbers equal to score.json's."""
     from PIL import Image
 
-    from stages import html_report
+    from stages import report
 
     page = tmp_path / "score.html"
-    html_report.run(scored.metrics, scored.report, scored.out / "predictions.parquet", page)
+    report.run(scored.metrics, scored.report, scored.out / "predictions.parquet", page)
     text = page.read_text()
     assert not re.search(r"<(script|link|img)[^>]+(src|href)=\"?https?:", text)  # self-contained
     probed = tmp_path / "probed.html"

@@ -1,5 +1,5 @@
-"""Which methods each part of the report shows. The report (`stages/report.py`) renders; the
-choice of rows, and the comparisons its sentences state, are made here from the scores."""
+"""Which methods each part of score's tables (metrics/score.md) shows. `stages/render/score_markdown.py`
+renders them; the choice of rows, and the comparisons its sentences state, are made here from the scores."""
 
 from __future__ import annotations
 

@@ -1,0 +1,233 @@
+"""metrics/score.md: the score summary in words and tables, sanity rows beside every method."""
+
+from __future__ import annotations
+
+from pipeline.evaluation.tables import ReportTables
+from pipeline.learning.rig import Z as RIG_Z
+from pipeline.records import MethodKind, MethodResult, ScoreSummary, TrajectoryFigures
+
+
+def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
+    return f"{value:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _pos(f: TrajectoryFigures) -> str:
+    return _ci(f.position_rmse_m, f.position_rmse_ci95_lo_m, f.position_rmse_ci95_hi_m)
+
+
+def _vel(f: TrajectoryFigures) -> str:
+    return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
+
+
+def _opt(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _all_frames(f: TrajectoryFigures) -> str:
+    if f.position_rmse_all_frames_m is None:
+        return "-"
+    return _ci(f.position_rmse_all_frames_m, f.position_rmse_all_frames_ci95_lo_m or float("nan"),
+               f.position_rmse_all_frames_ci95_hi_m or float("nan"))
+
+
+def _method_row(name: str, r: MethodResult) -> str:
+    return (f"| {name} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
+            f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} | "
+            f"{_all_frames(r)} | {_opt(r.time_to_lock_s, 1)} |")
+
+
+def _listing(names: list[str]) -> str:
+    return ", ".join(f"`{n}`" for n in names) if names else "none"
+
+
+def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
+    m, v = summary.methods, summary.verdict
+    bp, bv = m[v.best_sanity_position], m[v.best_sanity_velocity]
+    learned = [n for n, r in m.items() if r.kind == MethodKind.learned]
+    baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
+    lines = [
+        f"- Best sanity row on position: `{v.best_sanity_position}`, {_pos(bp)} m; on velocity: "
+        f"`{v.best_sanity_velocity}`, {_vel(bv)} m/s.",
+        f"- Beat it on position (whole interval below): {_listing(v.beat_sanity_position)}.",
+        f"- Beat it on velocity: {_listing(v.beat_sanity_velocity)}.",
+    ]
+    lost_pos = [n for n in learned if n in v.not_beating_sanity_position]
+    lost_vel = [n for n in learned if n in v.not_beating_sanity_velocity]
+    if len(lost_pos) == len(learned):
+        lines.append(f"- **No learned method beats `{v.best_sanity_position}` on position**: the networks, as "
+                     "trained here, have not learned more than that simple predictor gives.")
+    elif lost_pos:
+        lines.append(f"- Learned methods that do **not** beat it on position: {_listing(lost_pos)}.")
+    worse_pos = [n for n in learned if m[n].position_rmse_m >= bp.position_rmse_m]
+    if worse_pos:
+        lines.append(f"- Learned methods whose position RMSE is not even nominally below "
+                     f"`{v.best_sanity_position}`'s ({bp.position_rmse_m:.2f} m): {_listing(worse_pos)}.")
+    if len(lost_vel) == len(learned):
+        lines.append(f"- **No learned method beats `{v.best_sanity_velocity}` on velocity.**")
+    elif lost_vel:
+        lines.append(f"- Learned methods that do **not** beat it on velocity: {_listing(lost_vel)}.")
+    lost_base = [n for n in baseline if n in v.not_beating_sanity_position]
+    if lost_base:
+        lines.append(f"- Baseline forms that do not beat it on position: {_listing(lost_base)}.")
+    check = tables.baseline_check
+    if check.best is None:
+        lines.append("- **The classical baseline does not beat the constant predictor: it is broken, not beaten.**")
+    else:
+        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: {_listing(check.beating)} (best "
+                     f"`{check.best}`, {_pos(m[check.best])} m vs {_pos(m[check.constant])} m).")
+    for label, kind, chosen in tables.best_by_family:
+        lines.append(f"- Best {kind} method, {label}: `{chosen}`, {_pos(m[chosen])} m, {_vel(m[chosen])} m/s.")
+    lines += ["", "Like with like: each causal label against the best sanity row that looks no further ahead "
+              "(`yes` rows for `yes` methods; `yes` and `estimator` rows for `estimator` methods; all for `no`):", ""]
+    for label, family in v.by_causality.items():
+        row = m[family.best_sanity_position]
+        lines.append(f"- causal `{label}`: best sanity row `{family.best_sanity_position}`, {_pos(row)} m. Beat it on "
+                     f"position: {_listing(family.beat_sanity_position)}; on velocity "
+                     f"(`{family.best_sanity_velocity}`): {_listing(family.beat_sanity_velocity)}.")
+    beating = [n for n, a in v.against_anchor.items() if a.beats_position]
+    losing = [n for n, a in v.against_anchor.items() if not a.beats_position]
+    lines += ["", "Each per-frame network against its own anchor without the network (same modalities, same form):",
+              "", f"- beats it on position (whole interval below): {_listing(beating)};",
+              f"- does **not**: {_listing(losing)};",
+              f"- lower median error than its anchor: "
+              f"{_listing([n for n, a in v.against_anchor.items() if a.lower_median])}."]
+    return lines
+
+
+def _table(summary: ScoreSummary, names: list[str]) -> list[str]:
+    head = ["| method | kind | causal | position RMSE m [95 % CI] | median m | p90 m | error > loss | "
+            "velocity RMSE m/s [95 % CI] | velocity from | all frames m [95 % CI] | lock s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    return head + [_method_row(n, summary.methods[n]) for n in names if n in summary.methods]
+
+
+def _whole_flights(summary: ScoreSummary, names: list[str]) -> list[str]:
+    """Against the world's exact truth on every frame (acquisition included), beside the recorded truth."""
+    m = summary.methods
+    if not names or m[names[0]].position_rmse_all_frames_m is None:
+        return ["No world truth (a real recording): every figure is against the recorded ground truth only."]
+    lines = ["| method | causal | recorded truth m [95 % CI] | every frame m [95 % CI] | first 2 s m | "
+             "time to lock s | flights not locked |", "|---|---|---|---|---|---|---|"]
+    for n in names:
+        r = m[n]
+        lines.append(f"| {n} | {r.causality} | {_pos(r)} | {_all_frames(r)} | {_opt(r.position_rmse_first_s_m)} | "
+                     f"{_opt(r.time_to_lock_s, 1)} | {r.flights_not_locked} of {len(summary.test_sequences)} |")
+    return lines
+
+
+def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
+    """metrics/score.md of `summary`; which rows each table holds is `tables`' choice."""
+    cov = summary.coverage
+    boot = summary.bootstrap
+    seqs = summary.test_sequences
+    lines = [
+        f"# Trajectory scores on {len(seqs)} held-out flights (split `{summary.split}`)", "",
+        f"Flights: {', '.join(f'`{s}`' for s in seqs)}. {cov.samples} frames, {cov.with_ground_truth} with ground "
+        f"truth (interpolated to the LiDAR stamp), {cov.with_truth_velocity} with a truth velocity; "
+        f"{cov.with_lidar_points} with LiDAR points, {cov.with_radar_points} with radar points, "
+        f"{cov.with_no_points} with none.",
+        "",
+        f"Every pooled RMSE has a 95 % two-level bootstrap interval (the flights drawn with replacement, then "
+        f"circular blocks of {boot['block_s']:g} s within each; {int(boot['replicates'])} replicates, seed "
+        f"{int(boot['seed'])}; a flight's own interval: its blocks); one method beats another only "
+        "when its whole interval lies below the other's. Seeds: "
+        + ", ".join(f"{k} {v}" for k, v in summary.seeds.items())
+        + ". Velocities are each method's own estimate where it has one (`state`), else differences of its "
+        "track (central offline, backward causal); see docs/EVALUATION.md. causal `yes`: neither the method "
+        "nor its inputs use a future frame; `estimator`: the method uses no future frame of the shards, but "
+        "reads the kept Mid-360 clusters, whose background map and LSTM filter look ahead (the whole flight, "
+        "2 s blocks); `no`: offline, may use the whole flight.",
+        "", "## Verdict", "", *_verdict(summary, tables), "",
+        "## Whole flights: every frame against the world's exact truth", "",
+        "The recorded ground truth starts late, ends early and has a gap; on synthetic recordings the world's "
+        "truth covers every frame (acquisition included). Locked: the error stays below 1 m for 2 s "
+        "(`score.lock_m`, `score.lock_hold_s`); the time is the mean over the flights that lock.", "",
+        *_whole_flights(summary, tables.whole_flight), "",
+        "## Every method, pooled over the test flights", "",
+        *_table(summary, tables.every_method), "",
+        "(error > loss: share of frames with a position error above the track-loss threshold.)", "",
+        "## Per flight (position RMSE m [95 % CI]; velocity RMSE m/s)", "",
+        "| method | " + " | ".join(seqs) + " |", "|---|" + "---|" * len(seqs),
+    ]
+    for name in tables.per_flight:
+        if name in summary.per_sequence:
+            cells = [f"{_pos(summary.per_sequence[name][s])}; {summary.per_sequence[name][s].velocity_rmse_mps:.2f}"
+                     for s in seqs]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "## The paper's tables, in form", "",
+              "Table 2 (baseline vs fusion) and Table 3 (loss and post-processing), same rows as the paper, "
+              "measured here:", "",
+              *_table(summary, tables.paper), "",
+              "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
+              "modalities (each network sees only its own points, anchor included):", "",
+              *_table(summary, tables.ablations)]
+    if tables.training_seeds:
+        lines += ["", "## Training seeds", "", "The same variant trained with another seed (`<variant>_seed<k>`): "
+                  "how much training alone moves a figure.", "", *_table(summary, tables.training_seeds)]
+    if summary.classification is not None:
+        lines += ["", *_classification(summary)]
+    return "\n".join(lines) + "\n"
+
+
+def _classification(summary: ScoreSummary) -> list[str]:
+    c = summary.classification
+    assert c is not None
+    lo, hi = c.flight_accuracy_ci95
+    f_lo, f_hi = c.frame_accuracy_ci95
+    above = f_lo > max(c.chance_accuracy, c.majority_frame_share)
+    flights_above = lo > max(c.chance_accuracy, c.majority_flight_share)
+    committed = (f"; {len(c.test_flights) - c.unknown_flights} given a type, {c.committed_accuracy:.2f} of them right"
+                 if c.committed_accuracy is not None else "")
+    seen_in_training = (f" {c.named_as_training} of them carry a training flight's name: on the classifier's own "
+                        "shards they are not held out; on another draw of the world (`scripts/replicate.sh`) they are "
+                        "new recordings." if c.named_as_training else "")
+    lines = ["## Drone-type classification (" + ("held-out flights, " if not c.named_as_training else "")
+             + "every type on both sides)", "",
+             f"Trained on {', '.join(f'`{f}`' for f in c.train_flights)}; tested on {len(c.test_flights)} "
+             f"flights.{seen_in_training} Flight accuracy {c.flight_accuracy:.2f} [{lo:.2f}, {hi:.2f}] (Wilson; an "
+             f"unknown flight counts as wrong), the most common test type's share of flights "
+             f"{c.majority_flight_share:.2f}"
+             + (" (the interval lies above it and chance)" if flights_above else
+                " (**the interval is not above it and chance**)")
+             + f"; {c.unknown_flights} {'flight' if c.unknown_flights == 1 else 'flights'} unknown (unlike every "
+             f"type's training flights, or {len(c.other_rig)} of them with another rig's beam spacing){committed}. "
+             f"Frame "
+             f"accuracy {c.frame_accuracy:.2f} [{f_lo:.2f}, {f_hi:.2f}] over {c.frames} frames; chance "
+             f"{c.chance_accuracy:.2f}, the most common test type's share of frames {c.majority_frame_share:.2f}. "
+             + ("The frame accuracy's interval lies above both." if above else
+                "**The frame accuracy is not above both chance levels.**"), ""]
+    if c.flights_lidar_saw < len(c.test_flights) and c.accuracy_where_lidar_saw_ci95 is not None:
+        s_lo, s_hi = c.accuracy_where_lidar_saw_ci95
+        lines += [f"On {len(c.test_flights) - c.flights_lidar_saw} of the test flights no LiDAR point came within "
+                  f"1.5 m of the drone in any frame (from the truth, a diagnostic): nothing showed its shape. On the "
+                  f"{c.flights_lidar_saw} others the flight accuracy is {c.accuracy_where_lidar_saw:.2f} "
+                  f"[{s_lo:.2f}, {s_hi:.2f}].", ""]
+    held = c.heldout_calibration
+    threshold = (f"unknown beyond novelty {held.novelty_threshold:.2f}, the largest of {held.novelty_flights} "
+                 "held-out flights' distances" if held and held.novelty_threshold is not None
+                 else "no flight could be measured for novelty")
+    if held and held.rig_spacing_rad is not None:
+        threshold += (f"; the training rig's Mid-360 beam spacing {held.rig_spacing_rad * 1e3:.1f} mrad over "
+                      f"{held.rig_flights} flights, another rig's beyond {RIG_Z:g} standard errors")
+    lines += [f"Calibration: the flights' confidence has an expected calibration error of {c.flight_ece:.2f} here"
+              + (f"; on the {held.flights} training flights, each held out, {held.flight_ece:.2f} "
+                 f"({held.flight_ece_untempered:.2f} untempered; frames {held.frame_ece:.2f}, "
+                 f"{held.frame_ece_untempered:.2f} untempered; temperatures {held.frame_temperature:.3g} for frames, "
+                 f"{held.flight_temperature:.3g} for flights; held-out flight accuracy {held.flight_accuracy:.2f}; "
+                 f"{threshold})" if held else "") + ".", "",
+              "| flight | type | predicted | confidence | novelty | beam spacing / training rig's "
+              "| frames the LiDAR saw it |", "|---|---|---|---|---|---|---|"]
+
+    def ratio(f: str) -> str:
+        r = c.beam_spacing_ratio.get(f)
+        return "-" if r is None else f"{r:.2f}" + (" (another rig)" if f in c.other_rig else "")
+
+    lines += [f"| {f} | {t} | {c.predicted[f]} | {c.confidence[f]:.2f} | {c.novelty[f]:.2f} | {ratio(f)} | "
+              f"{c.frames_lidar_saw[f]} |" for f, t in c.test_flights.items()]
+    for what, confusion, columns in (("Flights", c.confusion_flights, [*c.classes, "unknown"]),
+                                     ("Frames", c.confusion_frames, c.classes)):
+        lines += ["", f"{what} (rows: true type, columns: predicted):", "",
+                  "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+        lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |"
+                  for name, row in zip(c.classes, confusion, strict=True)]
+    return lines
