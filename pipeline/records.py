@@ -458,11 +458,12 @@ class MethodKind(StrEnum):
 
 
 class Causality(StrEnum):
-    """How much of the future a method sees, as the report labels it."""
+    """How much of the future a method sees: score.json, score.md and the page print the values,
+    the members are named as them (the report's column is "causal": yes, estimator, no)."""
 
-    live = "yes"  # neither the method nor its inputs use a future frame: it could run live
+    yes = "yes"  # neither the method nor its inputs use a future frame: it could run live
     estimator = "estimator"  # the estimator uses no future frame, but its inputs (the shards) look ahead
-    offline = "no"  # the method itself uses future frames
+    no = "no"  # the method itself uses future frames
 
 
 @dataclass(frozen=True)
@@ -506,12 +507,12 @@ class MethodResult(TrajectoryFigures):
 
     @property
     def causality(self) -> Causality:
-        return Causality.live if self.causal else Causality.estimator if self.estimator_causal else Causality.offline
+        return Causality.yes if self.causal else Causality.estimator if self.estimator_causal else Causality.no
 
     def in_family(self, family: Causality) -> bool:
-        """live: could run live; estimator: uses no future frame of the shards (live methods
-        included); offline: uses future frames."""
-        if family == Causality.live:
+        """yes: could run live; estimator: uses no future frame of the shards (the `yes` methods
+        included); no: uses future frames."""
+        if family == Causality.yes:
             return self.causal
         return self.estimator_causal if family == Causality.estimator else not self.estimator_causal
 

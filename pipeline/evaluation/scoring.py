@@ -30,7 +30,7 @@ from pipeline.records import (
 )
 
 # how far ahead each label looks: a method may be judged against a sanity row that looks no further
-LOOKAHEAD = {Causality.live: 0, Causality.estimator: 1, Causality.offline: 2}
+LOOKAHEAD = {Causality.yes: 0, Causality.estimator: 1, Causality.no: 2}
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ from pipeline.records import Causality, MethodKind, ScoreSummary
 
 ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2}
 # the report's "best of" lines: each causal family, classical then learned
-FAMILIES = ((Causality.live, "causal end to end"), (Causality.estimator, "causal estimator"),
-            (Causality.offline, "offline"))
+FAMILIES = ((Causality.yes, "causal end to end"), (Causality.estimator, "causal estimator"),
+            (Causality.no, "offline"))
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ def plotted_methods(summary: ScoreSummary) -> list[str]:
     """The per-flight plots' methods (PNG and HTML): the best sanity row, the paper's fusion, the
     best offline baseline, the best offline and the best causal-estimator learned methods."""
     fallback = summary.verdict.best_sanity_position
-    families = ((MethodKind.baseline, Causality.offline), (MethodKind.learned, Causality.offline),
+    families = ((MethodKind.baseline, Causality.no), (MethodKind.learned, Causality.no),
                 (MethodKind.learned, Causality.estimator))
     shown = [fallback, f"{summary.main}:{Post.outlier_fix_and_smoothing}",
              *(best(summary.methods, kind, family, fallback) for kind, family in families)]
