@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.config import KalmanParams
-from pipeline.tracking.baseline import FrameCandidates, track
+from pipeline.tracking.baseline import track
+from pipeline.tracking.detections import Detections
 
 
 def _cluster(xyz, prob=0.9):
-    return FrameCandidates(np.atleast_2d(xyz).astype(float), np.full(1, 0.3), np.ones(1, bool), np.full(1, prob))
+    return Detections(np.atleast_2d(xyz).astype(float), np.full((1, 3), 0.3**2), from_cluster=np.ones(1, bool),
+                      drone_probability=np.full(1, prob))
 
 
 def _avia(xyz):
-    return FrameCandidates(np.atleast_2d(xyz).astype(float), np.full(1, 0.5), np.zeros(1, bool), np.zeros(1))
+    return Detections(np.atleast_2d(xyz).astype(float), np.full((1, 3), 0.5**2))
 
 
 def test_kalman_tracks_constant_velocity_reports_its_velocity_and_ignores_clutter():
@@ -22,7 +24,7 @@ def test_kalman_tracks_constant_velocity_reports_its_velocity_and_ignores_clutte
     cands = [_cluster(truth[i]) for i in range(60)]
     cands[30] = _cluster([40.0, 40.0, 40.0])  # clutter instead of the drone
     for i in range(35, 40):
-        cands[i] = FrameCandidates.empty()  # missed frames: coast
+        cands[i] = Detections()  # missed frames: coast
     causal, offline = track(stamps, cands, np.zeros(3), KalmanParams())
     assert causal.confirmed[3:].all() and not causal.confirmed[:2].any()  # 3 of 5 confirms
     assert np.abs(causal.position_m[10:] - truth[10:]).max() < 0.3
@@ -38,8 +40,9 @@ def test_kalman_reseeds_after_locking_onto_a_bird():
     bird = np.stack([np.full(120, -6.0), np.full(120, 3.0), 12.0 + np.arange(120) * 0.02], 1)
     cands = [_cluster(drone[i]) for i in range(20)]
     cands += [_avia(bird[i]) for i in range(20, 50)]  # drone missed; only the bird overhead
-    cands += [FrameCandidates(np.stack([drone[i], bird[i]]), np.array([0.3, 0.5]), np.array([True, False]),
-                              np.array([0.9, 0.0])) for i in range(50, 120)]  # both seen from here on
+    cands += [Detections(np.stack([drone[i], bird[i]]), np.array([[0.3**2] * 3, [0.5**2] * 3]),
+                         from_cluster=np.array([True, False]), drone_probability=np.array([0.9, 0.0]))
+              for i in range(50, 120)]  # both seen from here on
     causal, offline = track(stamps, cands, np.zeros(3), KalmanParams())
     assert causal.seeds >= 3  # the drone, the bird, the drone again
     assert np.linalg.norm(causal.position_m[45:50] - bird[45:50], axis=1).max() < 1.0  # it did lock on

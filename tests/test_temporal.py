@@ -13,7 +13,8 @@ from pipeline.config import FusionConfig, SmootherParams, TemporalConfig, TrainP
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.learning.temporal import flight_inputs, predict_flight, train_temporal
 from pipeline.recording.radar import repeat_ages_ns
-from pipeline.tracking.smoother import FrameEvidence, smooth, track_causal
+from pipeline.tracking.detections import Detections
+from pipeline.tracking.smoother import smooth, track_causal
 from stages.formats.shards import load_split
 
 NS = 1_000_000_000
@@ -31,13 +32,13 @@ def _constant_velocity_flight(seed: int = 0, n: int = 200, noise_m: float = 0.5,
     bad = set(rng.choice(n, outliers, replace=False).tolist())
     for i in range(n):
         if i % 7 == 3:  # missed frames: bridged by the motion model
-            evidence.append(FrameEvidence())
+            evidence.append(Detections())
             continue
         z = truth[i] + rng.normal(0, noise_m, 3)
         if i in bad:
             z = truth[i] + rng.uniform(-15, 15, 3)  # clutter far off
         u = z / np.linalg.norm(z)
-        evidence.append(FrameEvidence(z[None], np.full((1, 3), noise_m**2), np.zeros(1),
+        evidence.append(Detections(z[None], np.full((1, 3), noise_m**2), np.zeros(1),
                                       np.array([u @ velocity + rng.normal(0, 0.15)]), u[None], np.array([0.15**2])))
     return stamps, truth, velocity, evidence
 
@@ -61,12 +62,12 @@ def test_a_repeated_radar_point_of_known_age_is_where_the_drone_was():
     for i, ev in enumerate(evidence):
         if i >= 5 and len(evidence[i - 5].positions_m):
             old = evidence[i - 5]
-            stale.append(ev.extended(FrameEvidence(old.positions_m, old.position_var, np.full(1, 0.5))))
+            stale.append(ev.extended(Detections(old.positions_m, old.position_var, np.full(1, 0.5))))
         else:
             stale.append(ev)
     params = replace(SmootherParams(), process_noise=0.5)
     with_age = smooth(stamps, stale, stale, np.zeros(3), params, keep_primary=False)
-    blind = [FrameEvidence(ev.positions_m, ev.position_var) for ev in stale]  # ages forgotten
+    blind = [Detections(ev.positions_m, ev.position_var) for ev in stale]  # ages forgotten
     without = smooth(stamps, blind, blind, np.zeros(3), params, keep_primary=False)
     err = lambda r: np.sqrt(np.mean(np.linalg.norm(r.position_m[10:-10] - truth[10:-10], axis=1) ** 2))  # noqa: E731
     assert err(with_age) < 0.15 < 0.4 < err(without)
@@ -97,11 +98,11 @@ def test_repeat_ages_of_jittered_repeats_chain_to_the_first_appearance():
     assert all((x == 0).all() for x in none)  # no exact copies: with match 0 every point is fresh
 
 
-def _perturbed(evidence: list[FrameEvidence], k: int) -> list[FrameEvidence]:
+def _perturbed(evidence: list[Detections], k: int) -> list[Detections]:
     """Frame k's measurement moved by 0.3 m (inside the gate: it is used)."""
     out = list(evidence)
     ev = out[k] if len(out[k].positions_m) else out[k + 1]
-    out[k] = FrameEvidence(ev.positions_m + 0.3, ev.position_var)
+    out[k] = Detections(ev.positions_m + 0.3, ev.position_var)
     return out
 
 
@@ -166,9 +167,9 @@ def test_the_causal_temporal_model_never_reads_a_future_frame(small_shards, k):
 def test_doppler_readings_stay_with_their_radar_points_through_pooling_and_gating():
     """A network's estimate put before the radar points must not shift which point a Doppler
     reading belongs to; gating keeps or drops each reading with its own point."""
-    radar = FrameEvidence(np.array([[10.0, 0, 5], [40.0, 40, 5]]), np.full((2, 3), 0.25), np.zeros(2),
+    radar = Detections(np.array([[10.0, 0, 5], [40.0, 40, 5]]), np.full((2, 3), 0.25), np.zeros(2),
                           np.array([3.0, 0.0]), np.array([[1.0, 0, 0], [0.7, 0.7, 0]]), np.full(2, 0.01))
-    network = FrameEvidence(np.array([[10.2, 0.1, 5.0]]), np.full((1, 3), 0.5))
+    network = Detections(np.array([[10.2, 0.1, 5.0]]), np.full((1, 3), 0.5))
     pooled = network.extended(radar)
     assert pooled.doppler_of.tolist() == [1, 2]
     near_drone = pooled.only(np.array([True, True, False]))  # the far (clutter) point gated out

@@ -1,10 +1,11 @@
 """The paper's classical baseline, made fair: a LiDAR-only constant-velocity Kalman tracker
 with track management, in a causal (filter) and an offline (RTS-smoothed) form.
 
-Candidates per frame: the kept Mid-360 clusters (LSTM drone probability >= the keep
-threshold; the most drone-like seeds a track) and, as a gated fallback, the median of the
-Avia points (the upward Avia sees the drone overhead, but also birds). Track management:
-- association: the nearest candidate by Mahalanobis distance inside `gate_chi2`;
+Detections per frame (`pipeline.tracking.detections.Detections`): the kept Mid-360 clusters
+(LSTM drone probability >= the keep threshold; the most drone-like seeds a track) and, as a
+gated fallback, the median of the Avia points (the upward Avia sees the drone overhead, but
+also birds). Track management:
+- association: the nearest detection by Mahalanobis distance inside `gate_chi2`;
 - confirmation: M of the last N frames associated (`confirm_hits` of `confirm_frames`);
   a tentative track that misses it is dropped;
 - re-seeding on track quality: a track is dropped and re-seeded when it has coasted
@@ -27,19 +28,9 @@ import numpy as np
 
 from pipeline.config import KalmanParams
 from pipeline.tracking import kalman
+from pipeline.tracking.detections import Detections
+from pipeline.tracking.motion import MotionModel
 from pipeline.tracking.postprocess import fill_gaps, track_velocity
-
-
-@dataclass(frozen=True)
-class FrameCandidates:
-    positions_m: np.ndarray  # (C, 3)
-    noise_m: np.ndarray  # (C,) measurement std
-    from_cluster: np.ndarray  # (C,) bool: a kept Mid-360 cluster (else the Avia fallback)
-    probability: np.ndarray  # (C,) LSTM drone probability (Avia: 0)
-
-    @classmethod
-    def empty(cls) -> FrameCandidates:
-        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -63,19 +54,21 @@ class _Track:
     confirmed: bool = False
 
 
-def _seed_choice(c: FrameCandidates) -> int | None:
+def _seed_choice(c: Detections) -> int | None:
     """Most drone-like kept cluster, else the Avia fallback, else none."""
     if not len(c.positions_m):
         return None
     clusters = np.flatnonzero(c.from_cluster)
     if len(clusters):
-        return int(clusters[np.argmax(c.probability[clusters])])
+        return int(clusters[np.argmax(c.drone_probability[clusters])])
     return 0
 
 
-def track(stamps_ns: np.ndarray, candidates: list[FrameCandidates], prior_m: np.ndarray, params: KalmanParams
+def track(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarray, params: KalmanParams
           ) -> tuple[TrackEstimate, TrackEstimate]:
-    """(causal, offline) estimates for every frame of one sequence."""
+    """(causal, offline) estimates for every frame of one sequence, from the frames' kept
+    clusters and Avia fallback (their `position_var` the same on every axis)."""
+    model = MotionModel(order=2, noise=params.accel_noise_mps2)
     n = len(stamps_ns)
     pos, vel = np.zeros((n, 3)), np.zeros((n, 3))
     confirmed_at = np.zeros(n, bool)
@@ -84,19 +77,19 @@ def track(stamps_ns: np.ndarray, candidates: list[FrameCandidates], prior_m: np.
     held = np.asarray(prior_m, np.float64)
     seeds = 0
     for i in range(n):
-        c, t_ns = candidates[i], int(stamps_ns[i])
+        c, t_ns = detections[i], int(stamps_ns[i])
         drop = False
         if current is not None:
             dt = (t_ns - int(stamps_ns[i - 1])) / 1e9
-            x_pred, p_pred = kalman.predict(current.x, current.p, dt, params.accel_noise_mps2)
+            x_pred, p_pred = kalman.predict(current.x, current.p, dt, model)
             x, p = x_pred, p_pred
             best, best_d2 = None, np.inf
             for j in range(len(c.positions_m)):
-                _, _, d2 = kalman.innovation(x_pred, p_pred, c.positions_m[j], np.full(3, c.noise_m[j] ** 2))
+                _, _, d2 = kalman.innovation(x_pred, p_pred, c.positions_m[j], c.position_var[j])
                 if d2 <= params.gate_chi2 and d2 < best_d2:
                     best, best_d2 = j, d2
             if best is not None:
-                x, p = kalman.update(x_pred, p_pred, c.positions_m[best], np.full(3, c.noise_m[best] ** 2))
+                x, p = kalman.update(x_pred, p_pred, c.positions_m[best], c.position_var[best])
                 current.last_update_ns, current.last_update_frame = t_ns, i
                 if c.from_cluster[best]:
                     current.last_cluster_ns = t_ns
@@ -129,18 +122,17 @@ def track(stamps_ns: np.ndarray, candidates: list[FrameCandidates], prior_m: np.
         if current is None:
             pick = _seed_choice(c)
             if pick is not None and (c.from_cluster[pick] or not drop):
-                x, p = kalman.initial_state(c.positions_m[pick], np.full(3, c.noise_m[pick] ** 2),
-                                            params.init_velocity_std_mps)
+                x, p = kalman.initial_state(c.positions_m[pick], c.position_var[pick], params.init_velocity_std_mps)
                 # an Avia-seeded track gets avia_only_max_s from its seeding to meet a kept cluster
                 current = _Track(x, p, kalman.FilterTrace.start(i, x, p), t_ns, t_ns, i, deque([True]))
                 seeds += 1
     if current is not None and current.confirmed:
         finished.append(current.trace.until(current.last_update_frame))
     causal = TrackEstimate(pos, vel, confirmed_at, seeds)
-    return causal, _offline(stamps_ns, finished, causal, seeds)
+    return causal, _offline(stamps_ns, finished, model, causal, seeds)
 
 
-def _offline(stamps_ns: np.ndarray, traces: list[kalman.FilterTrace], causal: TrackEstimate,
+def _offline(stamps_ns: np.ndarray, traces: list[kalman.FilterTrace], model: MotionModel, causal: TrackEstimate,
              seeds: int) -> TrackEstimate:
     """RTS over every confirmed track, from its seed to its last update; frames no track covers
     (between tracks, and their coasting tails) are interpolated between the smoothed tracks
@@ -149,7 +141,7 @@ def _offline(stamps_ns: np.ndarray, traces: list[kalman.FilterTrace], causal: Tr
     pos, vel = np.zeros((n, 3)), np.full((n, 3), np.nan)
     covered = np.zeros(n, bool)
     for trace in traces:
-        xs, _ = kalman.rts_smooth(trace)
+        xs, _ = kalman.rts_smooth(trace, model)
         rows = slice(trace.first, trace.first + len(trace))
         pos[rows], vel[rows] = xs[:, :, 0], xs[:, :, 1]
         covered[rows] = True

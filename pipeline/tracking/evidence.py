@@ -1,5 +1,6 @@
-"""Per-frame evidence for the smoothers: the raw candidates a frame offers, and a per-frame
-estimator's output as a measurement with its uncertainty."""
+"""Per-frame evidence for the smoother and the causal tracker, as `Detections`: the raw
+candidates a frame offers, and a per-frame estimator's output as a measurement with its
+uncertainty; and the track of one sequence from them."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import numpy as np
 
 from pipeline.config import SmootherParams
 from pipeline.dataset import SampleBatch
-from pipeline.tracking.smoother import FrameEvidence, Smoothed, smooth, track_causal
+from pipeline.tracking.detections import Detections
+from pipeline.tracking.smoother import Smoothed, smooth, track_causal
 
 
 def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
@@ -16,7 +18,7 @@ def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
 
 
 def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
-                       var_scale: np.ndarray | None = None) -> FrameEvidence:
+                       var_scale: np.ndarray | None = None) -> Detections:
     """Frame i's raw candidates: radar points (with repeat age, and Doppler where the source
     carries it) first, then the kept Mid-360 cluster centroids and the Avia points' median.
     `var_scale` (T,): what each candidate's variance is multiplied by, in the padded order of
@@ -34,11 +36,15 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
                           np.full((len(clusters), 3), params.cluster_noise_m**2),
                           np.full((len(avia), 3), params.avia_noise_m**2)])
     ages = np.concatenate([age, np.zeros(len(clusters) + len(avia))])
+    from_cluster = np.concatenate([np.zeros(n, bool), np.ones(len(clusters), bool), np.zeros(len(avia), bool)])
+    probability = np.concatenate([np.zeros(n), batch.clusters[i, : len(clusters), 3].numpy().astype(np.float64),
+                                  np.zeros(len(avia))])
     if not bool(batch.radar_doppler_known[i]):  # no Doppler in the recording: no velocity reading
-        evidence = FrameEvidence(positions, var, ages)
+        evidence = Detections(positions, var, ages, from_cluster=from_cluster, drone_probability=probability)
     else:
         direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
-        evidence = FrameEvidence(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2))
+        evidence = Detections(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2),
+                              from_cluster=from_cluster, drone_probability=probability)
     if var_scale is None:
         return evidence
     pad_r, pad_c = batch.radar.shape[1], batch.clusters.shape[1]
@@ -50,18 +56,18 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
 
 
 def network_evidence(position_m: np.ndarray, known: np.ndarray, std_m: np.ndarray | None, i: int,
-                     params: SmootherParams) -> FrameEvidence:
+                     params: SmootherParams) -> Detections:
     """A per-frame estimate (N, 3) as a measurement of frame i, with its predicted per-axis
     std (N, 3), or a fixed one when the estimator has none; nothing where `known` is False."""
     if not known[i]:
-        return FrameEvidence()
+        return Detections()
     std = np.full(3, params.fixed_std_m) if std_m is None else np.maximum(std_m[i], params.min_std_m)
-    return FrameEvidence(position_m[i][None].astype(np.float64), (std**2)[None].astype(np.float64))
+    return Detections(position_m[i][None].astype(np.float64), (std**2)[None].astype(np.float64))
 
 
 
 def candidate_track(batch: SampleBatch, idx: np.ndarray, prior_m: np.ndarray, params: SmootherParams,
-                    causal: bool, own: list[FrameEvidence] | None = None,
+                    causal: bool, own: list[Detections] | None = None,
                     var_scale: np.ndarray | None = None) -> Smoothed:
     """The track of one sequence (rows `idx`, in time order) from its candidates: the offline
     smoother or the causal tracker. With `own` (a per-frame estimator's measurements) that

@@ -1,10 +1,11 @@
-"""Constant-velocity Kalman filtering and RTS smoothing, per axis, in numpy.
+"""Constant-velocity Kalman filtering and RTS smoothing, per axis, in numpy: the predictor,
+the updater and the RTS pass of the LiDAR-only baseline (`pipeline.tracking.baseline`).
 
-The state of each axis is [position, velocity] with white-acceleration process noise;
-the three axes are independent (diagonal measurement noise), so every step works on
-(3, 2) states and (3, 2, 2) covariances at once. Used by the LiDAR-only baseline
-(`pipeline.tracking.baseline`); the smoother over richer evidence (Doppler couples the axes) has its
-own full-state form (`pipeline.tracking.smoother`).
+The state of each axis is [position, velocity]; the motion model is the order-2
+`pipeline.tracking.motion.MotionModel` (white acceleration). The three axes are independent
+(diagonal measurement noise), so every step works on (3, 2) states and (3, 2, 2) covariances
+at once. The robust smoother over richer detections (Doppler couples the axes) stacks the
+same model's blocks into one full state (`pipeline.tracking.smoother`).
 
 Why hand-written rather than filterpy or Stone Soup: filterpy's `KalmanFilter` is one dense
 6-D filter stepped by Python calls, and is no longer maintained; Stone Soup has gating,
@@ -19,22 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def transition(dt_s: float) -> np.ndarray:
-    return np.array([[1.0, dt_s], [0.0, 1.0]])
+from pipeline.tracking.motion import MotionModel
 
 
-def process_noise(dt_s: float, accel_noise_mps2: float) -> np.ndarray:
-    """Discrete white-acceleration noise of one axis over dt."""
-    q = accel_noise_mps2 * accel_noise_mps2
-    dt2_s2 = dt_s * dt_s  # multiplied, not pow(): libm's pow rounds differently with and without FMA
-    return q * np.array([[dt2_s2 * dt2_s2 / 4, dt2_s2 * dt_s / 2], [dt2_s2 * dt_s / 2, dt2_s2]])
-
-
-def predict(x: np.ndarray, p: np.ndarray, dt_s: float, accel_noise_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+def predict(x: np.ndarray, p: np.ndarray, dt_s: float, model: MotionModel) -> tuple[np.ndarray, np.ndarray]:
     """x (3, 2), p (3, 2, 2) -> predicted state and covariance after dt."""
-    f = transition(dt_s)
-    return x @ f.T, f @ p @ f.T + process_noise(dt_s, accel_noise_mps2)
+    f = model.transition(dt_s)
+    return x @ f.T, f @ p @ f.T + model.process_noise(dt_s)
 
 
 def innovation(x: np.ndarray, p: np.ndarray, z: np.ndarray, r_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -94,13 +86,13 @@ class FilterTrace:
                            self.dt_s[:k])
 
 
-def rts_smooth(trace: FilterTrace) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth(trace: FilterTrace, model: MotionModel) -> tuple[np.ndarray, np.ndarray]:
     """Rauch-Tung-Striebel over one forward run: smoothed states (n, 3, 2) and covariances."""
     n = len(trace)
     xs = np.array(trace.x_filt, dtype=np.float64)
     ps = np.array(trace.p_filt, dtype=np.float64)
     for k in range(n - 2, -1, -1):
-        f = transition(trace.dt_s[k + 1])
+        f = model.transition(trace.dt_s[k + 1])
         p_pred = trace.p_pred[k + 1]
         gain = ps[k] @ f.T @ np.linalg.inv(p_pred)  # (3, 2, 2)
         xs[k] = xs[k] + np.einsum("aij,aj->ai", gain, xs[k + 1] - trace.x_pred[k + 1])

@@ -22,50 +22,13 @@ evidence are bridged by the motion model.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.config import SmootherParams
-
-
-@dataclass
-class FrameEvidence:
-    """Measurements of one frame (all may be empty)."""
-
-    positions_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (k, 3)
-    position_var: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (k, 3) per-axis variance
-    position_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) a repeat shows where it was
-    doppler_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (d,) radial velocities
-    doppler_dir: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (d, 3) unit vectors
-    doppler_var: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (d,)
-    doppler_of: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (d,) its position's row
-
-    def __post_init__(self) -> None:
-        if len(self.position_age_s) != len(self.positions_m):  # not given: fresh points
-            self.position_age_s = np.zeros(len(self.positions_m))
-        if len(self.doppler_of) != len(self.doppler_mps):  # not given: the first positions, in order
-            self.doppler_of = np.arange(len(self.doppler_mps), dtype=np.int64)
-
-    def extended(self, other: FrameEvidence) -> FrameEvidence:
-        return FrameEvidence(np.concatenate([self.positions_m, other.positions_m]),
-                             np.concatenate([self.position_var, other.position_var]),
-                             np.concatenate([self.position_age_s, other.position_age_s]),
-                             np.concatenate([self.doppler_mps, other.doppler_mps]),
-                             np.concatenate([self.doppler_dir, other.doppler_dir]),
-                             np.concatenate([self.doppler_var, other.doppler_var]),
-                             np.concatenate([self.doppler_of, other.doppler_of + len(self.positions_m)]))
-
-    def only(self, keep: np.ndarray) -> FrameEvidence:
-        """The positions where `keep` is True, with their Doppler readings."""
-        dop = keep[self.doppler_of]
-        new_row = np.cumsum(keep) - 1
-        return FrameEvidence(self.positions_m[keep], self.position_var[keep], self.position_age_s[keep],
-                             self.doppler_mps[dop], self.doppler_dir[dop], self.doppler_var[dop],
-                             new_row[self.doppler_of[dop]])
-
-    def __bool__(self) -> bool:
-        return bool(len(self.positions_m) or len(self.doppler_mps))
+from pipeline.tracking.detections import Detections
+from pipeline.tracking.motion import MotionModel, taylor_term
 
 
 @dataclass(frozen=True)
@@ -76,65 +39,37 @@ class Smoothed:
     evidence_frames: int  # frames with at least one measurement used
 
 
-def _taylor_term(dt_s: float, k: int) -> float:
-    """dt^k / k! by multiplication: libm's pow() rounds differently with and without FMA (another CPU)."""
-    term = 1.0
-    for i in range(1, k + 1):
-        term = term * dt_s / i
-    return term
-
-
-class _Model:
-    """The motion model: state layout, transition, process noise, measurement rows."""
+class _StateSpace:
+    """The smoother's full state [p (3), v (3), a (3)][: 3 * order]: the motion model's per-axis
+    blocks stacked over x, y, z, the measurement rows of a frame's detections, the initial state."""
 
     def __init__(self, params: SmootherParams) -> None:
+        self.motion = MotionModel(order=params.motion_order, noise=params.process_noise)
         self.order = params.motion_order
         self.dim = 3 * self.order
-        self.noise = params.process_noise
         self.params = params
-
-    def transition(self, dt_s: float) -> np.ndarray:
-        phi = np.eye(self.order)
-        for i in range(self.order):
-            for j in range(i + 1, self.order):
-                phi[i, j] = _taylor_term(dt_s, j - i)
-        return np.kron(phi, np.eye(3))
-
-    def process_noise(self, dt_s: float) -> np.ndarray:
-        """Discrete white noise on the highest derivative, constant over the step."""
-        g = np.array([_taylor_term(dt_s, self.order - i) for i in range(self.order)])
-        return np.kron(self.noise * self.noise * np.outer(g, g), np.eye(3))
 
     def steps(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, dim, dim) transitions and process noises into each frame (the first: identity, 0)."""
         dts = np.concatenate([[0.0], np.diff(np.asarray(stamps_ns, np.int64)) / 1e9])
-        fs = np.array([self.transition(dt) for dt in dts])
-        qs = np.array([self.process_noise(dt) for dt in dts])
+        fs = np.array([np.kron(self.motion.transition(dt), np.eye(3)) for dt in dts])
+        qs = np.array([np.kron(self.motion.process_noise(dt), np.eye(3)) for dt in dts])
         return fs, qs
 
-    def rows(self, ev: FrameEvidence) -> np.ndarray:
+    def rows(self, ev: Detections) -> np.ndarray:
         """(m, dim) measurement rows of a frame: 3 per position (a point seen `age` ago shows
-        p - age v (+ age^2 / 2 a)), then one per Doppler reading (u . v at that age)."""
+        p - age v (+ age^2 / 2 a): the first row of the transition over -age), then one per
+        Doppler reading (u . v at that age)."""
         k, d = len(ev.positions_m), len(ev.doppler_mps)
         h = np.zeros((k, 3, self.dim))
         axes = np.arange(3)
-        term = np.ones(k)
-        for order in range(self.order):  # (-age)^order / order!, multiplied up (as _taylor_term)
-            h[:, axes, 3 * order + axes] = term[:, None]
-            term = term * -ev.position_age_s / (order + 1)
+        for order in range(self.order):
+            h[:, axes, 3 * order + axes] = np.asarray(taylor_term(-ev.position_age_s, order))[..., None]
         h_dop = np.zeros((d, self.dim))
         h_dop[:, 3:6] = ev.doppler_dir
         if self.order > 2:  # v(t - age) = v - age a
             h_dop[:, 6:9] = -ev.position_age_s[ev.doppler_of][:, None] * ev.doppler_dir
         return np.concatenate([h.reshape(3 * k, self.dim), h_dop])
-
-    def age_variance(self, age_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Variance the motion model adds to a position / a velocity seen `age_s` ago."""
-        q2 = self.noise * self.noise
-        age3 = age_s * age_s * age_s  # multiplied, not pow(): the same bits on every CPU
-        if self.order == 2:  # white acceleration: velocity random walk
-            return q2 * age3 / 3, q2 * age_s
-        return q2 * age3 * age_s * age_s / 20, q2 * age3 / 3
 
     def initial(self, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """At rest at z, diffuse: the first measurement then counts once, in its update."""
@@ -143,16 +78,20 @@ class _Model:
         return np.concatenate([z_m, np.zeros(self.dim - 3)]), np.diag(np.repeat(np.square(stds), 3))
 
 
-def _noise(model: _Model, ev: FrameEvidence, pos_scale: np.ndarray, dop_scale: np.ndarray) -> np.ndarray:
+def _predict(f: np.ndarray, q: np.ndarray, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return f @ x, f @ p @ f.T + q
+
+
+def _noise(model: _StateSpace, ev: Detections, pos_scale: np.ndarray, dop_scale: np.ndarray) -> np.ndarray:
     """(m,) measurement variances: the sensor's (times the robust scale) plus the motion
     model's over each reading's age."""
-    pos_age, dop_age = model.age_variance(ev.position_age_s)
+    pos_age, dop_age = model.motion.age_variance(ev.position_age_s)
     pos = (ev.position_var + pos_age[:, None]) * pos_scale[:, None]
     dop = (ev.doppler_var + dop_age[ev.doppler_of]) * dop_scale
     return np.concatenate([pos.reshape(-1), dop])
 
 
-def _update_frame(model: _Model, x: np.ndarray, p: np.ndarray, ev: FrameEvidence, pos_scale: np.ndarray,
+def _update_frame(model: _StateSpace, x: np.ndarray, p: np.ndarray, ev: Detections, pos_scale: np.ndarray,
                   dop_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All of a frame's measurements in one update, variances multiplied by the robust scales."""
     if not ev:
@@ -167,7 +106,7 @@ def _update_frame(model: _Model, x: np.ndarray, p: np.ndarray, ev: FrameEvidence
     return x, 0.5 * (p + p.T)
 
 
-def _normalised_residuals(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np.ndarray
+def _normalised_residuals(model: _StateSpace, ev: Detections, x: np.ndarray, p: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Per position (3 dof) and per Doppler reading (1 dof): residual^2 / (H P H^T + R)."""
     k = len(ev.positions_m)
@@ -178,7 +117,7 @@ def _normalised_residuals(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np
     return r2[: 3 * k].reshape(k, 3).sum(axis=1), r2[3 * k :]
 
 
-def _robust_scales(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np.ndarray
+def _robust_scales(model: _StateSpace, ev: Detections, x: np.ndarray, p: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Student-t variance multipliers (>= 1) of a frame's measurements against state (x, p)."""
     nu = model.params.student_t_dof
@@ -186,15 +125,15 @@ def _robust_scales(model: _Model, ev: FrameEvidence, x: np.ndarray, p: np.ndarra
     return np.maximum((nu + r2_pos) / (nu + 3), 1.0), np.maximum((nu + r2_dop) / (nu + 1), 1.0)
 
 
-def _gated(model: _Model, candidates: FrameEvidence, x: np.ndarray, p: np.ndarray) -> FrameEvidence:
+def _gated(model: _StateSpace, candidates: Detections, x: np.ndarray, p: np.ndarray) -> Detections:
     """The candidate positions (and their Doppler) inside the gate of state (x, p)."""
     if not len(candidates.positions_m):
-        return FrameEvidence()
+        return Detections()
     r2_pos, _ = _normalised_residuals(model, candidates, x, p)
     return candidates.only(r2_pos <= model.params.gate_chi2)
 
 
-def _forward(model: _Model, steps: tuple[np.ndarray, np.ndarray], evidence: list[FrameEvidence],
+def _forward(model: _StateSpace, steps: tuple[np.ndarray, np.ndarray], evidence: list[Detections],
              scales: list[tuple[np.ndarray, np.ndarray]], prior_m: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     fs, qs = steps
@@ -204,7 +143,7 @@ def _forward(model: _Model, steps: tuple[np.ndarray, np.ndarray], evidence: list
     xs_pred, ps_pred, xs, ps = np.zeros((n, d)), np.zeros((n, d, d)), np.zeros((n, d)), np.zeros((n, d, d))
     for i in range(n):
         if i:
-            x, p = fs[i] @ x, fs[i] @ p @ fs[i].T + qs[i]
+            x, p = _predict(fs[i], qs[i], x, p)
         xs_pred[i], ps_pred[i] = x, p
         x, p = _update_frame(model, x, p, evidence[i], *scales[i])
         xs[i], ps[i] = x, p
@@ -224,22 +163,22 @@ def _backward(steps: tuple[np.ndarray, np.ndarray], xs_pred: np.ndarray, ps_pred
     return xs, ps
 
 
-def _result(xs: np.ndarray, ps: np.ndarray, evidence: list[FrameEvidence]) -> Smoothed:
+def _result(xs: np.ndarray, ps: np.ndarray, evidence: list[Detections]) -> Smoothed:
     std = np.sqrt(np.maximum(np.einsum("nii->ni", ps)[:, :3], 0.0))
     return Smoothed(xs[:, :3].copy(), xs[:, 3:6].copy(), std, sum(1 for ev in evidence if ev))
 
 
-def smooth(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list[FrameEvidence], prior_m: np.ndarray,
+def smooth(stamps_ns: np.ndarray, primary: list[Detections], candidates: list[Detections], prior_m: np.ndarray,
            params: SmootherParams, keep_primary: bool = True) -> Smoothed:
     """Offline: robust RTS over the primary evidence, then over the candidates inside the gate
     of that track (plus the primary evidence, unless `keep_primary` is False: then the
     primary only finds the track).
 
     `candidates[i]` holds raw points of frame i (Doppler readings tied to their positions)."""
-    model = _Model(params)
+    model = _StateSpace(params)
     steps = model.steps(stamps_ns)
 
-    def robust(evidence: list[FrameEvidence], scales: list[tuple[np.ndarray, np.ndarray]]
+    def robust(evidence: list[Detections], scales: list[tuple[np.ndarray, np.ndarray]]
                ) -> tuple[np.ndarray, np.ndarray]:
         """Filter + RTS, reweighted `robust_iterations` times."""
         xs_pred, ps_pred, xs, ps = _forward(model, steps, evidence, scales, prior_m)
@@ -253,45 +192,45 @@ def smooth(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list
     evidence = primary
     xs, ps = robust(evidence, [(np.ones(len(ev.positions_m)), np.ones(len(ev.doppler_mps))) for ev in evidence])
     for _ in range(params.refine_rounds):  # the candidates inside the gate of the last track
-        evidence = [(p if keep_primary else FrameEvidence()).extended(_gated(model, c, xs[i], ps[i]))
+        evidence = [(p if keep_primary else Detections()).extended(_gated(model, c, xs[i], ps[i]))
                     for i, (p, c) in enumerate(zip(primary, candidates, strict=True))]
         xs, ps = robust(evidence, [_robust_scales(model, ev, xs[i], ps[i]) for i, ev in enumerate(evidence)])
     return _result(xs, ps, evidence)
 
 
-def _seed(ev: FrameEvidence) -> FrameEvidence:
+def _seed(ev: Detections) -> Detections:
     """One measurement to start a track on: the frame's most precise position (a kept cluster
     before the Avia median before a radar point; the first of equals: the most drone-like)."""
     j = int(np.argmin(ev.position_var.sum(axis=1)))
     return ev.only(np.arange(len(ev.positions_m)) == j)
 
 
-def track_causal(stamps_ns: np.ndarray, primary: list[FrameEvidence], candidates: list[FrameEvidence],
+def track_causal(stamps_ns: np.ndarray, primary: list[Detections], candidates: list[Detections],
                   prior_m: np.ndarray, params: SmootherParams, keep_primary: bool = True) -> Smoothed:
     """Causal: one forward pass. The track seeds on one measurement of the first frame with
     primary evidence; it re-seeds the same way after `restart_after_s` without evidence (not on a
     high normalised innovation: docs/EVALUATION.md says why). In between, each frame uses its
     candidates inside the gate of the prediction, and its primary evidence (weighted by its
     innovation) when `keep_primary`. Uses nothing after the frame it estimates."""
-    model = _Model(params)
+    model = _StateSpace(params)
     fs, qs = model.steps(stamps_ns)
     n = len(stamps_ns)
     x, p = model.initial(prior_m)
     started, last_evidence_ns = False, 0
     xs, ps = np.zeros((n, model.dim)), np.zeros((n, model.dim, model.dim))
-    used: list[FrameEvidence] = []
+    used: list[Detections] = []
     for i in range(n):
         t_ns = int(stamps_ns[i])
         if i:
-            x, p = fs[i] @ x, fs[i] @ p @ fs[i].T + qs[i]
+            x, p = _predict(fs[i], qs[i], x, p)
         stale = started and (t_ns - last_evidence_ns) / 1e9 > params.restart_after_s
-        ev = FrameEvidence()
+        ev = Detections()
         if (not started or stale) and len(primary[i].positions_m):
             ev = _seed(primary[i])
             x, p = model.initial(ev.positions_m[0])
             started = True
         elif started:
-            ev = (primary[i] if keep_primary else FrameEvidence()).extended(_gated(model, candidates[i], x, p))
+            ev = (primary[i] if keep_primary else Detections()).extended(_gated(model, candidates[i], x, p))
         if ev:
             x, p = _update_frame(model, x, p, ev, *_robust_scales(model, ev, x, p))
             if len(ev.positions_m):
