@@ -23,14 +23,14 @@ import torch
 from benchmarks.common import OUT, report
 from pipeline.config import ScoreParams
 from pipeline.dataset import sequences_of
-from pipeline.evaluation.evaluate import baseline_methods
-from pipeline.evaluation.methods import load_variants, training_prior
+from pipeline.evaluation.builders import training_prior
+from pipeline.evaluation.classical import baseline_methods
 from pipeline.learning.model import has_evidence
 from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
 from pipeline.learning.train import predict_distribution
 from pipeline.tracking.evidence import candidate_evidence, candidate_track, network_evidence
 from pipeline.tracking.smoother import smooth, track_causal
-from stages.formats.models import load_model
+from stages.formats.models import load_model, load_variants
 from stages.formats.shards import load_split
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from pipeline.config import PredictParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import ConfigError, InputError
-from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.evaluation.builders import training_prior, trajectory_methods
+from pipeline.evaluation.methods import MethodName
 from pipeline.learning.classify import TypeClassifier
 from pipeline.learning.variant import TrainedVariant, TypedFlight, classify
 from pipeline.records import PredictedFlight, PredictSummary
@@ -44,7 +45,9 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
     batch = load_split(shards_dir, params.split) if params.split else load_all(shards_dir)
     sequences = sequences_of(batch)
     prior = training_prior(variants, estimators.main)
-    (method,) = trajectory_methods(batch, sequences, prior, variants, estimators, wanted=params.method)
+    (method,) = trajectory_methods(batch, sequences, prior, variants, estimators,
+                                   wanted=MethodName.parse(params.method))
+    method_name = str(method.name)
     types = _types(params, variants, batch, sequences)
     queries = read_query_stamps(stamps_file) if stamps_file is not None else None
     if queries is not None and (unknown := sorted(set(queries) - set(sequences))):
@@ -55,7 +58,7 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
     for name, idx in sequences.items():
         stamps = batch.stamp_ns[idx]
         typed_flight = types.get(name)
-        write_trajectory(trajectory_file(out_dir, name), name, method.name, stamps, method.position_m[idx],
+        write_trajectory(trajectory_file(out_dir, name), name, method_name, stamps, method.position_m[idx],
                          method.velocity_mps[idx], batch.lidar_mask[idx].any(1).numpy(),
                          batch.radar_mask[idx].any(1).numpy(), typed_flight.drone_type if typed_flight else None,
                          typed_flight.frame_types() if typed_flight else None,
@@ -69,11 +72,11 @@ def _run(params: PredictParams, estimators: ScoreParams, shards_dir: Path, model
         t_s = (stamps - stamps[0]) / 1e9
         write_bytes_atomic(out_dir / PLOTS_DIR / TRAJECTORY_PLOT.format(sequence=name),
                            plots.trajectories(t_s, np.zeros((len(idx), 3)), np.zeros(len(idx), bool),
-                                              {method.name: method.position_m[idx]}, name))
+                                              {method_name: method.position_m[idx]}, name))
         flights[name] = PredictedFlight(frames=len(idx), drone_type=typed_flight.drone_type if typed_flight else None,
                                         confidence=typed_flight.result.flight.confidence if typed_flight else None)
     write_submission_rows(out_dir / SUBMISSION_FILE, rows)
-    return PredictSummary(method=method.name, classifier=params.classifier, flights=flights)
+    return PredictSummary(method=method_name, classifier=params.classifier, flights=flights)
 
 
 def _types(params: PredictParams, variants: list[TrainedVariant], batch: SampleBatch, sequences: dict[str, np.ndarray]

@@ -1,5 +1,5 @@
 """score stage: every estimator on the test flights, with the sanity predictors and the
-classical baseline, scored by `pipeline.evaluation.evaluate`.
+classical baseline (`pipeline.evaluation.builders`), scored by `pipeline.evaluation.scoring`.
 
 Loads the shards and the trained variants, calls the evaluation, and writes the metrics
 JSON (the contract DVC reads), the Markdown report, per-sample predictions, PNG plots and
@@ -17,9 +17,9 @@ from pipeline import mapping
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
+from pipeline.evaluation.builders import training_prior, trajectory_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
-from pipeline.evaluation.evaluate import Method, Post
-from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
 from pipeline.evaluation.scoring import WorldTruth, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
@@ -95,11 +95,11 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
                            per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
                            classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)
-    by_name = {m.name: m for m in methods}
+    by_name = {str(m.name): m for m in methods}
     write_predictions(out_dir / PREDICTIONS_FILE, batch,
-                      {m.name: (m.position_m, m.velocity_mps, m.position_std_m) for m in methods})
-    write_submission(out_dir / SUBMISSION_FILE, batch, by_name[f"{params.main}:{Post.outlier_fix_and_smoothing}"]
-                     .position_m, sequences, classes)
+                      {str(m.name): (m.position_m, m.velocity_mps, m.position_std_m) for m in methods})
+    submitted = MethodName(VariantName(params.main), Form.outlier_fix_and_smoothing)
+    write_submission(out_dir / SUBMISSION_FILE, batch, by_name[str(submitted)].position_m, sequences, classes)
     if tum_dir is not None:
         _write_tum(tum_dir, batch, sequences, methods)
     if metrics_path:
@@ -117,7 +117,7 @@ def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarra
     for name, idx in sequences.items():
         write_tum(method_file(tum_dir, name, TRUTH_NAME), batch.stamp_ns[idx], truth[idx])
         for m in methods:
-            write_tum(method_file(tum_dir, name, m.name), batch.stamp_ns[idx], m.position_m[idx])
+            write_tum(method_file(tum_dir, name, str(m.name)), batch.stamp_ns[idx], m.position_m[idx])
 
 
 def markdown_text(summary: ScoreSummary, params: ScoreParams) -> str:

@@ -102,6 +102,6 @@ def test_stage_deps_cover_the_import_closure_of_its_command(stage):
 
 def test_the_closure_follows_function_level_imports():
     files = {str(p.relative_to(REPO)) for p in command_closure("score")}
-    assert {"stages/score.py", "pipeline/evaluation/evaluate.py", "pipeline/learning/model.py",
+    assert {"stages/score.py", "pipeline/evaluation/classical.py", "pipeline/learning/model.py",
             "stages/formats/shards.py"} <= files
     assert "stages/extract.py" not in files  # another command's code is not score's

@@ -83,7 +83,8 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
 def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tmp_path):
     """A radar-only estimate sees no LiDAR anywhere: not in the network, its anchor or its gaps."""
     from pipeline.dataset import sequences_of
-    from pipeline.evaluation.evaluate import PerFrame, per_frame_forms
+    from pipeline.evaluation.classical import per_frame_forms
+    from pipeline.evaluation.methods import PerFrame, VariantName
     from pipeline.learning.model import has_evidence
     from pipeline.learning.train import predict
     from pipeline.records import MethodKind
@@ -100,7 +101,8 @@ def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tm
         moved.lidar[:] = moved.lidar + shift
         moved.lidar_mask[:] = moved.lidar_mask if shift == 0 else ~moved.lidar_mask
         known = has_evidence(moved.lidar_mask, moved.radar_mask, model.config.modalities).numpy()
-        est = PerFrame("radar_only", MethodKind.learned, "", predict(model, moved).astype(np.float64), known)
+        est = PerFrame(VariantName("radar_only"), MethodKind.learned, "", predict(model, moved).astype(np.float64),
+                       known)
         tracks.append({m.name: m.position_m for m in per_frame_forms(est, moved, sequences_of(moved), np.zeros(3),
                                                                       ScoreParams())})
     for name in tracks[0]:

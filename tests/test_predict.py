@@ -29,8 +29,9 @@ from pipeline.config import (
     train_variant,
 )
 from pipeline.dataset import sequences_of
+from pipeline.evaluation.builders import training_prior, trajectory_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
-from pipeline.evaluation.methods import training_prior, trajectory_methods
+from pipeline.evaluation.methods import MethodName
 from pipeline.learning.classify import UNKNOWN, flight_drones
 from pipeline.learning.variant import classifier_params, classify
 from pipeline.records import ScoreSummary
@@ -79,7 +80,7 @@ def test_a_flight_without_ground_truth_gets_the_trajectory_score_gives_it(small_
     variants = load_variants(tiny_models)
     seqs = sequences_of(reference)
     (method,) = trajectory_methods(reference, seqs, training_prior(variants, "fusion_paper"), variants, ScoreParams(),
-                                   wanted=METHOD)
+                                   wanted=MethodName.parse(METHOD))
     rows = seqs[name]
     assert got.column("stamp_ns").to_numpy().tolist() == reference.stamp_ns[rows].tolist()
     position = np.stack([got.column(f"{a}_m").to_numpy() for a in "xyz"], axis=1)

@@ -1,113 +1,122 @@
-"""Every trajectory estimator over a batch of flights: the methods built from the trained
-variants, the sanity predictors and the baselines. `score` builds them all; `predict` builds
-the one it is asked for, with the same code, so a flight gets the same trajectory with or
-without ground truth."""
+"""The method vocabulary, and the records the builders return (docs/EVALUATION.md).
+
+A method is an estimator in one form over time: its name is `<estimator>:<form>`, or the
+estimator alone where it has a single form (`constant`). The estimators without a trained
+model are a closed set (`Estimator`); a trained variant's name (from params) is the estimator
+of its methods (`VariantName`). `MethodName.parse` and `str(MethodName)` round-trip, and this
+is the one module that spells a method name or splits one: every other module goes through
+`MethodName` (tests/test_method_vocabulary.py holds that).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import NewType
+
 import numpy as np
 
-from pipeline.config import Modalities, ScoreParams
-from pipeline.dataset import SampleBatch
-from pipeline.errors import ConfigError, FormatError
-from pipeline.evaluation.evaluate import (
-    ANCHORS,
-    Method,
-    PerFrame,
-    VelocitySource,
-    baseline_methods,
-    per_frame_forms,
-    sanity_methods,
-    smoother_methods,
-)
-from pipeline.learning.association import CandidateScorer, drone_probability, variance_scale
-from pipeline.learning.model import FusionNet, has_evidence
-from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
-from pipeline.learning.train import predict_distribution
-from pipeline.learning.variant import TrainedVariant, association_params
-from pipeline.records import MethodKind, ModelRecord
+from pipeline.config import Modalities
+from pipeline.errors import ConfigError
+from pipeline.records import MethodKind
+
+VariantName = NewType("VariantName", str)  # a trained variant (params train.variants): a learned estimator
 
 
-def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
-                       variants: list[TrainedVariant], params: ScoreParams, wanted: str | None = None) -> list[Method]:
-    """The methods of the evaluation (docs/EVALUATION.md); only `wanted` (a method name) when given."""
-    def needed(estimator: str) -> bool:
-        return wanted is None or wanted.split(":")[0] == estimator
+class Estimator(StrEnum):
+    """The estimators that need no trained model."""
 
-    methods: list[Method] = []
-    for v in variants:
-        if isinstance(v.model, CandidateScorer):
-            if needed(v.name):
-                methods += _association_methods(v.name, v.model, v.record, batch, sequences, prior_m, params)
-            continue
-        if isinstance(v.model, TemporalNet):
-            if needed(v.name):
-                methods.append(_temporal_method(v.name, v.model, v.record, batch, sequences))
-            continue
-        if not isinstance(v.model, FusionNet):
-            continue  # the classifier
-        if not needed(v.name):
-            continue
-        config = v.model.config
-        known = has_evidence(batch.lidar_mask, batch.radar_mask, config.modalities).numpy()
-        what = f"fusion network {v.name} ({config.modalities.value}, {v.record.train['loss']}), per frame"
-        mean, std = predict_distribution(v.model, batch)
-        est = PerFrame(v.name, MethodKind.learned, what, mean.astype(np.float64), known,
-                       reads_clusters=config.modalities != Modalities.radar, anchor=ANCHORS[config.modalities])
-        methods += per_frame_forms(est, batch, sequences, prior_m, params)
-        if v.name == params.main or std is not None:  # the smoothers: for the main variant and uncertainty heads
-            methods += smoother_methods(v.name, MethodKind.learned, what + (" with its predicted std" if std is not None
-                                                                      else ""), batch, sequences, prior_m, params,
-                                        est, std)
-    classical = []
-    if any(needed(n) for n in ("constant", "hold_last_cluster", "hold_last_radar", *ANCHORS.values())):
-        classical += sanity_methods(batch, sequences, prior_m, params)
-    if needed("kalman"):
-        classical += baseline_methods(batch, sequences, prior_m, params)
-    if needed("candidates"):
-        classical += smoother_methods("candidates", MethodKind.baseline,
-                                      "classical: LiDAR clusters, Avia median and radar points (Doppler, repeat age) "
-                                      "as candidates, no network", batch, sequences, prior_m, params)
-    methods = classical + methods
-    if wanted is not None:
-        methods = [m for m in methods if m.name == wanted]
-        if not methods:
-            raise ConfigError(f"no estimator {wanted!r} among the trained variants {[v.name for v in variants]} "
-                              "and the classical methods; see the method names in metrics/score.json")
-    return methods
+    constant = "constant"  # the training flights' mean position: the sanity row every method must beat by far
+    hold_last_cluster = "hold_last_cluster"
+    hold_last_radar = "hold_last_radar"
+    # a network's anchor without the network, per modalities (`ANCHORS`)
+    reference_only = "reference_only"
+    reference_only_lidar = "reference_only_lidar"
+    reference_only_radar = "reference_only_radar"
+    kalman = "kalman"  # the paper's LiDAR-only baseline
+    candidates = "candidates"  # the classical candidates under the smoother and the tracker, no network
 
 
-def training_prior(variants: list[TrainedVariant], main: str) -> np.ndarray:
-    """The training flights' mean position, as the main variant's training recorded it (the
-    constant predictor, and where tracks start before any evidence)."""
-    ordered = sorted(variants, key=lambda v: v.name != main)
-    for v in ordered:
-        if v.record.prior_m is not None:
-            return np.asarray(v.record.prior_m, np.float64)
-    raise FormatError("no trained model records the training flights' mean position; retrain with "
-                      "`mmaud-pipe train` (or `dvc repro train`)")
+class Form(StrEnum):
+    """How an estimator's estimates become a track over time."""
+
+    causal = "causal"  # a per-frame estimator: frames without evidence hold the last estimate; kalman: the filter
+    # offline: gaps interpolated, then the paper's post-processing (section 2.3), `POST_PROCESSING`
+    none = "none"
+    smoothing = "smoothing"
+    outlier_fix = "outlier_fix"
+    outlier_fix_and_smoothing = "both"  # kalman: on the filter's track
+    rts = "rts"  # kalman: the RTS smoother over each track
+    smoother = "smoother"  # the robust offline smoother over the frames' candidates (params score.smoother)
+    tracker = "tracker"  # the robust causal tracker over them (params score.tracker)
+    gru = "gru"  # a temporal network over a whole flight
 
 
-def _temporal_method(name: str, model: TemporalNet, record: ModelRecord, batch: SampleBatch,
-                     sequences: dict[str, np.ndarray]) -> Method:
-    """A sequence model over each whole flight."""
-    n = len(batch)
-    pos, vel = np.zeros((n, 3)), np.zeros((n, 3))
-    prior = np.asarray(record.prior_m if record.prior_m is not None else np.zeros(3), np.float64)
-    for rows in sequences.values():
-        pos[rows], vel[rows] = predict_flight(model, batch, flight_inputs(batch, rows, prior, model.temporal))
-    form = "bidirectional GRU over the offline smoother's track" if model.temporal.bidirectional else \
-        "forward GRU over the causal filter's track"
-    return Method(f"{name}:gru", MethodKind.learned, not model.temporal.bidirectional, VelocitySource.state,
-                  f"learned temporal model {name}: {form}", pos, vel)
+POST_PROCESSING = (Form.none, Form.smoothing, Form.outlier_fix, Form.outlier_fix_and_smoothing)
+SEPARATOR = ":"
 
 
-def _association_methods(name: str, model: CandidateScorer, record: ModelRecord, batch: SampleBatch,
-                         sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
-    """The smoother and the causal tracker over the classical candidates, each weighted by the
-    learned association's probability that it is the drone."""
-    config = association_params(record)
-    scale = variance_scale(drone_probability(model, batch), config)
-    what = (f"learned association {name}: the classical candidates, each weighted by a self-attention "
-            "scorer's probability that it is the drone (trained on the training flights' truth)")
-    return smoother_methods(name, MethodKind.learned, what, batch, sequences, prior_m, params, var_scale=scale)
+@dataclass(frozen=True)
+class MethodName:
+    estimator: Estimator | VariantName
+    form: Form | None = None  # None: the estimator's only form
+
+    @classmethod
+    def parse(cls, name: str) -> MethodName:
+        """The name as metrics/score.json writes it; a ConfigError names what is wrong."""
+        head, separator, tail = name.partition(SEPARATOR)
+        if not head or (separator and tail not in set(Form)) or SEPARATOR in tail:
+            raise ConfigError(f"method name {name!r}: `<estimator>` or `<estimator>:<form>` with a form among "
+                              f"{', '.join(Form)}; see the method names in metrics/score.json")
+        estimator = Estimator(head) if head in set(Estimator) else VariantName(head)
+        return cls(estimator, Form(tail) if separator else None)
+
+    def __str__(self) -> str:
+        return str(self.estimator) if self.form is None else f"{self.estimator}{SEPARATOR}{self.form}"
+
+
+# the anchor of a network of these modalities, without the network: its sanity row
+ANCHORS = {Modalities.fusion: Estimator.reference_only, Modalities.lidar: Estimator.reference_only_lidar,
+           Modalities.radar: Estimator.reference_only_radar}
+
+# the classical method whose pooled RMSE chooses each section of params score that `tune` tunes
+TUNED_BY = {"smoother": MethodName(Estimator.candidates, Form.smoother),
+            "tracker": MethodName(Estimator.candidates, Form.tracker),
+            "kalman": MethodName(Estimator.kalman, Form.causal)}
+
+
+class VelocitySource(StrEnum):
+    state = "state"  # the estimator's own velocity (filter / smoother state, temporal model)
+    central_difference = "central_difference"  # of the track: offline methods
+    backward_difference = "backward_difference"  # of the track: causal methods
+    zero = "zero"
+
+
+@dataclass(frozen=True)
+class Method:
+    name: MethodName
+    kind: MethodKind
+    causal: bool  # the estimator uses no frame after the one it estimates
+    velocity_source: VelocitySource
+    description: str
+    position_m: np.ndarray  # (N, 3) in batch order
+    velocity_mps: np.ndarray  # (N, 3)
+    # It reads the kept Mid-360 clusters (in its LiDAR points or candidates): the shards'
+    # static-background map is built from the whole flight and the LSTM keeps a cluster for
+    # its whole track (blocks of up to 2 s), so those inputs look ahead: not causal end to end.
+    reads_clusters: bool = True
+    anchor: MethodName | None = None  # a per-frame network's own anchor without the network, in the same form
+    position_std_m: np.ndarray | None = None  # (N, 3) the estimator's own 1-sigma, where it has one
+
+
+@dataclass(frozen=True)
+class PerFrame:
+    """Per-frame estimates of one estimator; frames where `known` is False have no evidence."""
+
+    estimator: Estimator | VariantName
+    kind: MethodKind
+    description: str
+    position_m: np.ndarray  # (N, 3)
+    known: np.ndarray  # (N,) bool
+    reads_clusters: bool = True  # False for a radar-only estimator
+    anchor: Estimator | None = None  # the estimator it is judged against (a network: its anchor)

@@ -16,7 +16,7 @@ import numpy as np
 from pipeline import mapping
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch
-from pipeline.evaluation.evaluate import Method
+from pipeline.evaluation.methods import Method
 from pipeline.evaluation.metrics import Resampler, errors, figures, time_to_lock_s
 from pipeline.records import (
     AnchorVerdict,
@@ -141,10 +141,11 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
                                                           all_flights.single[s]))
                        for k, s in enumerate(names)}
         live = m.causal and (clusters_causal or not m.reads_clusters)
-        results[m.name] = MethodResult(**values, kind=m.kind, causal=live,
-                                       estimator_causal=m.causal, velocity_source=m.velocity_source.value,
-                                       description=m.description, anchor=m.anchor)
-        per_sequence[m.name] = singles
+        name = str(m.name)
+        results[name] = MethodResult(**values, kind=m.kind, causal=live,
+                                     estimator_causal=m.causal, velocity_source=m.velocity_source.value,
+                                     description=m.description, anchor=None if m.anchor is None else str(m.anchor))
+        per_sequence[name] = singles
     lidar = batch.lidar_mask.any(1).numpy()
     radar = batch.radar_mask.any(1).numpy()
     coverage = Coverage(samples=len(batch), with_ground_truth=int(sum(lengths)),

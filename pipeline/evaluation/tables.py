@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from pipeline.config import ScoreParams
-from pipeline.evaluation.evaluate import CAUSAL, CONSTANT, KALMAN, SMOOTHER, TRACKER, Post
+from pipeline.evaluation.methods import Estimator, Form, MethodName, VariantName
 from pipeline.evaluation.scoring import beats, best
 from pipeline.records import Causality, MethodKind, ScoreSummary
 
@@ -38,28 +38,35 @@ class ReportTables:
     training_seeds: list[str]  # a variant and its reruns with other seeds (`<variant>_seed<k>`), form by form
 
 
+def _name(estimator: Estimator | str, form: Form | None = None) -> str:
+    """A method's name as the scores hold it (a `str` estimator: a trained variant)."""
+    return str(MethodName(estimator if isinstance(estimator, Estimator) else VariantName(estimator), form))
+
+
 def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
     m, main = summary.methods, summary.main
-    both = Post.outlier_fix_and_smoothing
+    both = Form.outlier_fix_and_smoothing
+    constant = _name(Estimator.constant)
+    kalman_filter, kalman_rts = _name(Estimator.kalman, Form.causal), _name(Estimator.kalman, Form.rts)
     baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
-    kalman = [n for n in baseline if n.startswith(f"{KALMAN}:")] or baseline
-    beating = [n for n in kalman if beats(m[n], m[CONSTANT])]
+    kalman = [n for n in baseline if MethodName.parse(n).estimator == Estimator.kalman] or baseline
+    beating = [n for n in kalman if beats(m[n], m[constant])]
     best_beating = min(beating, key=lambda n: m[n].position_rmse_m) if beating else None
     kinds = (MethodKind.baseline, MethodKind.learned)
     families = [(label, kind, chosen) for family, label in FAMILIES for kind in kinds
                 if (chosen := best(m, kind, family)) is not None]
     return ReportTables(
         every_method=sorted(m, key=lambda n: (ORDER[m[n].kind], n)),
-        per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, CONSTANT, f"{KALMAN}:{CAUSAL}",
-                                       f"{KALMAN}:rts", f"{main}:{CAUSAL}", f"{main}:{both}"])),
-        paper=[f"{KALMAN}:{CAUSAL}", f"{KALMAN}:rts", f"{KALMAN}:{both}", f"{main}:{both}",
-               f"{params.loss_ablation}:{Post.none}", f"{main}:{Post.none}", f"{main}:{Post.smoothing}",
-               f"{main}:{Post.outlier_fix}"],
-        ablations=[f"{v}:{form}" for v in params.ablations for form in (CAUSAL, both)],
-        baseline_check=BaselineCheck(CONSTANT, beating, best_beating),
+        per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, constant, kalman_filter, kalman_rts,
+                                       _name(main, Form.causal), _name(main, both)])),
+        paper=[kalman_filter, kalman_rts, _name(Estimator.kalman, both), _name(main, both),
+               _name(params.loss_ablation, Form.none), _name(main, Form.none), _name(main, Form.smoothing),
+               _name(main, Form.outlier_fix)],
+        ablations=[_name(v, form) for v in params.ablations for form in (Form.causal, both)],
+        baseline_check=BaselineCheck(constant, beating, best_beating),
         best_by_family=families,
         whole_flight=list(dict.fromkeys([*(f.best_sanity_position for f in summary.verdict.by_causality.values()),
-                                         f"{KALMAN}:{CAUSAL}", f"{KALMAN}:rts", *(c for _, _, c in families)])),
+                                         kalman_filter, kalman_rts, *(c for _, _, c in families)])),
         training_seeds=_seed_rows(m))
 
 
@@ -69,17 +76,18 @@ def plotted_methods(summary: ScoreSummary) -> list[str]:
     fallback = summary.verdict.best_sanity_position
     families = ((MethodKind.baseline, Causality.no), (MethodKind.learned, Causality.no),
                 (MethodKind.learned, Causality.estimator))
-    shown = [fallback, f"{summary.main}:{Post.outlier_fix_and_smoothing}",
+    shown = [fallback, _name(summary.main, Form.outlier_fix_and_smoothing),
              *(best(summary.methods, kind, family, fallback) for kind, family in families)]
     return [m for m in dict.fromkeys(shown) if m is not None and m in summary.methods]
 
 
 def _seed_rows(methods: dict) -> list[str]:
     """`<variant>:<form>` beside `<variant>_seed<k>:<form>` for every variant trained again."""
-    reruns = sorted({n.split(":")[0] for n in methods if "_seed" in n.split(":")[0]})
+    estimators = {str(MethodName.parse(n).estimator) for n in methods}
+    reruns = sorted(e for e in estimators if "_seed" in e)
     rows = []
     for rerun in reruns:
         base = rerun.rsplit("_seed", 1)[0]
-        for form in (SMOOTHER, TRACKER, Post.outlier_fix_and_smoothing, CAUSAL):
-            rows += [n for n in (f"{base}:{form}", f"{rerun}:{form}") if n in methods]
+        for form in (Form.smoother, Form.tracker, Form.outlier_fix_and_smoothing, Form.causal):
+            rows += [n for n in (_name(base, form), _name(rerun, form)) if n in methods]
     return list(dict.fromkeys(rows))

@@ -1,6 +1,7 @@
 """The estimators' settings chosen by code on training and validation flights, never the test
 split: a coordinate search over a grid, each setting scored by the pooled position RMSE (against
-the recorded truth) of the classical method it belongs to.
+the recorded truth) of the classical method it belongs to (`methods.TUNED_BY`), built by the
+very builder whose methods `score` scores (`classical.classical_methods`):
 
 - `smoother.*` by `candidates:smoother` (the offline smoother over the frames' candidates),
 - `tracker.*` by `candidates:tracker` (the causal tracker),
@@ -19,25 +20,20 @@ from pipeline import mapping
 from pipeline.config import ScoreParams, TuneParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError
-from pipeline.evaluation.evaluate import CAUSAL, KALMAN, baseline_methods
+from pipeline.evaluation.classical import classical_methods
+from pipeline.evaluation.methods import TUNED_BY
 from pipeline.evaluation.metrics import errors
 from pipeline.evaluation.scoring import recorded_truth_m
 from pipeline.records import TuneCandidate, TuneRecord
-from pipeline.tracking.evidence import candidate_track
 
-SECTIONS = ("smoother", "tracker", "kalman")
+SECTIONS = tuple(TUNED_BY)
 
 
 def _positions(section: str, batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
                params: ScoreParams) -> np.ndarray:
-    if section == "kalman":
-        (causal,) = [m for m in baseline_methods(batch, sequences, prior_m, params) if m.name == f"{KALMAN}:{CAUSAL}"]
-        return causal.position_m
-    out = np.zeros((len(batch), 3))
-    settings = params.smoother if section == "smoother" else params.tracker
-    for idx in sequences.values():
-        out[idx] = candidate_track(batch, idx, prior_m, settings, causal=section == "tracker").position_m
-    return out
+    """The track of the method that judges `section`'s settings, built as `score` builds it."""
+    (judge,) = classical_methods(batch, sequences, prior_m, params, wanted=TUNED_BY[section])
+    return judge.position_m
 
 
 def _rmse(position_m: np.ndarray, batch: SampleBatch, sequences: dict[str, np.ndarray]) -> float:

@@ -1,27 +1,40 @@
-"""Evaluation of trajectories on the test flights, by the rules of docs/EVALUATION.md.
+"""The classical builders of methods (docs/EVALUATION.md): how estimates become whole tracks.
 
-Every estimator becomes one or more methods, each a whole track (a position and a velocity
-for every frame) labelled with its kind (sanity, baseline, learned) and whether it is causal:
+Every estimator becomes one or more methods (`methods.MethodName`: estimator and form), each a
+whole track (a position and a velocity for every frame) labelled with its kind (sanity,
+baseline, learned) and whether it is causal:
 - per-frame estimators (a network, its anchor without the network) in a causal form (frames
   without evidence hold the last estimate) and offline forms (gaps interpolated, then the
   paper's post-processing: none, smoothing, outlier fix, both);
 - the sanity predictors: the training flights' mean position (velocity 0), hold-last of the
   nearest kept cluster, hold-last of the radar median, and the network's anchor alone;
 - the LiDAR-only Kalman baseline, causal (filter) and offline (RTS, and the paper's
-  post-processing on the filter's track).
-Then the same metric code scores them all, per flight and pooled, with intervals.
+  post-processing on the filter's track);
+- the robust smoother and causal tracker over the frames' candidates, with a network's
+  estimate as one more candidate when given.
+`classical_methods` builds those that need no trained model: `score` (through `builders`) and
+`tune` both call it, so a tuned setting is chosen on the very method that is scored.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
+from pipeline.evaluation.methods import (
+    ANCHORS,
+    POST_PROCESSING,
+    Estimator,
+    Form,
+    Method,
+    MethodName,
+    PerFrame,
+    VariantName,
+    VelocitySource,
+)
 from pipeline.learning.model import has_evidence, masked_median, reference_point
 from pipeline.records import MethodKind
 from pipeline.tracking.baseline import FrameCandidates, track
@@ -29,62 +42,11 @@ from pipeline.tracking.evidence import candidate_track, kept_clusters, network_e
 from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
 
 
-class VelocitySource(StrEnum):
-    state = "state"  # the estimator's own velocity (filter / smoother state, temporal model)
-    central_difference = "central_difference"  # of the track: offline methods
-    backward_difference = "backward_difference"  # of the track: causal methods
-    zero = "zero"
-
-
-class Post(StrEnum):
-    """The paper's post-processing options (section 2.3), all offline."""
-
-    none = "none"  # gaps interpolated, nothing else
-    smoothing = "smoothing"
-    outlier_fix = "outlier_fix"
-    outlier_fix_and_smoothing = "both"
-
-
-CAUSAL = "causal"  # the name suffix of a per-frame estimator's causal form
-CONSTANT = "constant"  # the sanity row every method must beat by far
-SMOOTHER, TRACKER = "smoother", "tracker"  # the forms of estimation over time: offline, causal
-KALMAN = "kalman"  # the paper's LiDAR-only baseline, in its forms kalman:causal, :rts and :both
-
-
-@dataclass(frozen=True)
-class Method:
-    name: str
-    kind: MethodKind
-    causal: bool  # the estimator uses no frame after the one it estimates
-    velocity_source: VelocitySource
-    description: str
-    position_m: np.ndarray  # (N, 3) in batch order
-    velocity_mps: np.ndarray  # (N, 3)
-    # It reads the kept Mid-360 clusters (in its LiDAR points or candidates): the shards'
-    # static-background map is built from the whole flight and the LSTM keeps a cluster for
-    # its whole track (blocks of up to 2 s), so those inputs look ahead: not causal end to end.
-    reads_clusters: bool = True
-    anchor: str | None = None  # a per-frame network's own anchor without the network, in the same form
-    position_std_m: np.ndarray | None = None  # (N, 3) the estimator's own 1-sigma, where it has one
-
-
-@dataclass(frozen=True)
-class PerFrame:
-    """Per-frame estimates of one estimator; frames where `known` is False have no evidence."""
-
-    name: str
-    kind: MethodKind
-    description: str
-    position_m: np.ndarray  # (N, 3)
-    known: np.ndarray  # (N,) bool
-    reads_clusters: bool = True  # False for a radar-only estimator
-    anchor: str | None = None  # the estimator it is judged against (a network: its anchor's name)
-
-
-def post_process(positions: np.ndarray, post: Post, params: ScoreParams) -> np.ndarray:
-    if post in (Post.outlier_fix, Post.outlier_fix_and_smoothing):
+def post_process(positions: np.ndarray, post: Form, params: ScoreParams) -> np.ndarray:
+    """One of the paper's offline post-processing options (`POST_PROCESSING`) on a gap-free track."""
+    if post in (Form.outlier_fix, Form.outlier_fix_and_smoothing):
         positions, _ = fix_outliers(positions, params.outlier_jump_m)
-    if post in (Post.smoothing, Post.outlier_fix_and_smoothing):
+    if post in (Form.smoothing, Form.outlier_fix_and_smoothing):
         positions = moving_average(positions, params.smoothing_window)
     return positions
 
@@ -108,32 +70,27 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
         return pos, track_velocity(stamps[idx], pos, causal=True)
 
     pos, vel = _per_sequence(batch, sequences, causal)
-    def anchor(form: str) -> str | None:
-        return f"{est.anchor}:{form}" if est.anchor else None
+    def anchor(form: Form) -> MethodName | None:
+        return MethodName(est.anchor, form) if est.anchor is not None else None
 
-    methods = [Method(f"{est.name}:{CAUSAL}", est.kind, True, VelocitySource.backward_difference,
+    methods = [Method(MethodName(est.estimator, Form.causal), est.kind, True, VelocitySource.backward_difference,
                       f"{est.description}; frames without evidence hold the last estimate", pos, vel,
-                      est.reads_clusters, anchor(CAUSAL))]
-    for post in Post:
-        def offline(idx: np.ndarray, post: Post = post) -> tuple[np.ndarray, np.ndarray]:
+                      est.reads_clusters, anchor(Form.causal))]
+    for post in POST_PROCESSING:
+        def offline(idx: np.ndarray, post: Form = post) -> tuple[np.ndarray, np.ndarray]:
             filled = fill_gaps(stamps[idx], est.position_m[idx], est.known[idx])
             filled = np.where(np.isfinite(filled), filled, prior_m)  # no evidence in the whole flight
             out = post_process(filled, post, params)
             return out, track_velocity(stamps[idx], out, causal=False)
 
         pos, vel = _per_sequence(batch, sequences, offline)
-        methods.append(Method(f"{est.name}:{post.value}", est.kind, False, VelocitySource.central_difference,
+        methods.append(Method(MethodName(est.estimator, post), est.kind, False, VelocitySource.central_difference,
                               f"{est.description}; gaps interpolated, post-processing: {post.value}", pos, vel,
-                              est.reads_clusters, anchor(post.value)))
+                              est.reads_clusters, anchor(post)))
     return methods
 
 
 # --- sanity predictors ----------------------------------------------------------------------
-
-
-# the anchor of a network of these modalities, without the network: its sanity row
-ANCHORS = {Modalities.fusion: "reference_only", Modalities.lidar: "reference_only_lidar",
-           Modalities.radar: "reference_only_radar"}
 
 
 def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
@@ -171,7 +128,7 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
     own: like with like)."""
     n = len(batch)
     stamps = batch.stamp_ns
-    constant = Method(CONSTANT, MethodKind.sanity, True, VelocitySource.zero,
+    constant = Method(MethodName(Estimator.constant), MethodKind.sanity, True, VelocitySource.zero,
                       "the training flights' mean ground-truth position, velocity 0",
                       np.tile(prior_m, (n, 1)), np.zeros((n, 3)), reads_clusters=False)
 
@@ -187,11 +144,13 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
 
     methods = [constant]
     pos, vel = _per_sequence(batch, sequences, cluster)
-    methods.append(Method("hold_last_cluster", MethodKind.sanity, True, VelocitySource.backward_difference,
+    methods.append(Method(MethodName(Estimator.hold_last_cluster), MethodKind.sanity, True,
+                          VelocitySource.backward_difference,
                           "nearest-to-previous kept Mid-360 cluster, held through misses", pos, vel))
     pos, vel = _per_sequence(batch, sequences, radar)
-    methods.append(Method("hold_last_radar", MethodKind.sanity, True, VelocitySource.backward_difference,
-                          "median of the radar points, held through empty frames", pos, vel, reads_clusters=False))
+    methods.append(Method(MethodName(Estimator.hold_last_radar), MethodKind.sanity, True,
+                          VelocitySource.backward_difference, "median of the radar points, held through empty frames",
+                          pos, vel, reads_clusters=False))
     for modalities in Modalities:
         methods += per_frame_forms(reference_only(batch, modalities), batch, sequences, prior_m, params)
     return methods
@@ -228,15 +187,15 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
         causal, offline = track(batch.stamp_ns[idx], candidates, prior_m, params.kalman)
         causal_pos[idx], causal_vel[idx] = causal.position_m, causal.velocity_mps
         rts_pos[idx], rts_vel[idx] = offline.position_m, offline.velocity_mps
-        both_pos[idx] = post_process(causal.position_m, Post.outlier_fix_and_smoothing, params)
+        both_pos[idx] = post_process(causal.position_m, Form.outlier_fix_and_smoothing, params)
         both_vel[idx] = track_velocity(batch.stamp_ns[idx], both_pos[idx], causal=False)
     what = "LiDAR-only constant-velocity Kalman with M-of-N confirmation and re-seeding"
     return [
-        Method(f"{KALMAN}:{CAUSAL}", MethodKind.baseline, True, VelocitySource.state, f"{what}; filter", causal_pos,
-               causal_vel),
-        Method(f"{KALMAN}:rts", MethodKind.baseline, False, VelocitySource.state,
+        Method(MethodName(Estimator.kalman, Form.causal), MethodKind.baseline, True, VelocitySource.state,
+               f"{what}; filter", causal_pos, causal_vel),
+        Method(MethodName(Estimator.kalman, Form.rts), MethodKind.baseline, False, VelocitySource.state,
                f"{what}; RTS smoother over each track", rts_pos, rts_vel),
-        Method(f"{KALMAN}:{Post.outlier_fix_and_smoothing}", MethodKind.baseline, False,
+        Method(MethodName(Estimator.kalman, Form.outlier_fix_and_smoothing), MethodKind.baseline, False,
                VelocitySource.central_difference, f"{what}; filter track + outlier fix and smoothing", both_pos,
                both_vel),
     ]
@@ -245,27 +204,59 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
 # --- smoothers over per-frame evidence ---------------------------------------------------------
 
 
-def smoother_methods(name: str, kind: MethodKind, description: str, batch: SampleBatch,
+SMOOTHER_FORMS = (Form.smoother, Form.tracker)
+
+
+def smoother_methods(estimator: Estimator | VariantName, kind: MethodKind, description: str, batch: SampleBatch,
                      sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
                      est: PerFrame | None = None, std_m: np.ndarray | None = None,
-                     var_scale: np.ndarray | None = None) -> list[Method]:
+                     var_scale: np.ndarray | None = None, forms: tuple[Form, ...] = SMOOTHER_FORMS) -> list[Method]:
     """The offline smoother (`score.smoother`) and the causal tracker (`score.tracker`) over the
     frames' candidates, with a per-frame estimator's output (and its uncertainty) as one more
     candidate when `est` is given, the candidates weighted by a learned association's
-    `var_scale` when given."""
+    `var_scale` when given; only `forms` of them (each is built on its own)."""
     n = len(batch)
-    forms = {SMOOTHER: (params.smoother, False), TRACKER: (params.tracker, True)}
+    settings = {Form.smoother: (params.smoother, False), Form.tracker: (params.tracker, True)}
     out = {form: (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))) for form in forms}
     for idx in sequences.values():
-        for form, (sp, causal) in forms.items():
+        for form in forms:
+            sp, causal = settings[form]
             own = ([network_evidence(est.position_m, est.known, std_m, int(i), sp) for i in idx] if est is not None
                    else None)
             result = candidate_track(batch, idx, prior_m, sp, causal, own, var_scale)
             position, velocity, std = out[form]
             position[idx], velocity[idx], std[idx] = result.position_m, result.velocity_mps, result.position_std_m
-    smoothed, tracked = out[SMOOTHER], out[TRACKER]
-    return [Method(f"{name}:{SMOOTHER}", kind, False, VelocitySource.state,
-                   f"{description}; robust RTS smoother, Student-t weights, gated refinement", *smoothed[:2],
-                   position_std_m=smoothed[2]),
-            Method(f"{name}:{TRACKER}", kind, True, VelocitySource.state,
-                   f"{description}; robust causal tracker, gated", *tracked[:2], position_std_m=tracked[2])]
+    what = {Form.smoother: "robust RTS smoother, Student-t weights, gated refinement",
+            Form.tracker: "robust causal tracker, gated"}
+    return [Method(MethodName(estimator, form), kind, settings[form][1], VelocitySource.state,
+                   f"{description}; {what[form]}", *out[form][:2], position_std_m=out[form][2]) for form in forms]
+
+
+def smoother_forms(wanted: MethodName | None) -> tuple[Form, ...]:
+    """The smoother forms to build for `wanted` (every one when no single form is wanted)."""
+    return (wanted.form,) if wanted is not None and wanted.form in SMOOTHER_FORMS else SMOOTHER_FORMS
+
+
+# --- every method without a trained model -----------------------------------------------------
+
+SANITY = (Estimator.constant, Estimator.hold_last_cluster, Estimator.hold_last_radar, *ANCHORS.values())
+
+
+def classical_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                      params: ScoreParams, wanted: MethodName | None = None) -> list[Method]:
+    """The sanity rows, the Kalman baseline and the smoother and tracker over the classical
+    candidates; only `wanted` when given (none when it is not among them)."""
+    def needed(estimators: tuple[Estimator, ...]) -> bool:
+        return wanted is None or wanted.estimator in estimators
+
+    methods = []
+    if needed(SANITY):
+        methods += sanity_methods(batch, sequences, prior_m, params)
+    if needed((Estimator.kalman,)):
+        methods += baseline_methods(batch, sequences, prior_m, params)
+    if needed((Estimator.candidates,)):
+        methods += smoother_methods(Estimator.candidates, MethodKind.baseline,
+                                    "classical: LiDAR clusters, Avia median and radar points (Doppler, repeat age) "
+                                    "as candidates, no network", batch, sequences, prior_m, params,
+                                    forms=smoother_forms(wanted))
+    return [m for m in methods if wanted is None or m.name == wanted]
