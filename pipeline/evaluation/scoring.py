@@ -9,6 +9,8 @@ median, not the fusion anchor).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,17 +163,23 @@ def beats(a: TrajectoryFigures, b: TrajectoryFigures, velocity: bool = False) ->
     return a.position_rmse_ci95_hi_m < b.position_rmse_ci95_lo_m
 
 
+def _lowest(names: list[str], figure: Callable[[str], float]) -> str:
+    """The name with the lowest figure; ties: the first listed. A NaN figure (no frame scored)
+    comes after every number: a method without figures is never best where one with them exists."""
+    return min(names, key=lambda n: (math.isnan(figure(n)), figure(n)))
+
+
 def best(results: dict[str, MethodResult], kind: MethodKind, family: Causality, fallback: str | None = None
          ) -> str | None:
     """The method of `kind` in the causal `family` (`MethodResult.in_family`) with the lowest
     pooled position RMSE; `fallback` when there is none. The one place "best" is decided."""
     pool = [n for n, r in results.items() if r.kind == kind and r.in_family(family)]
-    return min(pool, key=lambda n: results[n].position_rmse_m) if pool else fallback
+    return _lowest(pool, lambda n: results[n].position_rmse_m) if pool else fallback
 
 
 def _judged(results: dict[str, MethodResult], sanity: dict[str, MethodResult], others: list[str]) -> FamilyVerdict:
-    best_pos = min(sanity, key=lambda n: sanity[n].position_rmse_m)
-    best_vel = min(sanity, key=lambda n: sanity[n].velocity_rmse_mps)
+    best_pos = _lowest(list(sanity), lambda n: sanity[n].position_rmse_m)
+    best_vel = _lowest(list(sanity), lambda n: sanity[n].velocity_rmse_mps)
     beat_pos = [n for n in others if beats(results[n], sanity[best_pos])]
     beat_vel = [n for n in others if beats(results[n], sanity[best_vel], velocity=True)]
     return FamilyVerdict(best_sanity_position=best_pos, best_sanity_velocity=best_vel,
@@ -184,6 +192,8 @@ def verdict(results: dict[str, MethodResult]) -> Verdict:
     """Every learned and baseline method against the best sanity row overall, against the best one
     of its own causal label (or a stricter one), and a per-frame network against its own anchor."""
     sanity = {n: r for n, r in results.items() if r.kind == MethodKind.sanity}
+    if not sanity:
+        raise ValueError(f"no sanity row among the methods {list(results)}: nothing to judge them against")
     others = [n for n, r in results.items() if r.kind != MethodKind.sanity]
     overall = _judged(results, sanity, others)
     by_causality = {}
