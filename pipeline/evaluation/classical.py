@@ -37,7 +37,8 @@ from pipeline.evaluation.methods import (
 )
 from pipeline.learning.model import has_evidence, masked_median, reference_point
 from pipeline.records import MethodKind
-from pipeline.tracking.baseline import FrameCandidates, track
+from pipeline.tracking.baseline import track
+from pipeline.tracking.detections import Detections
 from pipeline.tracking.evidence import candidate_track, kept_clusters, network_evidence
 from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
 
@@ -159,21 +160,21 @@ def sanity_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
 # --- the classical baseline -----------------------------------------------------------------
 
 
-def lidar_candidates(batch: SampleBatch, i: int, params: ScoreParams) -> FrameCandidates:
+def lidar_candidates(batch: SampleBatch, i: int, params: ScoreParams) -> Detections:
     """Kept Mid-360 clusters, and the Avia points' median as the fallback (LiDAR only)."""
     clusters = kept_clusters(batch, i)
     prob = batch.clusters[i, : len(clusters), 3].numpy().astype(np.float64)
     n_avia = int(batch.lidar_avia_count[i])
-    positions, noise = [clusters], [np.full(len(clusters), params.kalman.cluster_noise_m)]
+    positions, var = [clusters], [np.full((len(clusters), 3), params.kalman.cluster_noise_m ** 2)]
     from_cluster, probability = [np.ones(len(clusters), bool)], [prob]
     if n_avia:
         avia = batch.lidar[i, :n_avia].numpy().astype(np.float64)
         positions.append(np.median(avia, axis=0, keepdims=True))
-        noise.append(np.array([params.kalman.avia_noise_m]))
+        var.append(np.full((1, 3), params.kalman.avia_noise_m ** 2))
         from_cluster.append(np.zeros(1, bool))
         probability.append(np.zeros(1))
-    return FrameCandidates(np.concatenate(positions), np.concatenate(noise), np.concatenate(from_cluster),
-                           np.concatenate(probability))
+    return Detections(np.concatenate(positions), np.concatenate(var), from_cluster=np.concatenate(from_cluster),
+                      drone_probability=np.concatenate(probability))
 
 
 def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
