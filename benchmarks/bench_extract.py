@@ -39,8 +39,8 @@ from rosbags.rosbag1 import Reader
 from benchmarks.common import OUT, best_of, child_peak_rss_mb, full_density_bag, report, sensor_bag
 from pipeline.config import Executor, ExtractParams
 from stages import extract
-from stages.formats import chunks as chunk_codec
-from stages.formats.chunks import decompress_chunk, fast_bz2_available
+from stages.formats.bags import chunks as chunk_codec
+from stages.formats.bags.chunks import decompress_chunk, fast_bz2_available
 
 PEER = textwrap.dedent("""
     import sys, time, numpy as np, rosbag

@@ -20,9 +20,8 @@ from pipeline.records import DecodeCounts
 from pipeline.schema import MODALITIES
 from stages.discover import SequenceInput
 from stages.formats import challenge
-from stages.formats.bags import BagKind, BagSource, open_bag, time_slices
+from stages.formats.bags import BagKind, BagScan, BagSource, open_bag, time_slices
 from stages.formats.decoded import DecodedWriter
-from stages.formats.salvage import BagScan
 from stages.progress import Task, Ticker
 
 

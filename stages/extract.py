@@ -40,6 +40,7 @@ from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_c
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
 from stages.executors import Done, TaskPool
 from stages.formats.atomic import clean_stale_temporaries, disk_full_as_error, output_lock
+from stages.formats.bags import BagScan, scan_bag
 from stages.formats.decoded import DecodedStream
 from stages.formats.extracted import (
     drop_run_summary,
@@ -49,7 +50,6 @@ from stages.formats.extracted import (
     write_run_summary,
     write_sequence_summary,
 )
-from stages.formats.salvage import BagScan, scan_bag
 from stages.progress import Task, Ticker, make_progress
 
 

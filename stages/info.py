@@ -8,8 +8,7 @@ from pathlib import Path
 from pipeline.errors import TopicError
 from pipeline.recording.topics import resolve_topics
 from pipeline.records import BagReport, TopicReport
-from stages.formats.bags import open_bag
-from stages.formats.salvage import scan_bag
+from stages.formats.bags import open_bag, scan_bag
 
 
 def run(paths: list[Path], named_topics: dict[str, str | None], salvage: bool = False) -> list[BagReport]:

@@ -1,4 +1,4 @@
-"""The bag chunk decoder (stages/formats/chunks.py): indexed_bzip2 and stdlib bz2 give the same
+"""The bag chunk decoder (stages/formats/bags/chunks.py): indexed_bzip2 and stdlib bz2 give the same
 bytes and the same damage messages, and decoding keeps nothing of its input alive."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from stages.formats import chunks
-from stages.formats.chunks import ChunkDamage, decompress_chunk
+from stages.formats.bags import chunks
+from stages.formats.bags.chunks import ChunkDamage, decompress_chunk
 
 needs_fast = pytest.mark.skipif(not chunks.fast_bz2_available(), reason="indexed_bzip2 not installed")
 

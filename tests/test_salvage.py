@@ -21,8 +21,7 @@ from pipeline.config import ExtractParams, OnDamagedBag
 from pipeline.errors import DamagedError, InputError
 from stages import extract
 from stages.cli import app
-from stages.formats.bags import open_bag, time_slices
-from stages.formats.salvage import scan_bag
+from stages.formats.bags import open_bag, scan_bag, time_slices
 from tests.bagtools import GENUINE_FRAME_WRITER, ros1_to_mcap
 from tests.conftest import SYSTEM_PYTHON, needs_rosbag
 

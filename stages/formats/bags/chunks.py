@@ -1,4 +1,4 @@
-"""Bag chunks: bounds-checked ROS1 records and chunk decompression.
+"""Bag chunks: bounds-checked file reads and chunk decompression, shared by ROS1 and MCAP.
 
 Every chunk of a ROS1 or MCAP bag is its own compressed stream (768 KiB by default, all
 topics mixed). `decompress_chunk` returns exactly the declared number of bytes or raises
@@ -13,24 +13,16 @@ several concatenated bz2 streams that together give its declared size is accepte
 from __future__ import annotations
 
 import bz2
-import struct
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
 from io import BytesIO
 from typing import BinaryIO, TypeVar
 
-from rosbags.rosbag1.reader import Header, RecordType
-
 try:  # optional: the faster bz2 decoder (pip install 'mmaud-pipe[fast]')
     import indexed_bzip2  # type: ignore[import-not-found]
 except ImportError:  # pragma: no cover - exercised where it is not installed
     indexed_bzip2 = None
-
-_ROS1_RECORD_NAMES: dict[int, str] = {RecordType.MSGDATA: "message", RecordType.BAGHEADER: "bag header",
-                                     RecordType.IDXDATA: "index data", RecordType.CHUNK: "chunk",
-                                     RecordType.CHUNK_INFO: "chunk info", RecordType.CONNECTION: "connection"}
-
 
 K = TypeVar("K")
 
@@ -43,51 +35,12 @@ def fast_bz2_available() -> bool:
     return indexed_bzip2 is not None
 
 
-def _u32(data: bytes | memoryview, pos: int) -> int:
-    return int(struct.unpack_from("<I", data, pos)[0])
-
-
-def ros1_record(buf: bytes | memoryview, pos: int, end: int) -> tuple[Header, int, int]:
-    """The ROS1 record at `pos` of `buf` (`header_len header data_len data`), bounds-checked
-    against `end`: its header, data start and data end."""
-    if pos + 4 > end:
-        raise ChunkDamage("a record header length is cut off")
-    header_len = _u32(buf, pos)
-    data_len_at = pos + 4 + header_len
-    if data_len_at + 4 > end:
-        raise ChunkDamage(f"a record header of {header_len} bytes runs past the end")
-    header = Header.read(BytesIO(bytes(buf[pos:data_len_at])))
-    data_len = _u32(buf, data_len_at)
-    data_pos = data_len_at + 4
-    if data_pos + data_len > end:
-        raise ChunkDamage(f"a record's data of {data_len} bytes runs past the end (truncated)")
-    return header, data_pos, data_pos + data_len
-
-
 class FileWindow:
-    """Reads records from a file without ever reading more than is there."""
+    """Reads records from a file without ever reading more than is there (`ros1.read_record`
+    reads a ROS1 record through it)."""
 
     def __init__(self, fh: BinaryIO, size: int) -> None:
         self.fh, self.size = fh, size
-
-    def ros1_record(self, pos: int) -> tuple[Header, int, int]:
-        """The ROS1 record at `pos`: its header, data start and data end."""
-        head = self.read(pos, 4) if pos + 4 <= self.size else b""
-        if not head:
-            raise ChunkDamage("a record header length is cut off")
-        header_len = _u32(head, 0)
-        if pos + 8 + header_len > self.size:
-            raise ChunkDamage(f"a record header of {header_len:,} bytes runs past the end of the file")
-        rest = self.read(pos + 4, header_len + 4)
-        header = Header.read(BytesIO(head + rest[:header_len]))
-        data_len = _u32(rest, header_len)
-        data_pos = pos + 8 + header_len
-        if data_pos + data_len > self.size:
-            op = header.get("op", b"")
-            name = _ROS1_RECORD_NAMES.get(op[0] if len(op) == 1 else -1, "record")
-            raise ChunkDamage(f"a {name} record's data of {data_len:,} bytes runs past the end of the file "
-                              "(truncated)")
-        return header, data_pos, data_pos + data_len
 
     def read(self, pos: int, size: int) -> bytes:
         self.fh.seek(pos)
