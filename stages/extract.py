@@ -35,7 +35,7 @@ from pipeline.records import (
     SequenceSummary,
     TruthStats,
 )
-from pipeline.schema import MODALITIES, SPILL_DIR_PREFIX
+from pipeline.schema import MODALITIES, SPILL_DIR_PREFIX, position_columns
 from stages.decode import bag_tasks, challenge_tasks, decode_bag_slice, decode_challenge
 from stages.discover import InputKind, SequenceInput, discover, input_fingerprint, sequence_drone
 from stages.executors import Done, TaskPool
@@ -78,7 +78,7 @@ def finish_sequence(job: FinishJob, ticker: Ticker) -> SequenceSummary:
                                    where)
         gt = streams["gt"]
         truth = truth_of_stream(alignment.reference_ns, gt.columns["stamp_ns"],
-                                np.stack([gt.columns[f"{a}_m"] for a in "xyz"], axis=1), params)
+                                np.stack([gt.columns[name] for name in position_columns("")], axis=1), params)
         ages = _radar_ages(streams["radar"], params)
         sources = [p.name for p in seq.paths]
         write_extracted(extracted_file(job.out_dir, seq.name), seq.name, job.drone, job.class_id, alignment, truth,
