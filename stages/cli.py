@@ -194,9 +194,9 @@ def cluster(
 @app.command()
 def verify(shards_dir: Annotated[Path, typer.Argument(help="A shards directory with manifest.json.")]) -> None:
     """Check every shard against the manifest (sha256, rows, format version, schema)."""
-    from stages.formats.shards import verify as check
+    from stages import verify as stage
 
-    problems = check(shards_dir)
+    problems = stage.run(shards_dir)
     for line in problems:
         ERR.print(f"[red]mismatch:[/red] {line}", highlight=False, soft_wrap=True)
     if problems:

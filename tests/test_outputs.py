@@ -19,11 +19,10 @@ from typer.testing import CliRunner
 from pipeline.config import BagFormat, ClusterFilterParams, ClusterParams, Compression, ExtractParams
 from pipeline.errors import BusyError, DiskFullError
 from pipeline.records import SynthManifest
-from stages import cluster, extract, synth
+from stages import cluster, extract, synth, verify
 from stages.cli import app
 from stages.formats import atomic
 from stages.formats.atomic import lock_file, output_lock, write_json
-from stages.formats.shards import verify
 from tests.conftest import tiny_world
 
 HOLD = """
@@ -179,7 +178,7 @@ def test_full_disk_during_cluster_keeps_the_earlier_shards(bags, tmp_path, monke
     monkeypatch.setattr(pq, "write_table", full)
     with pytest.raises(DiskFullError, match="the disk is full"):
         cluster.run(params, extracted, shards, quiet=True)
-    assert _files(shards) == before and verify(shards) == []
+    assert _files(shards) == before and verify.run(shards) == []
 
 
 def test_full_disk_during_synth_keeps_the_earlier_bags(tmp_path, monkeypatch):

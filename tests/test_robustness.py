@@ -21,9 +21,8 @@ from pipeline.errors import InputError
 from pipeline.recording.align import nearest, order_stream
 from pipeline.recording.codec import POINTFIELD_CODES, decode_pointcloud2
 from pipeline.recording.rosmsg import typestore
-from stages import cluster, extract
+from stages import cluster, extract, verify
 from stages.formats.extracted import finished_extraction
-from stages.formats.shards import verify
 from tests.bagtools import pointcloud2
 from tests.conftest import small_world
 
@@ -127,7 +126,7 @@ def test_cluster_killed_at_random_points_recovers_identically(kill_bags, tmp_pat
         _kill_after(_cli("cluster", str(extracted), str(out), "-q", "--params", str(tmp_path / "params.yaml")),
                     rng.uniform(1.0, 4.0), tmp_path)
         if out.exists() and (out / "manifest.json").exists():
-            assert verify(out) == [] and _files(out) == _files(reference)
+            assert verify.run(out) == [] and _files(out) == _files(reference)
         cluster.run(params, extracted, out, quiet=True)
         assert _files(out) == _files(reference)
 

@@ -1,4 +1,5 @@
-"""The shards (stages/formats/shards.py): exact round trips, deterministic bytes, verify, clear errors."""
+"""The shards (stages/formats/shards.py): exact round trips, deterministic bytes, verify (stages/verify.py),
+clear errors."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ from typer.testing import CliRunner
 
 from pipeline.config import ClusterFilterParams, ClusterParams
 from pipeline.errors import FormatError
-from stages import cluster
+from stages import cluster, verify
 from stages.cli import app
-from stages.formats.shards import load_split, read_manifest, verify
+from stages.formats.shards import load_split, read_manifest
 
 
 def _copy(src, dst):
@@ -69,7 +70,7 @@ def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shar
 
 
 def test_verify_passes_and_names_each_difference(small_shards, tmp_path):
-    assert verify(small_shards) == []
+    assert verify.run(small_shards) == []
     runner = CliRunner()
     assert runner.invoke(app, ["verify", str(small_shards)]).exit_code == 0
     flipped = _copy(small_shards, tmp_path / "flipped")
@@ -82,10 +83,10 @@ def test_verify_passes_and_names_each_difference(small_shards, tmp_path):
     missing = _copy(small_shards, tmp_path / "missing")
     gone = sorted(missing.rglob("*.parquet"))[0]
     gone.unlink()
-    assert any("missing" in p and gone.name in p for p in verify(missing))
+    assert any("missing" in p and gone.name in p for p in verify.run(missing))
     extra = _copy(small_shards, tmp_path / "extra")
     shutil.copy(sorted(extra.rglob("*.parquet"))[0], extra / "test" / "stray-00000.parquet")
-    assert any("extra shard" in p and "stray" in p for p in verify(extra))
+    assert any("extra shard" in p and "stray" in p for p in verify.run(extra))
 
 
 def test_wrong_version_and_corrupt_shards_give_clear_errors(small_shards, tmp_path):

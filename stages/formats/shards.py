@@ -1,7 +1,7 @@
-"""The shards: zero-padded training samples in Parquet, their manifest, verification, and
-the tensors train and score read back. The codec of a shard row (`shard_rows`, `batch_from_table`)
-is derived from `pipeline.schema.shard_schema` and `shard_fixed_columns`, writer and reader side
-by side; docs/FORMAT.md documents the columns.
+"""The shards: zero-padded training samples in Parquet, their manifest, and the tensors train
+and score read back (`stages/verify.py` checks shards against their manifest). The codec of a
+shard row (`shard_rows`, `batch_from_table`) is derived from `pipeline.schema.shard_schema` and
+`shard_fixed_columns`, writer and reader side by side; docs/FORMAT.md documents the columns.
 """
 
 from __future__ import annotations
@@ -165,43 +165,6 @@ def read_manifest(shards_dir: Path) -> ShardManifest:
         return ShardManifest.from_json(json.dumps(data), str(path))
     except FormatError as err:
         raise FormatError(f"{err}; {FIX}") from err
-
-
-def verify(shards_dir: Path) -> list[str]:
-    """Every difference between the shards on disk and the manifest, as one line each."""
-    try:
-        manifest = read_manifest(shards_dir)
-    except FormatError as err:
-        return [str(err)]
-    problems = []
-    expected_schema = shard_schema(manifest.lidar_pad, manifest.radar_pad)
-    listed = {e.path: e for e in manifest.shards}
-    on_disk = {p.relative_to(shards_dir).as_posix() for p in shards_dir.rglob("*.parquet")}
-    for rel in sorted(set(listed) - on_disk):
-        problems.append(f"{shards_dir / rel}: missing (listed in the manifest)")
-    for rel in sorted(on_disk - set(listed)):
-        problems.append(f"{shards_dir / rel}: extra shard, not in the manifest")
-    for rel in sorted(set(listed) & on_disk):
-        path, entry = shards_dir / rel, listed[rel]
-        digest = sha256_file(path)
-        if digest != entry.sha256:
-            problems.append(f"{path}: sha256 {digest[:16]}... differs from the manifest's {entry.sha256[:16]}...")
-            continue
-        try:
-            meta = pq.read_metadata(path)
-            schema = pq.read_schema(path)
-        except (OSError, pa.ArrowInvalid) as err:
-            problems.append(f"{path}: unreadable Parquet ({err})")
-            continue
-        if meta.num_rows != entry.rows:
-            problems.append(f"{path}: {meta.num_rows} rows, the manifest says {entry.rows}")
-        try:
-            check_format(schema.metadata, SHARD_FORMAT, SHARD_VERSION, str(path), FIX)
-        except FormatError as err:
-            problems.append(str(err))
-        if not schema.remove_metadata().equals(expected_schema):
-            problems.append(f"{path}: schema differs from the manifest's shard schema")
-    return problems
 
 
 def load_all_splits(shards_dir: Path) -> dict[str, SampleBatch]:
