@@ -3,7 +3,7 @@
 numpy's SIMD loops and sorts, OpenBLAS, torch's ATen, MKL and oneDNN each pick code for the CPU
 they start on (AVX2, AVX-512, ...), and that code rounds, or orders ties, differently: on
 another x86-64 machine the same stage would write other clusters, weights and scores (the
-demo's test flights gave 983 Mid-360 tracks with numpy's AVX-512 loops, 978 without).
+demo's test flights gave 983 Mid-360 tracklets with numpy's AVX-512 loops, 978 without).
 Every stage therefore runs on code that every x86-64 CPU numpy supports has (x86-64-v2), one
 variable per library, each below (tests/test_dvc.py reruns the pipeline with the CPU's features
 hidden). An exported value wins, and `MMAUD_NATIVE_KERNELS=1` sets none (faster; other last
