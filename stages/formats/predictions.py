@@ -12,6 +12,14 @@ import pyarrow.parquet as pq
 
 from pipeline.dataset import SampleBatch
 from pipeline.errors import FormatError
+from pipeline.schema import (
+    GT_COLUMNS,
+    GT_POSITION_COLUMNS,
+    GT_VELOCITY_COLUMNS,
+    method_position_columns,
+    method_sigma_columns,
+    method_velocity_columns,
+)
 from stages.formats.atomic import atomic_path, write_bytes_atomic
 
 
@@ -21,17 +29,18 @@ def write_predictions(path: Path, batch: SampleBatch,
     method's own 1-sigma, where it has one) beside the ground truth, one row per sample."""
     cols: dict[str, pa.Array] = {"sequence": pa.array(batch.sequence.tolist(), pa.string()),
                                  "stamp_ns": pa.array(batch.stamp_ns, pa.int64()),
-                                 "gt_valid": pa.array(batch.gt_valid.numpy())}
-    for a, axis in enumerate("xyz"):
-        cols[f"gt_{axis}_m"] = pa.array(batch.target[:, a].numpy().astype(np.float64))
-        cols[f"gt_v{axis}_mps"] = pa.array(batch.target_velocity[:, a].numpy().astype(np.float64))
+                                 GT_COLUMNS.valid: pa.array(batch.gt_valid.numpy())}
+    for a, (position, velocity) in enumerate(zip(GT_POSITION_COLUMNS, GT_VELOCITY_COLUMNS, strict=True)):
+        cols[position] = pa.array(batch.target[:, a].numpy().astype(np.float64))
+        cols[velocity] = pa.array(batch.target_velocity[:, a].numpy().astype(np.float64))
     for method, (pos, vel, std) in tracks.items():
-        for a, axis in enumerate("xyz"):
-            cols[f"{method}.{axis}_m"] = pa.array(pos[:, a])
-            cols[f"{method}.v{axis}_mps"] = pa.array(vel[:, a])
+        for a, (position, velocity) in enumerate(zip(method_position_columns(method), method_velocity_columns(method),
+                                                     strict=True)):
+            cols[position] = pa.array(pos[:, a])
+            cols[velocity] = pa.array(vel[:, a])
         if std is not None:
-            for a, axis in enumerate("xyz"):
-                cols[f"{method}.std_{axis}_m"] = pa.array(std[:, a])
+            for a, sigma in enumerate(method_sigma_columns(method)):
+                cols[sigma] = pa.array(std[:, a])
     with atomic_path(path) as tmp:
         pq.write_table(pa.table(cols), tmp, compression="zstd")
 
@@ -42,7 +51,8 @@ def read_predictions(path: Path) -> pa.Table:
         table = pq.read_table(path)
     except (OSError, pa.ArrowInvalid) as err:
         raise FormatError(f"{path}: not a readable predictions file ({err}); rerun `mmaud-pipe score`") from err
-    lacking = [c for c in ("sequence", "stamp_ns", "gt_valid", "gt_x_m") if c not in table.column_names]
+    needed = ("sequence", "stamp_ns", GT_COLUMNS.valid, *GT_POSITION_COLUMNS)
+    lacking = [c for c in needed if c not in table.column_names]
     if lacking:
         raise FormatError(f"{path}: no column {lacking[0]!r}: not score's predictions.parquet")
     return table
