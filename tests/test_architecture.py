@@ -147,3 +147,16 @@ def test_formats_read_and_write_and_call_no_runner_and_nothing_imports_the_cli()
                         and t.startswith("stages.") and t != "stages.kernels")
                     or t == "stages.cli")
     assert upward == []
+
+
+def test_the_readme_is_short_and_its_contents_reach_its_sections():
+    """README.md stays a newcomer's page (at most 250 lines; results live where a stage writes
+    them), and every link of its contents line names one of its headings."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    assert len(lines) <= 250
+    anchors = {"-".join(line.lstrip("#").strip().lower().replace(",", "").split())
+               for line in lines if line.startswith("## ")}
+    contents = next(line for line in lines if line.startswith("**Contents:**"))
+    index = " ".join(lines[lines.index(contents): lines.index(contents) + 4])
+    linked = {part.split(")")[0] for part in index.split("](#")[1:]}
+    assert linked and linked <= anchors, linked - anchors
