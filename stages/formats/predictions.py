@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.dataset import SampleBatch
-from pipeline.errors import FormatError
+from pipeline.errors import FormatError, InputError
 from pipeline.schema import (
     GT_COLUMNS,
     GT_POSITION_COLUMNS,
@@ -81,8 +81,6 @@ def write_submission_rows(path: Path, rows: list[tuple[str, int, np.ndarray, int
 def read_query_stamps(path: Path) -> dict[str, np.ndarray]:
     """The stamps a challenge asks positions at: a CSV with `Sequence` and `Timestamp` (ROS
     seconds, e.g. `1706255621.600227`) columns -> sequence -> int64 ns, parsed exactly."""
-    from pipeline.errors import InputError
-
     try:
         with path.open(newline="") as fh:
             rows = list(csv.DictReader(fh))
