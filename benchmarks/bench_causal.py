@@ -61,7 +61,7 @@ def bench_clustering(n_frames: int) -> dict:
 
 def bench_tracker(shards: Path) -> dict:
     test, train = load_split(shards, "test"), load_split(shards, "train")
-    prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
+    prior = truth_mean(train.gt_position_m.numpy(), train.gt_valid.numpy())
     params = SmootherParams()
     flights = sequences_of(test)
     times = {}
@@ -82,7 +82,7 @@ def bench_association(shards: Path, models: Path) -> dict:
     model, record = load_model(models / "association")
     params = association_params(record)
     test, train = load_split(shards, "test"), load_split(shards, "train")
-    prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
+    prior = truth_mean(train.gt_position_m.numpy(), train.gt_valid.numpy())
     flights = sequences_of(test)
     drone_probability(model, test.select(np.arange(10)), chunk=1)  # first calls out of the timing
     start = time.perf_counter()

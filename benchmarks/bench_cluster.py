@@ -115,7 +115,7 @@ def bench_loader_vs_training() -> dict:
     consumed = 2 * len(trainable(data, Modalities.fusion))
     return {"loader_samples_per_s": round(loaded / load_s), "training_samples_per_s": round(consumed / train_s),
             "ratio": round((loaded / load_s) / (consumed / train_s), 1), "lidar_pad": lidar_pad,
-            "batch_writable": bool(sample.lidar.numpy().flags.writeable)}
+            "batch_writable": bool(sample.lidar_points.numpy().flags.writeable)}
 
 
 def main() -> None:

@@ -33,17 +33,17 @@ class ModelInputs:
 class SampleBatch:
     """Tensors of N samples. Points are (N, pad, 3); masks True for real points."""
 
-    lidar: torch.Tensor  # Avia points first, then the kept Mid-360 cluster points
+    lidar_points: torch.Tensor  # Avia points first, then the kept Mid-360 cluster points
     lidar_mask: torch.Tensor
     lidar_avia_count: torch.Tensor  # (N,) how many of the real LiDAR points are Avia points
-    radar: torch.Tensor
+    radar_points: torch.Tensor
     radar_mask: torch.Tensor
     radar_doppler: torch.Tensor  # (N, radar_pad), zeros where `radar_doppler_known` is False
     radar_doppler_known: torch.Tensor  # (N,) bool
     radar_age_s: torch.Tensor  # (N, radar_pad) seconds since the point first appeared (0: fresh)
-    target: torch.Tensor  # (N, 3) ground-truth xyz at the frame stamp, zeros where gt_valid is False
+    gt_position_m: torch.Tensor  # (N, 3) columns gt_x_m..: truth at the frame stamp, zeros where gt_valid is False
     gt_valid: torch.Tensor  # (N,) bool
-    target_velocity: torch.Tensor  # (N, 3) ground-truth velocity (m/s), NaN where unknown
+    gt_velocity_mps: torch.Tensor  # (N, 3) ground-truth velocity (gt_vx_mps ...), NaN where unknown
     clusters: torch.Tensor  # (N, MAX_CLUSTERS, 4) kept Mid-360 cluster centroid + probability
     cluster_count: torch.Tensor  # (N,)
     stamp_ns: np.ndarray  # (N,) int64
@@ -101,5 +101,5 @@ class ShardDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         b = self.batch
-        return {"lidar": b.lidar[i], "lidar_mask": b.lidar_mask[i], "radar": b.radar[i],
-                "radar_mask": b.radar_mask[i], "target": b.target[i], "gt_valid": b.gt_valid[i]}
+        return {"lidar_points": b.lidar_points[i], "lidar_mask": b.lidar_mask[i], "radar_points": b.radar_points[i],
+                "radar_mask": b.radar_mask[i], "gt_position_m": b.gt_position_m[i], "gt_valid": b.gt_valid[i]}

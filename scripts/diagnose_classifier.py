@@ -41,7 +41,7 @@ from stages.formats.shards import load_all, load_split
 def truth_track(batch: SampleBatch, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The ground truth at every frame (interpolated in time over frames without it)."""
     stamps = batch.stamp_ns[rows]
-    position = fill_gaps(stamps, batch.target.numpy()[rows], batch.gt_valid.numpy()[rows])
+    position = fill_gaps(stamps, batch.gt_position_m.numpy()[rows], batch.gt_valid.numpy()[rows])
     return position, track_velocity(stamps, position, causal=False)
 
 
@@ -68,7 +68,7 @@ def main() -> None:
     params = replace(params, mid360_min_hits=int(min_cluster))  # as `train` sets it from the shards
     batch = load_all(args.shards)
     train = load_split(args.shards, "train")
-    prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())
+    prior = truth_mean(train.gt_position_m.numpy(), train.gt_valid.numpy())
     drones = flight_drones(batch)
     flights = {n: r for n, r in matching_flights(sequences_of(batch), drones, params.train_flights).items()
                if drones[n] in params.classes}

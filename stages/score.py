@@ -145,7 +145,7 @@ def _plots(batch: SampleBatch, sequences: dict[str, np.ndarray], methods: dict[s
            plot_dir: Path) -> None:
     """Per flight: the truth and the plotted methods (`plotted_methods`); their errors over time."""
     shown = plotted_methods(summary)
-    truth = batch.target.numpy().astype(np.float64)
+    truth = batch.gt_position_m.numpy().astype(np.float64)
     valid = batch.gt_valid.numpy()
     for name, idx in sequences.items():
         t_s = (batch.stamp_ns[idx] - batch.stamp_ns[idx][0]) / 1e9

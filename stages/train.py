@@ -82,7 +82,7 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
         def on_epoch(epoch: int, loss: float, val_rmse: float) -> None:
             progress.update(task, completed=epoch, description=f"train {variant.name} val {val_rmse:.2f} m")
 
-        prior = truth_mean(batch.target.numpy(), batch.gt_valid.numpy())
+        prior = truth_mean(batch.gt_position_m.numpy(), batch.gt_valid.numpy())
         class_ids, calibration = None, None
         if variant.classifier is not None:
             classifier = shard_facts(variant.classifier, manifest)

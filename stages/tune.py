@@ -24,7 +24,7 @@ def run(tuning: TuneParams, params: ScoreParams, shards_dir: Path, out_path: Pat
     with output_lock(out_path.parent, "tune"), disk_full_as_error(out_path.parent):
         batch = concat([load_split(shards_dir, split) for split in tuning.splits])
         train = load_split(shards_dir, "train")
-        prior = truth_mean(train.target.numpy(), train.gt_valid.numpy())  # as `train` records it
+        prior = truth_mean(train.gt_position_m.numpy(), train.gt_valid.numpy())  # as `train` records it
         with make_progress(disable=quiet) as progress:
             task = progress.add_task("tune", total=tuning.passes * sum(len(v) for v in tuning.grid.values()),
                                      unit="trial")

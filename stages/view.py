@@ -34,7 +34,7 @@ def run(shards_dir: Path, out_path: Path, sequence: str, predictions_path: Path 
 def flight_frames(batch: SampleBatch, idx: np.ndarray, tracks: dict[str, np.ndarray],
                   track_std: dict[str, np.ndarray]) -> FlightFrames:
     """A flight's frames as the shards hold them (Avia first, then the kept Mid-360 points)."""
-    lidar, radar = batch.lidar.numpy(), batch.radar.numpy()
+    lidar, radar = batch.lidar_points.numpy(), batch.radar_points.numpy()
     lidar_count = batch.lidar_mask.sum(1).numpy()
     radar_count = batch.radar_mask.sum(1).numpy()
     avia = batch.lidar_avia_count.numpy()

@@ -55,13 +55,13 @@ def clutter_world(n: int, seed: int, drone_radar: bool = True) -> SampleBatch:
     radar_mask = np.arange(RADAR_PAD)[None] < radar_count[:, None]
     stamps = np.arange(n, dtype=np.int64) * 100_000_000
     return SampleBatch(
-        lidar=torch.zeros(n, LIDAR_PAD, 3), lidar_mask=torch.zeros(n, LIDAR_PAD, dtype=torch.bool),
+        lidar_points=torch.zeros(n, LIDAR_PAD, 3), lidar_mask=torch.zeros(n, LIDAR_PAD, dtype=torch.bool),
         lidar_avia_count=torch.zeros(n, dtype=torch.int64),
-        radar=torch.from_numpy(radar.astype(np.float32)), radar_mask=torch.from_numpy(radar_mask),
+        radar_points=torch.from_numpy(radar.astype(np.float32)), radar_mask=torch.from_numpy(radar_mask),
         radar_doppler=torch.from_numpy(doppler.astype(np.float32)),
         radar_age_s=torch.from_numpy(age.astype(np.float32)), radar_doppler_known=torch.ones(n, dtype=torch.bool),
-        target=torch.from_numpy(target.astype(np.float32)), gt_valid=torch.ones(n, dtype=torch.bool),
-        target_velocity=torch.zeros(n, 3), clusters=torch.from_numpy(clusters.astype(np.float32)),
+        gt_position_m=torch.from_numpy(target.astype(np.float32)), gt_valid=torch.ones(n, dtype=torch.bool),
+        gt_velocity_mps=torch.zeros(n, 3), clusters=torch.from_numpy(clusters.astype(np.float32)),
         cluster_count=torch.ones(n, dtype=torch.int64), stamp_ns=stamps, gt_stamp_ns=stamps.copy(),
         sequence=np.array([f"seq{seed}"] * n, dtype=object), drone=np.array(["mavic3"] * n, dtype=object),
         class_id=np.zeros(n, np.int16))
@@ -104,7 +104,7 @@ def test_a_tracker_weighted_by_the_scores_is_not_pulled_onto_clutter_the_drone_f
     truth = CLUTTER_M + np.stack([2.0 * (t - 4.0), np.full_like(t, 0.3), np.full_like(t, 0.5)], 1)
     clusters = base.clusters.clone()
     clusters[:, 0, :3] = torch.from_numpy(truth + np.random.default_rng(0).normal(0, 0.1, truth.shape))
-    batch = replace(base, clusters=clusters, target=torch.from_numpy(truth.astype(np.float32)))
+    batch = replace(base, clusters=clusters, gt_position_m=torch.from_numpy(truth.astype(np.float32)))
     idx = np.arange(len(batch))
     classical = candidate_track(batch, idx, truth[0], SmootherParams(), causal=True)
     scale = variance_scale(drone_probability(trained.model, batch), PARAMS)
@@ -129,7 +129,7 @@ def test_the_threshold_chosen_on_validation_lets_the_track_coast_where_only_clut
     unseen = flight.cluster_count.clone()
     unseen[40:90] = 0
     flight = replace(flight, cluster_count=unseen)
-    chosen, figures = choose_min_probability(FixedScores(PARAMS), flight, PARAMS, flight.target[0].double().numpy(),
-                                             SmootherParams())
+    prior_m = flight.gt_position_m[0].double().numpy()
+    chosen, figures = choose_min_probability(FixedScores(PARAMS), flight, PARAMS, prior_m, SmootherParams())
     assert chosen == 0.3
     assert figures[0.3] < 0.5 * figures[0.2] and figures[0.05] == figures[0.2]

@@ -154,7 +154,7 @@ def test_frames_the_lidar_saw_count_only_points_on_the_drone_where_the_truth_is(
     rows = np.arange(12)
     assert frames_lidar_saw(batch, rows) == 0  # radar and cluster centroids are not LiDAR points
     for i, offset_m in ((3, 0.5), (7, 1.4), (9, 2.0), (10, 0.0)):
-        batch.lidar[i, 0] = batch.target[i] + torch.tensor([offset_m, 0.0, 0.0])
+        batch.lidar_points[i, 0] = batch.gt_position_m[i] + torch.tensor([offset_m, 0.0, 0.0])
         batch.lidar_mask[i, 0] = True
     batch.gt_valid[10] = False  # on the drone, but no truth to say so
     assert frames_lidar_saw(batch, rows) == 2
@@ -172,7 +172,7 @@ def _grid_hits(batch, i: int, centre_m: np.ndarray, pitch_rad: float, n: int = 5
     a, b = np.meshgrid(steps, steps)
     directions = u + a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2  # a square grid on the tangent plane
     points = r * directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    batch.lidar[i, : len(points)] = torch.as_tensor(points, dtype=torch.float32)
+    batch.lidar_points[i, : len(points)] = torch.as_tensor(points, dtype=torch.float32)
     batch.lidar_mask[i] = False
     batch.lidar_mask[i, : len(points)] = True
 
@@ -183,8 +183,8 @@ def test_the_beam_spacing_is_the_pitch_of_the_hits_and_sparse_frames_say_nothing
 
     n = MIN_FRAMES + 2
     batch = clutter_world(n, 0)
-    batch.lidar, batch.lidar_mask = torch.zeros(n, 32, 3), torch.zeros(n, 32, dtype=torch.bool)
-    position = batch.target.numpy().astype(np.float64)
+    batch.lidar_points, batch.lidar_mask = torch.zeros(n, 32, 3), torch.zeros(n, 32, dtype=torch.bool)
+    position = batch.gt_position_m.numpy().astype(np.float64)
     for i in range(MIN_FRAMES):
         _grid_hits(batch, i, position[i], 0.012, n=5)
     _grid_hits(batch, MIN_FRAMES, position[MIN_FRAMES], 0.05, n=2)  # 4 hits: too few to read the beams from

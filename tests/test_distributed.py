@@ -46,14 +46,14 @@ def tiny_batch(n: int, seed: int = 0, radar_every: int = 3) -> SampleBatch:
     radar = (target[:, None] + rng.normal(0, 0.8, (n, RADAR_PAD, 3))) * radar_mask[..., None]
     stamps = np.arange(n, dtype=np.int64) * 100_000_000
     return SampleBatch(
-        lidar=torch.from_numpy(lidar.astype(np.float32)), lidar_mask=torch.from_numpy(lidar_mask),
+        lidar_points=torch.from_numpy(lidar.astype(np.float32)), lidar_mask=torch.from_numpy(lidar_mask),
         lidar_avia_count=torch.zeros(n, dtype=torch.int64),
-        radar=torch.from_numpy(radar.astype(np.float32)), radar_mask=torch.from_numpy(radar_mask),
+        radar_points=torch.from_numpy(radar.astype(np.float32)), radar_mask=torch.from_numpy(radar_mask),
         radar_doppler=torch.from_numpy((rng.normal(0, 2, (n, RADAR_PAD)) * radar_mask).astype(np.float32)),
         radar_age_s=torch.from_numpy((rng.uniform(0, 0.5, (n, RADAR_PAD)) * radar_mask).astype(np.float32)),
         radar_doppler_known=torch.ones(n, dtype=torch.bool),
-        target=torch.from_numpy(target), gt_valid=torch.ones(n, dtype=torch.bool),
-        target_velocity=torch.zeros(n, 3), clusters=torch.zeros(n, MAX_CLUSTERS, 4),
+        gt_position_m=torch.from_numpy(target), gt_valid=torch.ones(n, dtype=torch.bool),
+        gt_velocity_mps=torch.zeros(n, 3), clusters=torch.zeros(n, MAX_CLUSTERS, 4),
         cluster_count=torch.zeros(n, dtype=torch.int64), stamp_ns=stamps, gt_stamp_ns=stamps.copy(),
         sequence=np.array(["seq"] * n, dtype=object), drone=np.array(["mavic3"] * n, dtype=object),
         class_id=np.zeros(n, np.int16))
@@ -165,7 +165,7 @@ def test_a_rank_without_radar_and_one_without_lidar_in_the_same_step():
     no LiDAR point. The skipped branch still runs on padding, so every parameter gets a
     gradient on every rank (else DDP: "Expected to have finished reduction")."""
     batch = tiny_batch(2, radar_every=2)  # sample 0: LiDAR and radar; sample 1: LiDAR only
-    batch.lidar_mask[0], batch.lidar[0] = False, 0.0  # sample 0: radar only
+    batch.lidar_mask[0], batch.lidar_points[0] = False, 0.0  # sample 0: radar only
     params = TrainParams(epochs=3, batch_size=1, threads=1)
     for config in (SMALL, replace(SMALL, attention="paper")):
         rank0, rank1 = spawn(train, 2, "cpu", batch, None, config, params)
@@ -194,12 +194,12 @@ def _write_shards(batch: SampleBatch, shards_dir: Path, split_of: dict[str, slic
             "stamp_ns": pa.array(part.stamp_ns), "drone": pa.array(part.drone.tolist(), pa.string()),
             "class_id": pa.array(part.class_id), "gt_valid": pa.array(part.gt_valid.numpy()),
             "gt_stamp_ns": pa.array(part.gt_stamp_ns),
-            **{f"gt_{a}_m": pa.array(part.target[:, k].double().numpy()) for k, a in enumerate("xyz")},
-            **{f"gt_v{a}_mps": pa.array(part.target_velocity[:, k].double().numpy()) for k, a in enumerate("xyz")},
+            **{f"gt_{a}_m": pa.array(part.gt_position_m[:, k].double().numpy()) for k, a in enumerate("xyz")},
+            **{f"gt_v{a}_mps": pa.array(part.gt_velocity_mps[:, k].double().numpy()) for k, a in enumerate("xyz")},
         })
         inputs = ModelInputs(
-            lidar_points=part.lidar.numpy(), lidar_count=part.lidar_mask.sum(1).numpy().astype(np.int16),
-            lidar_avia_count=part.lidar_avia_count.numpy().astype(np.int16), radar_points=part.radar.numpy(),
+            lidar_points=part.lidar_points.numpy(), lidar_count=part.lidar_mask.sum(1).numpy().astype(np.int16),
+            lidar_avia_count=part.lidar_avia_count.numpy().astype(np.int16), radar_points=part.radar_points.numpy(),
             radar_doppler=part.radar_doppler.numpy(), radar_age_s=part.radar_age_s.numpy(),
             radar_doppler_known=part.radar_doppler_known.numpy(),
             radar_count=part.radar_mask.sum(1).numpy().astype(np.int16), clusters=part.clusters.numpy(),

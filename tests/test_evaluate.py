@@ -98,7 +98,7 @@ def test_radar_only_scores_do_not_move_when_the_lidar_points_do(small_shards, tm
     tracks = []
     for shift in (0.0, 25.0):
         moved = batch.select(np.arange(len(batch)))
-        moved.lidar[:] = moved.lidar + shift
+        moved.lidar_points[:] = moved.lidar_points + shift
         moved.lidar_mask[:] = moved.lidar_mask if shift == 0 else ~moved.lidar_mask
         known = has_evidence(moved.lidar_mask, moved.radar_mask, model.config.modalities).numpy()
         est = PerFrame(VariantName("radar_only"), MethodKind.learned, "", predict(model, moved).astype(np.float64),

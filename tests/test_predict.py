@@ -176,13 +176,13 @@ def test_view_writes_a_flight_foxglove_reads_as_the_shards_hold_it(small_shards,
     packed = np.frombuffer(base64.b64decode(radar["data"]), dtype=[(n, "<f4") for n in names[:5]] +
                            [(n, "u1") for n in names[5:]])
     n_radar = int(batch.radar_mask[i].sum())
-    np.testing.assert_array_equal(np.stack([packed[a] for a in "xyz"], axis=1), batch.radar[i, :n_radar].numpy())
+    np.testing.assert_array_equal(np.stack([packed[a] for a in "xyz"], axis=1), batch.radar_points[i, :n_radar].numpy())
     np.testing.assert_array_equal(packed["age_s"], batch.radar_age_s[i, :n_radar].numpy())
     entities = got["/clusters"][k][1]["entities"][0]
     probabilities = [float(t["text"].split()[-1]) for t in entities["texts"]]
     np.testing.assert_allclose(probabilities, batch.clusters[i, : int(batch.cluster_count[i]), 3].numpy(), atol=5e-3)
     truth = got["/truth"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
-    np.testing.assert_allclose([truth[a] for a in "xyz"], batch.target[i].numpy(), atol=1e-6)
+    np.testing.assert_allclose([truth[a] for a in "xyz"], batch.gt_position_m[i].numpy(), atol=1e-6)
     table = pq.read_table(predictions)
     row = np.flatnonzero((table.column("sequence").to_numpy(zero_copy_only=False) == flight)
                          & (table.column("stamp_ns").to_numpy() == batch.stamp_ns[i]))[0]

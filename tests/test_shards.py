@@ -27,9 +27,9 @@ def _copy(src, dst):
 def test_shards_round_trip_to_tensors_exactly(small_shards, small_extracted):
     manifest = read_manifest(small_shards)
     batch = load_split(small_shards, "test")
-    assert batch.lidar.shape[1:] == (manifest.lidar_pad, 3)
-    assert (batch.lidar[~batch.lidar_mask] == 0).all() and (batch.radar[~batch.radar_mask] == 0).all()
-    batch.lidar[0, 0, 0] = 1.0  # writable (copied out of Arrow's read-only buffers)
+    assert batch.lidar_points.shape[1:] == (manifest.lidar_pad, 3)
+    assert (batch.lidar_points[~batch.lidar_mask] == 0).all() and (batch.radar_points[~batch.radar_mask] == 0).all()
+    batch.lidar_points[0, 0, 0] = 1.0  # writable (copied out of Arrow's read-only buffers)
     path = small_shards / next(e.path for e in manifest.shards if e.split == "test")
     table = pq.read_table(path)
     extracted = pq.read_table(small_extracted / f"{table['sequence'][0].as_py()}.parquet")
@@ -37,10 +37,10 @@ def test_shards_round_trip_to_tensors_exactly(small_shards, small_extracted):
     radar = np.asarray(extracted["radar_xyz"][row].as_py(), np.float32).reshape(-1, 3)
     fresh = load_split(small_shards, "test")
     assert fresh.radar_mask[row].sum() == len(radar)
-    np.testing.assert_array_equal(fresh.radar[row, : len(radar)].numpy(), radar)
+    np.testing.assert_array_equal(fresh.radar_points[row, : len(radar)].numpy(), radar)
     gt_valid = extracted["gt_valid"].to_numpy(zero_copy_only=False)
     assert fresh.gt_valid.numpy().tolist() == gt_valid.tolist()
-    assert torch.equal(fresh.target[torch.from_numpy(gt_valid)],
+    assert torch.equal(fresh.gt_position_m[torch.from_numpy(gt_valid)],
                        torch.tensor(np.stack([extracted[f"gt_{a}_m"].to_numpy(zero_copy_only=False)[gt_valid]
                                               for a in "xyz"], 1), dtype=torch.float32))
 
@@ -51,9 +51,11 @@ def test_shard_dataset_batches_through_a_dataloader(small_shards):
     batch = load_split(small_shards, "train")
     loader = torch.utils.data.DataLoader(ShardDataset(batch), batch_size=32, shuffle=False)
     first = next(iter(loader))
-    assert first["lidar"].shape == (32, *batch.lidar.shape[1:]) and first["lidar_mask"].dtype == torch.bool
-    assert torch.equal(first["lidar"], batch.lidar[:32]) and torch.equal(first["target"], batch.target[:32])
-    assert sum(len(b["target"]) for b in loader) == len(batch)
+    assert first["lidar_points"].shape == (32, *batch.lidar_points.shape[1:])
+    assert first["lidar_mask"].dtype == torch.bool
+    assert torch.equal(first["lidar_points"], batch.lidar_points[:32])
+    assert torch.equal(first["gt_position_m"], batch.gt_position_m[:32])
+    assert sum(len(b["gt_position_m"]) for b in loader) == len(batch)
 
 
 def test_two_runs_give_identical_shards_and_manifest(small_extracted, small_shards, tmp_path):

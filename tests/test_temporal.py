@@ -130,7 +130,7 @@ def test_the_temporal_model_overfits_a_tiny_shard_set(small_shards):
     batch = load_split(small_shards, "train")
     first = next(iter(sequences_of(batch).values()))[:48]
     tiny = batch.select(first)
-    prior = truth_mean(tiny.target.numpy(), tiny.gt_valid.numpy())
+    prior = truth_mean(tiny.gt_position_m.numpy(), tiny.gt_valid.numpy())
     frame, config, params = _tiny_temporal(bidirectional=True)
     reference = flight_inputs(tiny, np.arange(len(tiny)), prior, config)
     known = np.isfinite(reference.target).all(1)
@@ -154,9 +154,9 @@ def test_the_causal_temporal_model_never_reads_a_future_frame(small_shards, k):
     model = TemporalNet(frame, config).eval()
     prior = np.zeros(3)
     base = predict_flight(model, seq, flight_inputs(seq, np.arange(len(seq)), prior, config))
-    seq.radar[k] += 30.0  # frame k's radar points elsewhere, and a LiDAR point
+    seq.radar_points[k] += 30.0  # frame k's radar points elsewhere, and a LiDAR point
     seq.radar_mask[k, 0] = True
-    seq.lidar[k, 0] = torch.tensor([3.0, -4.0, 5.0])
+    seq.lidar_points[k, 0] = torch.tensor([3.0, -4.0, 5.0])
     seq.lidar_mask[k, 0] = True
     moved = predict_flight(model, seq, flight_inputs(seq, np.arange(len(seq)), prior, config))
     for b, m in zip(base, moved, strict=True):

@@ -96,7 +96,7 @@ def per_frame_forms(est: PerFrame, batch: SampleBatch, sequences: dict[str, np.n
 
 def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
     """The network's anchor with no network: what it would predict with a zero offset."""
-    anchor = reference_point(batch.lidar, batch.lidar_mask, batch.radar, batch.radar_mask, modalities)
+    anchor = reference_point(batch.lidar_points, batch.lidar_mask, batch.radar_points, batch.radar_mask, modalities)
     known = has_evidence(batch.lidar_mask, batch.radar_mask, modalities)
     return PerFrame(ANCHORS[modalities], MethodKind.sanity,
                     f"the {modalities.value} network's anchor (median of its points), no network",
@@ -105,7 +105,7 @@ def reference_only(batch: SampleBatch, modalities: Modalities) -> PerFrame:
 
 def radar_median(batch: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) median of each frame's (range-gated) radar points, and whether it had any."""
-    med = masked_median(batch.radar, batch.radar_mask)
+    med = masked_median(batch.radar_points, batch.radar_mask)
     return med.numpy().astype(np.float64), batch.radar_mask.any(1).numpy()
 
 
@@ -168,7 +168,7 @@ def lidar_candidates(batch: SampleBatch, i: int, params: ScoreParams) -> Detecti
     positions, var = [clusters], [np.full((len(clusters), 3), params.kalman.cluster_noise_m ** 2)]
     from_cluster, probability = [np.ones(len(clusters), bool)], [prob]
     if n_avia:
-        avia = batch.lidar[i, :n_avia].numpy().astype(np.float64)
+        avia = batch.lidar_points[i, :n_avia].numpy().astype(np.float64)
         positions.append(np.median(avia, axis=0, keepdims=True))
         var.append(np.full((1, 3), params.kalman.avia_noise_m ** 2))
         from_cluster.append(np.zeros(1, bool))

@@ -45,8 +45,9 @@ def frames_lidar_saw(batch: SampleBatch, rows: np.ndarray, within_m: float = NEA
         count = int(batch.lidar_mask[i].sum())
         if not bool(batch.gt_valid[i]) or not count:
             continue
-        points = batch.lidar[i, :count].numpy().astype(np.float64)
-        seen += bool(np.linalg.norm(points - batch.target[i].numpy().astype(np.float64), axis=1).min() <= within_m)
+        points = batch.lidar_points[i, :count].numpy().astype(np.float64)
+        truth_m = batch.gt_position_m[i].numpy().astype(np.float64)
+        seen += bool(np.linalg.norm(points - truth_m, axis=1).min() <= within_m)
     return seen
 
 

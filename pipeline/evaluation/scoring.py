@@ -98,7 +98,7 @@ def _with_whole(f: TrajectoryFigures, all_err: list[np.ndarray], first_err: list
 
 def recorded_truth_m(batch: SampleBatch) -> np.ndarray:
     """(N, 3) float64 ground truth at every sample, NaN where the recording has none."""
-    truth = batch.target.numpy().astype(np.float64)
+    truth = batch.gt_position_m.numpy().astype(np.float64)
     truth[~batch.gt_valid.numpy()] = np.nan
     return truth
 
@@ -110,7 +110,7 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     method that reads the kept clusters is live-capable (`yes`) only when the clustering was
     (`clusters_causal`: the shards of `cluster.causal`), else `estimator`."""
     truth = recorded_truth_m(batch)
-    truth_vel = batch.target_velocity.numpy().astype(np.float64)
+    truth_vel = batch.gt_velocity_mps.numpy().astype(np.float64)
     names = list(sequences)
     seq_truth = {s: truth[idx] for s, idx in sequences.items()}
     seq_truth_vel = {s: truth_vel[idx] for s, idx in sequences.items()}

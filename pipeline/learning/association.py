@@ -41,11 +41,11 @@ def candidate_positions(batch: SampleBatch, rows: torch.Tensor | slice = slice(N
     """(B, T, 3) candidate positions, (B, T) validity, (B, T) kind index, in the order
     `candidate_evidence` lists them: radar points, cluster centroids, the Avia median (T = radar
     pad + clusters + 1)."""
-    radar, radar_mask = batch.radar[rows].double(), batch.radar_mask[rows]
+    radar, radar_mask = batch.radar_points[rows].double(), batch.radar_mask[rows]
     clusters = batch.clusters[rows][..., :3].double()
     cluster_mask = torch.arange(clusters.shape[1])[None] < batch.cluster_count[rows][:, None]
     avia_count = batch.lidar_avia_count[rows]
-    lidar = batch.lidar[rows].double()
+    lidar = batch.lidar_points[rows].double()
     avia = torch.zeros(len(lidar), 1, 3, dtype=torch.float64)
     for b in torch.nonzero(avia_count > 0).flatten().tolist():
         avia[b, 0] = torch.from_numpy(np.median(lidar[b, : int(avia_count[b])].numpy(), axis=0))
@@ -59,7 +59,7 @@ def candidate_tokens(batch: SampleBatch, rows: torch.Tensor | slice = slice(None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B, T, TOKEN_FEATURES) float32 tokens, (B, T) validity, (B, T, 3) float64 positions."""
     positions, valid, kind = candidate_positions(batch, rows)
-    n_radar = batch.radar.shape[1]
+    n_radar = batch.radar_points.shape[1]
     n_clusters = batch.clusters.shape[1]
     b = len(positions)
     rng = torch.linalg.vector_norm(positions, dim=-1).clamp_min(1e-3)
@@ -106,7 +106,7 @@ class CandidateScorer(nn.Module):
 
 def drone_labels(batch: SampleBatch, positions: torch.Tensor, valid: torch.Tensor, within_m: float) -> torch.Tensor:
     """(B, T) True where a candidate lies within `within_m` of the frame's truth."""
-    dist = torch.linalg.vector_norm(positions - batch.target.double()[:, None, :], dim=-1)
+    dist = torch.linalg.vector_norm(positions - batch.gt_position_m.double()[:, None, :], dim=-1)
     return valid & batch.gt_valid[:, None] & (dist <= within_m)
 
 
@@ -137,7 +137,7 @@ def _validation_figures(model: CandidateScorer, batch: SampleBatch, params: Asso
         return float("nan"), float("nan"), loss
     top = torch.where(valid, probability, -1.0).argmax(1)
     picked = positions[torch.arange(len(positions)), top]
-    error = torch.linalg.vector_norm(picked - batch.target.double(), dim=-1)[frames]
+    error = torch.linalg.vector_norm(picked - batch.gt_position_m.double(), dim=-1)[frames]
     return float(error.square().mean().sqrt()), float(error.median()), loss
 
 
@@ -191,7 +191,7 @@ def choose_min_probability(model: CandidateScorer, validation: SampleBatch, para
     RMSE. The tracker, not the smoother: frames where no candidate is the drone are where a
     live track is lost, and the threshold decides whether it coasts through them."""
     probability = drone_probability(model, validation)
-    truth, known = validation.target.numpy().astype(np.float64), validation.gt_valid.numpy()
+    truth, known = validation.gt_position_m.numpy().astype(np.float64), validation.gt_valid.numpy()
     figures: dict[float, float] = {}
     for value in params.min_probability_grid:
         scale = variance_scale(probability, replace(params, min_probability=value))

@@ -111,7 +111,7 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
                    stamps_ns: np.ndarray, params: ClassifierParams) -> np.ndarray:
     """(T, len(FEATURE_NAMES)) features of one flight's frames (rows in time order)."""
     n, w = len(rows), params.window_frames
-    pad = batch.lidar.shape[1]
+    pad = batch.lidar_points.shape[1]
     hits = {"avia": np.zeros(n, np.int64), "mid360": np.zeros(n, np.int64)}
     censored = np.zeros(n, bool)
     sum_sq_z, sum_sq_h, dof, radar = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
@@ -119,7 +119,7 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
         count = int(batch.lidar_mask[i].sum())
         n_avia = int(batch.lidar_avia_count[i])
         censored[k] = count >= pad
-        pts = batch.lidar[i, :count].numpy().astype(np.float64)
+        pts = batch.lidar_points[i, :count].numpy().astype(np.float64)
         near = np.linalg.norm(pts - position_m[k], axis=1) <= NEAR_M
         for name, own in (("avia", pts[:n_avia][near[:n_avia]]), ("mid360", pts[n_avia:][near[n_avia:]])):
             hits[name][k] = len(own)
@@ -129,7 +129,7 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
                 sum_sq_h[k] += float((dev[:, :2] ** 2).sum()) / 2
                 dof[k] += len(own) - 1
         r_count = int(batch.radar_mask[i].sum())
-        rp = batch.radar[i, :r_count].numpy().astype(np.float64)
+        rp = batch.radar_points[i, :r_count].numpy().astype(np.float64)
         radar[k] = (np.linalg.norm(rp - position_m[k], axis=1) <= NEAR_M).sum()
     range_m = np.linalg.norm(position_m, axis=1)
     rates = [log_rate(SensorHits(hits["avia"], censored, 1), range_m, w),

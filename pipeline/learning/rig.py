@@ -45,7 +45,7 @@ def beam_spacing(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray, m
     per_frame = []
     for k, i in enumerate(rows):
         count = int(batch.lidar_mask[i].sum())
-        points = batch.lidar[i, int(batch.lidar_avia_count[i]): count].numpy().astype(np.float64)
+        points = batch.lidar_points[i, int(batch.lidar_avia_count[i]): count].numpy().astype(np.float64)
         own = points[np.linalg.norm(points - position_m[k], axis=1) <= near_m]
         if len(own) < max(min_hits, 2):
             continue

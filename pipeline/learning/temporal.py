@@ -92,10 +92,10 @@ def flight_inputs(batch: SampleBatch, rows: np.ndarray, prior_m: np.ndarray, con
                                np.log(np.stack([horizontal, std[:, 2]], axis=1)),
                                np.stack([has_lidar, has_radar, dt, np.zeros(len(rows))], axis=1)], axis=1)
     features[0, -1] = 1.0  # the flight starts here
-    target = batch.target[rows].numpy().astype(np.float64)
+    target = batch.gt_position_m[rows].numpy().astype(np.float64)
     target[~batch.gt_valid[rows].numpy()] = np.nan
     return FlightInputs(rows, np.concatenate([ref.position_m, ref.velocity_mps], axis=1), features, target,
-                        batch.target_velocity[rows].numpy().astype(np.float64))
+                        batch.gt_velocity_mps[rows].numpy().astype(np.float64))
 
 
 def _tensors(batch: SampleBatch, flights: list[FlightInputs], spans: list[tuple[int, int, int]]
@@ -109,7 +109,7 @@ def _tensors(batch: SampleBatch, flights: list[FlightInputs], spans: list[tuple[
     def pick(name: str) -> torch.Tensor:
         return torch.as_tensor(np.stack([getattr(flights[f], name)[a:b] for f, a, b in spans]), dtype=torch.float32)
 
-    return (batch.lidar[rows][:, :, :nl], batch.lidar_mask[rows][:, :, :nl], batch.radar[rows][:, :, :nr],
+    return (batch.lidar_points[rows][:, :, :nl], batch.lidar_mask[rows][:, :, :nl], batch.radar_points[rows][:, :, :nr],
             batch.radar_mask[rows][:, :, :nr], features[:, :, :nr], pick("track"), pick("frame_features"),
             pick("target"), pick("target_velocity"))
 

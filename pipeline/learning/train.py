@@ -23,11 +23,11 @@ from pipeline.records import EpochRecord
 def nearest_point_m(batch: SampleBatch, modalities: Modalities) -> np.ndarray:
     """(N,) distance from the truth to the nearest point the network of `modalities` reads (inf
     without one)."""
-    clouds = [(batch.lidar, batch.lidar_mask)] if modalities != Modalities.radar else []
-    clouds += [(batch.radar, batch.radar_mask)] if modalities != Modalities.lidar else []
+    clouds = [(batch.lidar_points, batch.lidar_mask)] if modalities != Modalities.radar else []
+    clouds += [(batch.radar_points, batch.radar_mask)] if modalities != Modalities.lidar else []
     nearest = torch.full((len(batch),), float("inf"), dtype=torch.float64)
     for points, mask in clouds:
-        dist = torch.linalg.vector_norm(points.double() - batch.target.double()[:, None, :], dim=-1)
+        dist = torch.linalg.vector_norm(points.double() - batch.gt_position_m.double()[:, None, :], dim=-1)
         nearest = torch.minimum(nearest, torch.where(mask, dist, float("inf")).amin(1))
     return nearest.numpy()
 
@@ -61,7 +61,7 @@ def radar_features(batch: SampleBatch, rows: slice | torch.Tensor) -> torch.Tens
 
 def network_inputs(batch: SampleBatch, rows: slice | torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The trimmed input tensors of `rows`: lidar, its mask, radar, its mask, radar features."""
-    return trim(batch.lidar[rows], batch.lidar_mask[rows], batch.radar[rows], batch.radar_mask[rows],
+    return trim(batch.lidar_points[rows], batch.lidar_mask[rows], batch.radar_points[rows], batch.radar_mask[rows],
                 radar_features(batch, rows))
 
 
@@ -169,7 +169,7 @@ def _validation_figures(model: FusionNet, validation: SampleBatch | None, proces
     rank, so that all ranks keep the same epoch (NaN without validation)."""
     figures = (float("nan"), float("nan"))
     if validation is not None and len(validation) and process.is_main:
-        squared = ((predict(model, validation) - validation.target.numpy()) ** 2).sum(1)
+        squared = ((predict(model, validation) - validation.gt_position_m.numpy()) ** 2).sum(1)
         figures = (float(np.sqrt(squared.mean())), float(np.median(np.sqrt(squared))))
     return distributed.broadcast_object(figures, process)
 
@@ -227,7 +227,7 @@ def train(batch: SampleBatch, validation: SampleBatch | None, config: FusionConf
         for start in range(0, len(order), params.batch_size):
             idx = order[start : start + params.batch_size]
             args = network_inputs(data, idx)
-            target = data.target[idx]
+            target = data.gt_position_m[idx]
             if params.augment_yaw:
                 turn = yaw_turns(len(target), generator, process)
                 lidar, lidar_mask, radar, radar_mask, *rest = args

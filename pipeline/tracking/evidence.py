@@ -24,12 +24,12 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
     `var_scale` (T,): what each candidate's variance is multiplied by, in the padded order of
     `pipeline.learning.association.candidate_positions` (inf: the candidate is dropped)."""
     n = int(batch.radar_mask[i].sum())
-    radar = batch.radar[i, :n].numpy().astype(np.float64)
+    radar = batch.radar_points[i, :n].numpy().astype(np.float64)
     doppler = batch.radar_doppler[i, :n].numpy().astype(np.float64)
     age = batch.radar_age_s[i, :n].numpy().astype(np.float64)
     clusters = kept_clusters(batch, i)
     n_avia = int(batch.lidar_avia_count[i])
-    avia = (np.median(batch.lidar[i, :n_avia].numpy().astype(np.float64), axis=0, keepdims=True) if n_avia
+    avia = (np.median(batch.lidar_points[i, :n_avia].numpy().astype(np.float64), axis=0, keepdims=True) if n_avia
             else np.zeros((0, 3)))
     positions = np.concatenate([radar, clusters, avia])
     var = np.concatenate([np.full((n, 3), params.radar_noise_m**2),
@@ -47,7 +47,7 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
                               from_cluster=from_cluster, drone_probability=probability)
     if var_scale is None:
         return evidence
-    pad_r, pad_c = batch.radar.shape[1], batch.clusters.shape[1]
+    pad_r, pad_c = batch.radar_points.shape[1], batch.clusters.shape[1]
     scale = np.concatenate([var_scale[:n], var_scale[pad_r:pad_r + len(clusters)],
                             var_scale[pad_r + pad_c:pad_r + pad_c + len(avia)]])
     kept = np.isfinite(scale)

@@ -31,8 +31,8 @@ def write_predictions(path: Path, batch: SampleBatch,
                                  "stamp_ns": pa.array(batch.stamp_ns, pa.int64()),
                                  GT_COLUMNS.valid: pa.array(batch.gt_valid.numpy())}
     for a, (position, velocity) in enumerate(zip(GT_POSITION_COLUMNS, GT_VELOCITY_COLUMNS, strict=True)):
-        cols[position] = pa.array(batch.target[:, a].numpy().astype(np.float64))
-        cols[velocity] = pa.array(batch.target_velocity[:, a].numpy().astype(np.float64))
+        cols[position] = pa.array(batch.gt_position_m[:, a].numpy().astype(np.float64))
+        cols[velocity] = pa.array(batch.gt_velocity_mps[:, a].numpy().astype(np.float64))
     for method, (pos, vel, std) in tracks.items():
         for a, (position, velocity) in enumerate(zip(method_position_columns(method), method_velocity_columns(method),
                                                      strict=True)):

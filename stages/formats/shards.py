@@ -97,14 +97,14 @@ def batch_from_table(table: pa.Table, lidar_pad: int, radar_pad: int) -> SampleB
         return torch.from_numpy(np.stack([table.column(n).to_numpy() for n in names], axis=1).astype(np.float32))
 
     return SampleBatch(
-        lidar=points["lidar_points"], lidar_mask=torch.from_numpy(mask(ints("lidar_count"), lidar_pad)),
+        lidar_points=points["lidar_points"], lidar_mask=torch.from_numpy(mask(ints("lidar_count"), lidar_pad)),
         lidar_avia_count=torch.from_numpy(ints("lidar_avia_count")),
-        radar=points["radar_points"], radar_mask=torch.from_numpy(mask(ints("radar_count"), radar_pad)),
+        radar_points=points["radar_points"], radar_mask=torch.from_numpy(mask(ints("radar_count"), radar_pad)),
         radar_doppler=points["radar_doppler"], radar_age_s=points["radar_age_s"],
         radar_doppler_known=torch.from_numpy(table.column("radar_doppler_known").to_numpy(zero_copy_only=False).copy()),
-        target=floats(*GT_POSITION_COLUMNS),
+        gt_position_m=floats(*GT_POSITION_COLUMNS),
         gt_valid=torch.from_numpy(table.column(GT_COLUMNS.valid).to_numpy(zero_copy_only=False).copy()),
-        target_velocity=floats(*GT_VELOCITY_COLUMNS),
+        gt_velocity_mps=floats(*GT_VELOCITY_COLUMNS),
         clusters=points["clusters"], cluster_count=torch.from_numpy(ints("cluster_count")),
         stamp_ns=table.column("stamp_ns").to_numpy().copy(),
         gt_stamp_ns=table.column(GT_COLUMNS.stamp_ns).to_numpy().copy(),
