@@ -29,8 +29,8 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     assert contract["test_sequences"] == summary.test_sequences and len(contract["test_sequences"]) >= 1
     kinds = {r["kind"] for r in contract["methods"].values()}
     assert kinds == {"sanity", "baseline", "learned"}
-    for name in ("constant", "hold_last_cluster", "hold_last_radar", "reference_only:causal", "kalman:causal",
-                 "kalman:rts", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none",
+    for name in ("constant", "hold_last_cluster", "hold_last_radar", "reference_only:causal", "kalman:tracker",
+                 "kalman:smoother", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none",
                  "candidates:smoother", "candidates:tracker", "fusion_nll:smoother", "fusion_nll:tracker",
                  "temporal_causal:gru"):
         r = contract["methods"][name]
@@ -43,11 +43,11 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     methods = contract["methods"]
     # causal end to end: neither the method nor its inputs look ahead; the kept Mid-360 clusters do
     assert all(methods[n]["causal"] for n in ("constant", "hold_last_radar", "radar_only:causal"))
-    for name in ("kalman:causal", "fusion_nll:tracker", "temporal_causal:gru", "hold_last_cluster"):
+    for name in ("kalman:tracker", "fusion_nll:tracker", "temporal_causal:gru", "hold_last_cluster"):
         assert methods[name]["estimator_causal"] and not methods[name]["causal"], name
-    for name in ("kalman:rts", "fusion_nll:smoother", "radar_only:both"):
+    for name in ("kalman:smoother", "fusion_nll:smoother", "radar_only:both"):
         assert not methods[name]["estimator_causal"] and not methods[name]["causal"], name
-    assert methods["kalman:rts"]["velocity_source"] == "state"
+    assert methods["kalman:smoother"]["velocity_source"] == "state"
     assert contract["methods"]["candidates:smoother"]["kind"] == "baseline"
     assert contract["methods"]["constant"]["velocity_source"] == "zero"
     assert set(contract["per_sequence"]["constant"]) == set(contract["test_sequences"])
@@ -69,13 +69,13 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     world = score.run(params, small_shards, models, tmp_path / "out_world",
                       world_truth_dir=small_extracted.parent / "bags" / "world_truth")
     assert world.seeds["world"] == 0 and world.seeds["fusion_paper"] == 0
-    for name in ("kalman:causal", "fusion_nll:tracker", "constant"):
+    for name in ("kalman:tracker", "fusion_nll:tracker", "constant"):
         r = world.methods[name]
         assert r.all_frames is not None and r.all_frames > r.frames  # the frames without recorded truth too
         assert r.position_rmse_all_frames_m is not None and r.position_rmse_all_frames_m > 0
         assert r.flights_not_locked is not None and 0 <= r.flights_not_locked <= len(world.test_sequences)
         assert r.position_rmse_first_s_m is not None
-    locks = [world.per_sequence["kalman:causal"][s].time_to_lock_s for s in world.test_sequences]
+    locks = [world.per_sequence["kalman:tracker"][s].time_to_lock_s for s in world.test_sequences]
     assert all(t is None or 0 <= t <= 8.0 for t in locks)  # seconds into each (8 s) flight
     assert "## Whole flights" in (tmp_path / "score.md").read_text()
 

@@ -66,7 +66,7 @@ def test_no_module_but_the_vocabulary_spells_or_splits_a_method_name():
 
 
 @pytest.mark.parametrize("source", [
-    'name = "kalman:causal"', 'name = f"{variant}:smoother"', 'name = f"{KALMAN}:rts"', 'if name == "constant": pass',
+    'name = "kalman:tracker"', 'name = f"{variant}:smoother"', 'name = f"{KALMAN}:both"', 'if name == "constant": pass',
     'x = n.startswith("kalman:")', 'estimator = name.split(":")[0]', 'head, _, form = name.partition(":")',
     'name = "fusion_nll:both"', 'names = ("hold_last_cluster", "candidates")',
 ])
@@ -76,14 +76,14 @@ def test_the_scan_finds_a_method_name_however_it_is_spelled(source):
 
 @pytest.mark.parametrize("source", [
     'x = params.get("causal", False)', 'url = "ray://head:10001"', 'key = "tracker.gate_chi2"',
-    'doc = "the `kalman:causal` method is the filter"', 'x = f"{a}: {b}"', 'x = "smoother"', 'x = s.split(",")',
+    'doc = "the `kalman:tracker` method is the filter"', 'x = f"{a}: {b}"', 'x = "smoother"', 'x = s.split(",")',
     'x = "reference_point"',
 ])
 def test_the_scan_leaves_unrelated_strings_alone(source):
     assert not _findings(source), source
 
 
-@pytest.mark.parametrize("name", ["constant", "hold_last_cluster", "kalman:causal", "kalman:rts", "kalman:both",
+@pytest.mark.parametrize("name", ["constant", "hold_last_cluster", "kalman:tracker", "kalman:smoother", "kalman:both",
                                   "reference_only_radar:outlier_fix", "candidates:tracker", "fusion_nll:smoother",
                                   "fusion_nll_seed1:causal", "temporal_offline:gru", "fusion_paper:none"])
 def test_a_name_parses_and_prints_back_unchanged(name):
@@ -91,14 +91,15 @@ def test_a_name_parses_and_prints_back_unchanged(name):
 
 
 def test_parse_types_classical_estimators_and_trained_variants_apart():
-    assert MethodName.parse("kalman:rts") == MethodName(Estimator.kalman, Form.rts)
+    assert MethodName.parse("kalman:smoother") == MethodName(Estimator.kalman, Form.smoother)
     assert MethodName.parse("constant") == MethodName(Estimator.constant)
     variant = MethodName.parse("fusion_nll:both")
     assert variant == MethodName(VariantName("fusion_nll"), Form.outlier_fix_and_smoothing)
     assert not isinstance(variant.estimator, Estimator)
 
 
-@pytest.mark.parametrize("name", ["", ":causal", "kalman:", "kalman:filter", "fusion_nll:smoother:causal"])
+@pytest.mark.parametrize("name", ["", ":causal", "kalman:", "kalman:filter", "kalman:rts",  # kalman:rts: now :smoother
+                                  "fusion_nll:smoother:causal"])
 def test_a_malformed_name_is_a_config_error_naming_the_forms(name):
     with pytest.raises(ConfigError, match="smoother"):
         MethodName.parse(name)

@@ -134,7 +134,7 @@ def test_evo_scores_the_tum_files_of_score_as_score_does(scored):
     rows = np.flatnonzero((predictions.column("sequence").to_numpy(zero_copy_only=False) == flight)
                           & predictions.column("gt_valid").to_numpy(zero_copy_only=False))
     truth = np.stack([predictions.column(f"gt_{a}_m").to_numpy()[rows] for a in "xyz"], axis=1)
-    checked = ["constant", "kalman:rts", "candidates:tracker", f"{METHOD.split(':')[0]}:both", METHOD]
+    checked = ["constant", "kalman:smoother", "candidates:tracker", f"{METHOD.split(':')[0]}:both", METHOD]
     for method in checked:
         track = np.stack([predictions.column(f"{method}.{a}_m").to_numpy()[rows] for a in "xyz"], axis=1)
         own = float(np.sqrt(np.mean(np.sum((track - truth) ** 2, axis=1))))
@@ -158,7 +158,7 @@ def test_view_writes_a_flight_foxglove_reads_as_the_shards_hold_it(small_shards,
     shards, predictions = small_shards, scored.out / "predictions.parquet"
     (flight,) = scored.summary.test_sequences
 
-    methods = ["kalman:rts", METHOD]
+    methods = ["kalman:smoother", METHOD]
     summary = view.run(shards, tmp_path / "flight.mcap", flight, predictions, methods)
     got = read_flight_mcap(tmp_path / "flight.mcap")
     topics = ["/lidar/avia", "/lidar/mid360_kept", "/radar", "/clusters", "/truth", *(f"/track/{m}" for m in methods)]
@@ -186,15 +186,15 @@ def test_view_writes_a_flight_foxglove_reads_as_the_shards_hold_it(small_shards,
     table = pq.read_table(predictions)
     row = np.flatnonzero((table.column("sequence").to_numpy(zero_copy_only=False) == flight)
                          & (table.column("stamp_ns").to_numpy() == batch.stamp_ns[i]))[0]
-    track = got["/track/kalman:rts"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
-    expected = [table.column(f"kalman:rts.{a}_m")[row].as_py() for a in "xyz"]
+    track = got["/track/kalman:smoother"][k][1]["entities"][0]["spheres"][0]["pose"]["position"]
+    expected = [table.column(f"kalman:smoother.{a}_m")[row].as_py() for a in "xyz"]
     np.testing.assert_allclose([track[a] for a in "xyz"], expected, atol=1e-9)
     # the smoother's own uncertainty: a +-2 sigma ellipsoid around its position; Kalman's forms carry none
     smoothed = got[f"/track/{METHOD}"][k][1]["entities"][0]["spheres"]
     sigma = [table.column(f"{METHOD}.std_{a}_m")[row].as_py() for a in "xyz"]
     assert len(smoothed) == 2 and min(sigma) > 0
     np.testing.assert_allclose([smoothed[1]["size"][a] for a in "xyz"], 4 * np.array(sigma), rtol=1e-12)
-    assert len(got["/track/kalman:rts"][k][1]["entities"][0]["spheres"]) == 1
+    assert len(got["/track/kalman:smoother"][k][1]["entities"][0]["spheres"]) == 1
 
 
 def test_challenge_validation_folders_run_end_to_end_to_a_csv_with_predicted_classes(small_shards, tiny_models,

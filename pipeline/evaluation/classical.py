@@ -8,8 +8,8 @@ baseline, learned) and whether it is causal:
   paper's post-processing: none, smoothing, outlier fix, both);
 - the sanity predictors: the training flights' mean position (velocity 0), hold-last of the
   nearest kept cluster, hold-last of the radar median, and the network's anchor alone;
-- the LiDAR-only Kalman baseline, causal (filter) and offline (RTS, and the paper's
-  post-processing on the filter's track);
+- the LiDAR-only Kalman baseline as a tracker (the causal filter with track management) and
+  offline (the RTS smoother over each track, and the paper's post-processing on the tracker's);
 - the robust smoother and causal tracker over the frames' candidates, with a network's
   estimate as one more candidate when given.
 `classical_methods` builds those that need no trained model: `score` (through `builders`) and
@@ -192,9 +192,9 @@ def baseline_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior
         both_vel[idx] = track_velocity(batch.stamp_ns[idx], both_pos[idx], causal=False)
     what = "LiDAR-only constant-velocity Kalman with M-of-N confirmation and re-seeding"
     return [
-        Method(MethodName(Estimator.kalman, Form.causal), MethodKind.baseline, True, VelocitySource.state,
+        Method(MethodName(Estimator.kalman, Form.tracker), MethodKind.baseline, True, VelocitySource.state,
                f"{what}; filter", causal_pos, causal_vel),
-        Method(MethodName(Estimator.kalman, Form.rts), MethodKind.baseline, False, VelocitySource.state,
+        Method(MethodName(Estimator.kalman, Form.smoother), MethodKind.baseline, False, VelocitySource.state,
                f"{what}; RTS smoother over each track", rts_pos, rts_vel),
         Method(MethodName(Estimator.kalman, Form.outlier_fix_and_smoothing), MethodKind.baseline, False,
                VelocitySource.central_difference, f"{what}; filter track + outlier fix and smoothing", both_pos,

@@ -40,15 +40,18 @@ class Estimator(StrEnum):
 class Form(StrEnum):
     """How an estimator's estimates become a track over time."""
 
-    causal = "causal"  # a per-frame estimator: frames without evidence hold the last estimate; kalman: the filter
+    causal = "causal"  # a per-frame estimator: frames without evidence hold the last estimate
     # offline: gaps interpolated, then the paper's post-processing (section 2.3), `POST_PROCESSING`
     none = "none"
     smoothing = "smoothing"
     outlier_fix = "outlier_fix"
-    outlier_fix_and_smoothing = "both"  # kalman: on the filter's track
-    rts = "rts"  # kalman: the RTS smoother over each track
-    smoother = "smoother"  # the robust offline smoother over the frames' candidates (params score.smoother)
-    tracker = "tracker"  # the robust causal tracker over them (params score.tracker)
+    outlier_fix_and_smoothing = "both"  # kalman: on the tracker's track
+    # an offline smoother over each flight: over the frames' candidates the robust smoother (params
+    # score.smoother); kalman: the RTS smoother over each of the tracker's tracks
+    smoother = "smoother"
+    # a causal tracker: over the frames' candidates the robust tracker (params score.tracker); kalman:
+    # the filter with its track management (params score.kalman)
+    tracker = "tracker"
     gru = "gru"  # a temporal network over a whole flight
 
 
@@ -82,7 +85,7 @@ ANCHORS = {Modalities.fusion: Estimator.reference_only, Modalities.lidar: Estima
 # the classical method whose pooled RMSE chooses each section of params score that `tune` tunes
 TUNED_BY = {"smoother": MethodName(Estimator.candidates, Form.smoother),
             "tracker": MethodName(Estimator.candidates, Form.tracker),
-            "kalman": MethodName(Estimator.kalman, Form.causal)}
+            "kalman": MethodName(Estimator.kalman, Form.tracker)}
 
 
 class VelocitySource(StrEnum):

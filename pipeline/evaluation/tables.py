@@ -47,7 +47,7 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
     m, main = summary.methods, summary.main
     both = Form.outlier_fix_and_smoothing
     constant = _name(Estimator.constant)
-    kalman_filter, kalman_rts = _name(Estimator.kalman, Form.causal), _name(Estimator.kalman, Form.rts)
+    kalman_filter, kalman_rts = _name(Estimator.kalman, Form.tracker), _name(Estimator.kalman, Form.smoother)
     baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
     kalman = [n for n in baseline if MethodName.parse(n).estimator == Estimator.kalman] or baseline
     beating = [n for n in kalman if beats(m[n], m[constant])]

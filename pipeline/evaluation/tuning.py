@@ -5,7 +5,7 @@ very builder whose methods `score` scores (`classical.classical_methods`):
 
 - `smoother.*` by `candidates:smoother` (the offline smoother over the frames' candidates),
 - `tracker.*` by `candidates:tracker` (the causal tracker),
-- `kalman.*` by `kalman:causal` (the LiDAR-only baseline).
+- `kalman.*` by `kalman:tracker` (the LiDAR-only baseline's causal filter).
 The learned methods' smoothers and trackers use the same settings (`score.smoother`,
 `score.tracker`): they are chosen without a network, so no trained model shapes them.
 """
