@@ -455,6 +455,9 @@ class MethodKind(StrEnum):
     sanity = "sanity"  # a simple predictor every method must beat
     baseline = "baseline"  # a classical estimator (no learning)
     learned = "learned"
+    # a diagnostic that reads the truth (the oracle association): shown in the tables, never best,
+    # never a sanity row or a baseline, never judged or judged against
+    oracle = "oracle"
 
 
 class Causality(StrEnum):

@@ -1,5 +1,6 @@
 """score stage: every estimator on the test flights, with the sanity predictors and the
-classical baseline (`pipeline.evaluation.builders`), scored by `pipeline.evaluation.scoring`.
+classical baseline (`pipeline.evaluation.builders`) and the oracle association (which reads the
+truth: `classical.oracle_methods`), scored by `pipeline.evaluation.scoring`.
 
 Loads the shards and the trained variants, calls the evaluation, and writes the metrics
 JSON (the contract DVC reads), the Markdown report, per-sample predictions, PNG plots and
@@ -18,9 +19,10 @@ from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.builders import training_prior, trajectory_methods
+from pipeline.evaluation.classical import oracle_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
-from pipeline.evaluation.scoring import WorldTruth, recorded_truth_m, score
+from pipeline.evaluation.scoring import WorldTruth, exact_truth_m, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
 from pipeline.learning.variant import TrainedVariant, classifier_params, classify
@@ -77,8 +79,9 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     batch = split_of_batches(splits, params.split, shards_dir)
     prior = training_prior(variants, params.main)
     sequences = sequences_of(batch)
-    methods = trajectory_methods(batch, sequences, prior, variants, params)
     world, world_seed = _world_truth(world_truth_dir, batch, sequences)
+    methods = trajectory_methods(batch, sequences, prior, variants, params)
+    methods += oracle_methods(batch, sequences, prior, params, exact_truth_m(batch, sequences, world))
     clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
     scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {

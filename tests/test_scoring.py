@@ -144,7 +144,26 @@ def test_a_table_of_sanity_rows_only_names_the_best_and_judges_nothing():
     assert v.by_causality == {} and v.against_anchor == {}
 
 
-def test_an_oracle_free_table_is_refused_by_name():
+def test_a_table_without_a_sanity_row_is_refused_by_name():
     """Without a sanity row there is nothing to judge a method against: an error, not a verdict."""
     with pytest.raises(ValueError, match="no sanity row"):
         verdict({"network": _result(1.0, 0.9, 1.1), "kalman": _result(2.0, 1.9, 2.1, MethodKind.baseline)})
+
+
+def test_an_oracle_row_that_is_numerically_best_is_never_named_best_nor_judged():
+    """The oracle reads the truth: shown beside the methods, never best, never a sanity row to beat,
+    never in the verdict's lists."""
+    results = {"constant": _sanity(3.0, 2.9, 3.1, causal=True),
+               "oracle:smoother": _result(0.1, 0.05, 0.15, MethodKind.oracle),
+               "oracle:tracker": _result(0.2, 0.1, 0.3, MethodKind.oracle, estimator_causal=True),
+               "smoother": _result(1.0, 0.9, 1.1), "kalman": _result(2.0, 1.9, 2.1, MethodKind.baseline)}
+    assert best(results, MethodKind.learned, Causality.no) == "smoother"
+    assert best(results, MethodKind.baseline, Causality.no) == "kalman"
+    assert best(results, MethodKind.oracle, Causality.no, fallback="constant") == "constant"
+    v = verdict(results)
+    assert v.best_sanity_position == "constant" and v.beat_sanity_position == ["smoother", "kalman"]
+    assert v.not_beating_sanity_position == [] and v.against_anchor == {}
+    judged = [n for family in (v, *v.by_causality.values())
+              for n in (*family.beat_sanity_position, *family.not_beating_sanity_position,
+                        family.best_sanity_position, family.best_sanity_velocity)]
+    assert not any(n.startswith("oracle") for n in judged)

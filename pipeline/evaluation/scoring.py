@@ -33,6 +33,8 @@ from pipeline.records import (
 
 # how far ahead each label looks: a method may be judged against a sanity row that looks no further
 LOOKAHEAD = {Causality.yes: 0, Causality.estimator: 1, Causality.no: 2}
+# the kinds the verdict judges against the sanity rows (an oracle reads the truth: shown, never judged)
+JUDGED = (MethodKind.baseline, MethodKind.learned)
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,17 @@ def recorded_truth_m(batch: SampleBatch) -> np.ndarray:
     """(N, 3) float64 ground truth at every sample, NaN where the recording has none."""
     truth = batch.gt_position_m.numpy().astype(np.float64)
     truth[~batch.gt_valid.numpy()] = np.nan
+    return truth
+
+
+def exact_truth_m(batch: SampleBatch, sequences: dict[str, np.ndarray], world: dict[str, WorldTruth] | None
+                  ) -> np.ndarray:
+    """(N, 3) the world's exact truth where score has it (`world`, per test flight), else the
+    recorded truth; NaN where neither knows the position."""
+    truth = recorded_truth_m(batch)
+    for name, idx in sequences.items():
+        if world is not None and name in world:
+            truth[idx] = world[name].position_m
     return truth
 
 
@@ -172,8 +185,9 @@ def _lowest(names: list[str], figure: Callable[[str], float]) -> str:
 def best(results: dict[str, MethodResult], kind: MethodKind, family: Causality, fallback: str | None = None
          ) -> str | None:
     """The method of `kind` in the causal `family` (`MethodResult.in_family`) with the lowest
-    pooled position RMSE; `fallback` when there is none. The one place "best" is decided."""
-    pool = [n for n, r in results.items() if r.kind == kind and r.in_family(family)]
+    pooled position RMSE; `fallback` when there is none (always for the oracle kind: it reads the
+    truth). The one place "best" is decided."""
+    pool = [n for n, r in results.items() if kind != MethodKind.oracle and r.kind == kind and r.in_family(family)]
     return _lowest(pool, lambda n: results[n].position_rmse_m) if pool else fallback
 
 
@@ -189,12 +203,13 @@ def _judged(results: dict[str, MethodResult], sanity: dict[str, MethodResult], o
 
 
 def verdict(results: dict[str, MethodResult]) -> Verdict:
-    """Every learned and baseline method against the best sanity row overall, against the best one
-    of its own causal label (or a stricter one), and a per-frame network against its own anchor."""
+    """Every learned and baseline method (`JUDGED`) against the best sanity row overall, against the
+    best one of its own causal label (or a stricter one), and a per-frame network against its own
+    anchor; an oracle row is neither judged nor judged against."""
     sanity = {n: r for n, r in results.items() if r.kind == MethodKind.sanity}
     if not sanity:
         raise ValueError(f"no sanity row among the methods {list(results)}: nothing to judge them against")
-    others = [n for n, r in results.items() if r.kind != MethodKind.sanity]
+    others = [n for n, r in results.items() if r.kind in JUDGED]
     overall = _judged(results, sanity, others)
     by_causality = {}
     for label, reach in LOOKAHEAD.items():

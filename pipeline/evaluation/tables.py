@@ -10,7 +10,7 @@ from pipeline.evaluation.methods import Estimator, Form, MethodName, VariantName
 from pipeline.evaluation.scoring import beats, best
 from pipeline.records import Causality, MethodKind, ScoreSummary
 
-ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2}
+ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2, MethodKind.oracle: 3}
 # the report's "best of" lines: each causal family, classical then learned
 FAMILIES = ((Causality.yes, "causal end to end"), (Causality.estimator, "causal estimator"),
             (Causality.no, "offline"))
@@ -28,7 +28,8 @@ class BaselineCheck:
 
 @dataclass(frozen=True)
 class ReportTables:
-    every_method: list[str]  # sanity rows, then baselines, then learned methods, by name
+    every_method: list[str]  # sanity rows, then baselines, learned methods and the oracle rows, by name
+    oracle: list[str]  # the oracle rows (they read the truth): beside the methods in each trajectory table
     per_flight: list[str]
     paper: list[str]  # Table 2 and Table 3 of the paper, in form
     ablations: list[str]  # attention form and modalities
@@ -55,10 +56,12 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
     kinds = (MethodKind.baseline, MethodKind.learned)
     families = [(label, kind, chosen) for family, label in FAMILIES for kind in kinds
                 if (chosen := best(m, kind, family)) is not None]
+    oracle = sorted(n for n, r in m.items() if r.kind == MethodKind.oracle)
     return ReportTables(
         every_method=sorted(m, key=lambda n: (ORDER[m[n].kind], n)),
+        oracle=oracle,
         per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, constant, kalman_filter, kalman_rts,
-                                       _name(main, Form.causal), _name(main, both)])),
+                                       _name(main, Form.causal), _name(main, both), *oracle])),
         paper=[kalman_filter, kalman_rts, _name(Estimator.kalman, both), _name(main, both),
                _name(params.loss_ablation, Form.none), _name(main, Form.none), _name(main, Form.smoothing),
                _name(main, Form.outlier_fix)],
@@ -66,7 +69,7 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
         baseline_check=BaselineCheck(constant, beating, best_beating),
         best_by_family=families,
         whole_flight=list(dict.fromkeys([*(f.best_sanity_position for f in summary.verdict.by_causality.values()),
-                                         kalman_filter, kalman_rts, *(c for _, _, c in families)])),
+                                         kalman_filter, kalman_rts, *(c for _, _, c in families), *oracle])),
         training_seeds=_seed_rows(m))
 
 

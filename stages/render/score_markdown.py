@@ -30,8 +30,13 @@ def _all_frames(f: TrajectoryFigures) -> str:
                f.position_rmse_all_frames_ci95_hi_m or float("nan"))
 
 
+def _label(name: str, r: MethodResult) -> str:
+    """A method's name in a table; an oracle row says that it reads the truth."""
+    return f"{name} (oracle: reads the truth)" if r.kind == MethodKind.oracle else name
+
+
 def _method_row(name: str, r: MethodResult) -> str:
-    return (f"| {name} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
+    return (f"| {_label(name, r)} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
             f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} | "
             f"{_all_frames(r)} | {_opt(r.time_to_lock_s, 1)} |")
 
@@ -77,6 +82,11 @@ def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
                      f"`{check.best}`, {_pos(m[check.best])} m vs {_pos(m[check.constant])} m).")
     for label, kind, chosen in tables.best_by_family:
         lines.append(f"- Best {kind} method, {label}: `{chosen}`, {_pos(m[chosen])} m, {_vel(m[chosen])} m/s.")
+    if tables.oracle:
+        lines.append("- The oracle association (it reads the truth: only the candidates within 1 m of it, under the "
+                     "same smoother and tracker; never best, never judged): "
+                     + "; ".join(f"`{n}` {_pos(m[n])} m" for n in tables.oracle)
+                     + ". Between it and a method lies association; between it and zero, sensing.")
     lines += ["", "Like with like: each causal label against the best sanity row that looks no further ahead "
               "(`yes` rows for `yes` methods; `yes` and `estimator` rows for `estimator` methods; all for `no`):", ""]
     for label, family in v.by_causality.items():
@@ -110,8 +120,8 @@ def _whole_flights(summary: ScoreSummary, names: list[str]) -> list[str]:
              "time to lock s | flights not locked |", "|---|---|---|---|---|---|---|"]
     for n in names:
         r = m[n]
-        lines.append(f"| {n} | {r.causality} | {_pos(r)} | {_all_frames(r)} | {_opt(r.position_rmse_first_s_m)} | "
-                     f"{_opt(r.time_to_lock_s, 1)} | {r.flights_not_locked} of {len(summary.test_sequences)} |")
+        lines.append(f"| {_label(n, r)} | {r.causality} | {_pos(r)} | {_all_frames(r)} | "
+                     f"{_opt(r.position_rmse_first_s_m)} | {_opt(r.time_to_lock_s, 1)} | {r.flights_not_locked} of {len(summary.test_sequences)} |")
     return lines
 
 
@@ -153,7 +163,7 @@ def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
         if name in summary.per_sequence:
             cells = [f"{_pos(summary.per_sequence[name][s])}; {summary.per_sequence[name][s].velocity_rmse_mps:.2f}"
                      for s in seqs]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {_label(name, summary.methods[name])} | " + " | ".join(cells) + " |")
     lines += ["", "## The paper's tables, in form", "",
               "Table 2 (baseline vs fusion) and Table 3 (loss and post-processing), same rows as the paper, "
               "measured here:", "",
