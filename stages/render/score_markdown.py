@@ -121,7 +121,8 @@ def _whole_flights(summary: ScoreSummary, names: list[str]) -> list[str]:
     for n in names:
         r = m[n]
         lines.append(f"| {_label(n, r)} | {r.causality} | {_pos(r)} | {_all_frames(r)} | "
-                     f"{_opt(r.position_rmse_first_s_m)} | {_opt(r.time_to_lock_s, 1)} | {r.flights_not_locked} of {len(summary.test_sequences)} |")
+                     f"{_opt(r.position_rmse_first_s_m)} | {_opt(r.time_to_lock_s, 1)} | "
+                     f"{r.flights_not_locked} of {len(summary.test_sequences)} |")
     return lines
 
 
