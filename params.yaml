@@ -106,6 +106,7 @@ score:
   outlier_jump_m: 2.0
   smoothing_window: 5
   track_loss_m: 2.0
+  gospa_cutoff_m: 2.0  # GOSPA's c (order 2, alpha 2); beyond it a frame is on a wrong object
   kalman: {accel_noise_mps2: 2.0, cluster_noise_m: 0.3, avia_noise_m: 0.5, gate_chi2: 11.34,
            init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}

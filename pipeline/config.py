@@ -457,6 +457,9 @@ class ScoreParams:
     outlier_jump_m: float = 2.0
     smoothing_window: int = 5
     track_loss_m: float = 2.0  # a frame with a larger error counts as track loss
+    # GOSPA's cut-off c (order 2, alpha 2: pipeline.evaluation.metrics); an error beyond it is a
+    # frame on a wrong object (a missed target and a false one)
+    gospa_cutoff_m: float = 2.0
     # whole flights (synthetic recordings, against the world's exact truth): a track has locked
     # on once its error stays below lock_m for lock_hold_s; the first first_s of a flight apart
     lock_m: float = 1.0

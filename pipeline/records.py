@@ -484,6 +484,14 @@ class TrajectoryFigures(Record):
     position_p95_m: float
     track_loss_share: float  # frames with a position error above score.track_loss_m
     pose_mse_m2: float  # the UG2+ challenge's ranking metric
+    # GOSPA of order 2, alpha 2, cut-off score.gospa_cutoff_m (`ScoreSummary.gospa`): one estimate and
+    # one truth a frame, so sqrt(mean(min(error, cut-off)^2)), with the RMSE's interval
+    gospa_m: float
+    gospa_ci95_lo_m: float
+    gospa_ci95_hi_m: float
+    wrong_object_s: float  # seconds whose position error exceeds the cut-off: on a wrong object, or none
+    wrong_object_share: float  # of scored_s
+    scored_s: float  # the time the scored frames stand for (each frame its flight's frame period)
     frames: int  # frames with truth (position)
     velocity_frames: int  # frames with a truth velocity
     # Whole flights, against the world's exact truth at every frame (synthetic recordings; null
@@ -594,6 +602,15 @@ class ClassificationScores(Record):
 
 
 @dataclass(frozen=True)
+class GospaSettings(Record):
+    """The GOSPA metric's settings (`metrics/score.json` key `gospa`)."""
+
+    cutoff_m: float  # c: an error beyond it counts as a missed target plus a false one
+    order: int  # p
+    alpha: int
+
+
+@dataclass(frozen=True)
 class ScoreSummary(Record):
     """`metrics/score.json` (the evaluation contract; keep it stable)."""
 
@@ -602,6 +619,7 @@ class ScoreSummary(Record):
     test_sequences: list[str]
     seeds: dict[str, int]  # the world's seed and each trained variant's training seed
     bootstrap: dict[str, float]
+    gospa: GospaSettings
     coverage: Coverage
     methods: dict[str, MethodResult]
     per_sequence: dict[str, dict[str, TrajectoryFigures]]  # method -> sequence -> figures

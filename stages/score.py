@@ -22,6 +22,7 @@ from pipeline.evaluation.builders import training_prior, trajectory_methods
 from pipeline.evaluation.classical import oracle_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
+from pipeline.evaluation.metrics import gospa_settings
 from pipeline.evaluation.scoring import WorldTruth, exact_truth_m, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
@@ -94,7 +95,8 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     if classifier is not None:
         classification, classes = _classification(classifier, concat_splits(splits), sequences, params)
     summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences), seeds=seeds,
-                           bootstrap=mapping.plain(params.bootstrap), coverage=scores.coverage, methods=scores.methods,
+                           bootstrap=mapping.plain(params.bootstrap), gospa=gospa_settings(params.gospa_cutoff_m),
+                           coverage=scores.coverage, methods=scores.methods,
                            per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
                            classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.config import GtMode
-from pipeline.evaluation.metrics import Resampler, errors, time_to_lock_s
+from pipeline.evaluation.metrics import Resampler, errors, figures, time_to_lock_s
 from pipeline.recording.align import truth_at_stamps
 from pipeline.tracking.postprocess import track_velocity
 
@@ -96,3 +96,24 @@ def test_time_to_lock_of_a_made_up_error_series():
     assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) == 0.0
     err[10] = 2.0
     assert time_to_lock_s(stamps, err, lock_m=1.0, hold_s=2.0) == 1.1
+
+
+def test_gospa_cuts_each_error_at_the_cut_off_and_counts_the_seconds_beyond_it():
+    """Two flights, 10 Hz and 20 Hz: GOSPA (order 2, alpha 2, c = 2 m) is the RMSE of the errors
+    cut at c, with the RMSE's own interval over the cut errors; the seconds beyond c are each
+    frame's period, pooled as a share of the scored time."""
+    flights = [np.array([0.5, 3.0]), np.array([1.0, 5.0, 6.0, 0.2])]
+    resampler = Resampler([2, 4], [1, 2], 200, 0)
+    f = figures(flights, flights, resampler, resampler, track_loss_m=2.0, frame_s=[0.1, 0.05], gospa_cutoff_m=2.0)
+    cut = np.array([0.5, 2.0, 1.0, 2.0, 2.0, 0.2])
+    assert f.gospa_m == round(float(np.sqrt(np.mean(cut**2))), 4) == 1.4883  # sqrt(13.29 / 6)
+    assert (f.gospa_ci95_lo_m, f.gospa_ci95_hi_m) == tuple(round(v, 4) for v in resampler.rmse_interval(
+        [np.minimum(e, 2.0) for e in flights]))
+    assert f.gospa_ci95_lo_m <= f.gospa_m <= f.gospa_ci95_hi_m and f.gospa_m < f.position_rmse_m
+    assert (f.wrong_object_s, f.scored_s, f.wrong_object_share) == (0.2, 0.4, 0.5)  # 0.1 s + 2 x 0.05 s of 0.4 s
+    near = [np.array([0.5, 1.5]), np.array([0.1, 1.9])]  # every error below c: GOSPA is the RMSE
+    paired = Resampler([2, 2], [1, 1], 200, 0)
+    g = figures(near, near, paired, paired, track_loss_m=2.0, frame_s=[0.1, 0.1], gospa_cutoff_m=2.0)
+    assert (g.gospa_m, g.gospa_ci95_lo_m, g.gospa_ci95_hi_m) == (g.position_rmse_m, g.position_rmse_ci95_lo_m,
+                                                                g.position_rmse_ci95_hi_m)
+    assert g.wrong_object_s == g.wrong_object_share == 0.0

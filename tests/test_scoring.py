@@ -21,7 +21,9 @@ def _result(rmse_m: float, lo_m: float, hi_m: float, kind: MethodKind = MethodKi
     return MethodResult(position_rmse_m=rmse_m, position_rmse_ci95_lo_m=lo_m, position_rmse_ci95_hi_m=hi_m,
                         velocity_rmse_mps=vel, velocity_rmse_ci95_lo_mps=vel_lo, velocity_rmse_ci95_hi_mps=vel_hi,
                         position_median_m=rmse_m if median_m is None else median_m, position_p90_m=rmse_m,
-                        position_p95_m=rmse_m, track_loss_share=0.0, pose_mse_m2=rmse_m**2, frames=100,
+                        position_p95_m=rmse_m, track_loss_share=0.0, pose_mse_m2=rmse_m**2, gospa_m=rmse_m,
+                        gospa_ci95_lo_m=lo_m, gospa_ci95_hi_m=hi_m, wrong_object_s=0.0, wrong_object_share=0.0,
+                        scored_s=10.0, frames=100,
                         velocity_frames=100, kind=kind, causal=causal, estimator_causal=estimator_causal or causal,
                         velocity_source="state", description="", anchor=anchor)
 

@@ -10,6 +10,8 @@
   replacement (they are the independent units: one lost track decides a flight), then each drawn
   flight's frames in circular blocks of about `block_s`; a single flight's interval resamples its
   blocks only. A fixed seed.
+- GOSPA beside the RMSE (order 2, cut-off `score.gospa_cutoff_m`, alpha 2; `GOSPA_*`), with the
+  same interval, and the seconds on a wrong object (an error beyond the cut-off).
 - Whole flights (synthetic recordings, against the world's exact truth at every frame): the RMSE
   over all frames, over each flight's first seconds, and the time to lock.
 """
@@ -18,7 +20,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.records import TrajectoryFigures
+from pipeline.records import GospaSettings, TrajectoryFigures
+
+# GOSPA (Rahmathullah, Garcia-Fernandez and Svensson, 2017) of order p = 2 and alpha = 2. Every
+# method gives one position per frame and there is one truth, so a frame's GOSPA is min(error, c):
+# assigned, the error cut at c; unassigned, one missed and one false target at c^p / alpha each,
+# c^p together. Pooled: (mean of min(error, c)^p)^(1/p) over the scored frames, an RMSE of the cut
+# errors. Stone Soup's GOSPAMetric gives the same for a single target (a 1 x 1 assignment), so it is
+# not worth a dependency here; it would be for the multi-target tracks of issue 34.
+GOSPA_ORDER = 2  # p: a root mean square, like the RMSE beside it
+GOSPA_ALPHA = 2  # the only alpha for which GOSPA counts missed and false targets (no partial ones)
+
+
+def gospa_settings(cutoff_m: float) -> GospaSettings:
+    return GospaSettings(cutoff_m=cutoff_m, order=GOSPA_ORDER, alpha=GOSPA_ALPHA)
+
+
+def frame_period_s(stamps_ns: np.ndarray) -> float:
+    """A flight's frame period: the median difference of its stamps (0.1 s, 10 Hz, for one frame)."""
+    return float(np.median(np.diff(stamps_ns)) / 1e9) if len(stamps_ns) > 1 else 0.1
 
 
 def errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -115,13 +135,20 @@ def _round(value: float | np.floating, digits: int = 4) -> float:
 
 
 def figures(position_err: list[np.ndarray], velocity_err: list[np.ndarray], position_resampler: Resampler,
-            velocity_resampler: Resampler, track_loss_m: float) -> TrajectoryFigures:
-    """The contract's figures over one or more flights (lists hold one series per flight)."""
+            velocity_resampler: Resampler, track_loss_m: float, frame_s: list[float], gospa_cutoff_m: float
+            ) -> TrajectoryFigures:
+    """The contract's figures over one or more flights (lists hold one series per flight; `frame_s`
+    each flight's frame period, the time one scored frame stands for)."""
     pos = np.concatenate(position_err) if position_err else np.zeros(0)
     vel = np.concatenate(velocity_err) if velocity_err else np.zeros(0)
     nan = float("nan")
     p_lo, p_hi = position_resampler.rmse_interval(position_err)
     v_lo, v_hi = velocity_resampler.rmse_interval(velocity_err)
+    cut = [np.minimum(e, gospa_cutoff_m) for e in position_err]  # each frame's GOSPA (see GOSPA_ORDER)
+    g_lo, g_hi = position_resampler.rmse_interval(cut)
+    gospa = np.concatenate(cut) if cut else np.zeros(0)
+    wrong_s = sum(float(np.sum(e > gospa_cutoff_m)) * dt for e, dt in zip(position_err, frame_s, strict=True))
+    scored_s = sum(len(e) * dt for e, dt in zip(position_err, frame_s, strict=True))
     return TrajectoryFigures(
         position_rmse_m=_round(np.sqrt(np.mean(pos**2))) if len(pos) else nan,
         position_rmse_ci95_lo_m=_round(p_lo), position_rmse_ci95_hi_m=_round(p_hi),
@@ -132,4 +159,8 @@ def figures(position_err: list[np.ndarray], velocity_err: list[np.ndarray], posi
         position_p95_m=_round(np.percentile(pos, 95)) if len(pos) else nan,
         track_loss_share=_round(np.mean(pos > track_loss_m)) if len(pos) else nan,
         pose_mse_m2=_round(np.mean(pos**2)) if len(pos) else nan,
+        gospa_m=_round(np.sqrt(np.mean(gospa**2))) if len(gospa) else nan,
+        gospa_ci95_lo_m=_round(g_lo), gospa_ci95_hi_m=_round(g_hi),
+        wrong_object_s=_round(wrong_s, 3), scored_s=_round(scored_s, 3),
+        wrong_object_share=_round(wrong_s / scored_s) if scored_s else nan,
         frames=len(pos), velocity_frames=len(vel))

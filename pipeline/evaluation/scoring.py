@@ -19,7 +19,7 @@ from pipeline import mapping
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.evaluation.methods import Method
-from pipeline.evaluation.metrics import Resampler, errors, figures, time_to_lock_s
+from pipeline.evaluation.metrics import Resampler, errors, figures, frame_period_s, time_to_lock_s
 from pipeline.records import (
     AnchorVerdict,
     Causality,
@@ -54,8 +54,7 @@ class Scores:
 
 
 def _block_frames(stamps_ns: np.ndarray, block_s: float) -> int:
-    dt = np.median(np.diff(stamps_ns)) / 1e9 if len(stamps_ns) > 1 else 0.1
-    return max(1, round(float(block_s / max(dt, 1e-3))))
+    return max(1, round(float(block_s / max(frame_period_s(stamps_ns), 1e-3))))
 
 
 @dataclass(frozen=True)
@@ -128,6 +127,7 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     seq_truth = {s: truth[idx] for s, idx in sequences.items()}
     seq_truth_vel = {s: truth_vel[idx] for s, idx in sequences.items()}
     blocks = [_block_frames(batch.stamp_ns[sequences[s]], params.bootstrap.block_s) for s in names]
+    periods_s = [frame_period_s(batch.stamp_ns[sequences[s]]) for s in names]
     lengths = [int(np.isfinite(seq_truth[s]).all(1).sum()) for s in names]
     vel_lengths = [int(np.isfinite(seq_truth_vel[s]).all(1).sum()) for s in names]
     pos_flights = _Flights.of(names, lengths, blocks, params, 0)
@@ -142,9 +142,10 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     for m in methods:
         pos_err = [errors(m.position_m[sequences[s]], seq_truth[s]) for s in names]
         vel_err = [errors(m.velocity_mps[sequences[s]], seq_truth_vel[s]) for s in names]
-        pooled = figures(pos_err, vel_err, pos_flights.pooled, vel_flights.pooled, params.track_loss_m)
+        pooled = figures(pos_err, vel_err, pos_flights.pooled, vel_flights.pooled, params.track_loss_m, periods_s,
+                         params.gospa_cutoff_m)
         singles = {s: figures([pos_err[k]], [vel_err[k]], pos_flights.single[s], vel_flights.single[s],
-                              params.track_loss_m) for k, s in enumerate(names)}
+                              params.track_loss_m, [periods_s[k]], params.gospa_cutoff_m) for k, s in enumerate(names)}
         values = mapping.plain(pooled)
         if whole:
             assert world is not None

@@ -15,6 +15,14 @@ def _pos(f: TrajectoryFigures) -> str:
     return _ci(f.position_rmse_m, f.position_rmse_ci95_lo_m, f.position_rmse_ci95_hi_m)
 
 
+def _gospa(f: TrajectoryFigures) -> str:
+    return _ci(f.gospa_m, f.gospa_ci95_lo_m, f.gospa_ci95_hi_m)
+
+
+def _wrong(f: TrajectoryFigures) -> str:
+    return f"{f.wrong_object_s:.1f} s ({100 * f.wrong_object_share:.1f} %)"
+
+
 def _vel(f: TrajectoryFigures) -> str:
     return _ci(f.velocity_rmse_mps, f.velocity_rmse_ci95_lo_mps, f.velocity_rmse_ci95_hi_mps)
 
@@ -36,7 +44,8 @@ def _label(name: str, r: MethodResult) -> str:
 
 
 def _method_row(name: str, r: MethodResult) -> str:
-    return (f"| {_label(name, r)} | {r.kind} | {r.causality} | {_pos(r)} | {r.position_median_m:.2f} | "
+    return (f"| {_label(name, r)} | {r.kind} | {r.causality} | {_pos(r)} | {_gospa(r)} | {_wrong(r)} | "
+            f"{r.position_median_m:.2f} | "
             f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} | "
             f"{_all_frames(r)} | {_opt(r.time_to_lock_s, 1)} |")
 
@@ -105,9 +114,9 @@ def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
 
 
 def _table(summary: ScoreSummary, names: list[str]) -> list[str]:
-    head = ["| method | kind | causal | position RMSE m [95 % CI] | median m | p90 m | error > loss | "
-            "velocity RMSE m/s [95 % CI] | velocity from | all frames m [95 % CI] | lock s |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    head = ["| method | kind | causal | position RMSE m [95 % CI] | GOSPA m [95 % CI] | wrong object | median m | "
+            "p90 m | error > loss | velocity RMSE m/s [95 % CI] | velocity from | all frames m [95 % CI] | lock s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     return head + [_method_row(n, summary.methods[n]) for n in names if n in summary.methods]
 
 
@@ -124,6 +133,16 @@ def _whole_flights(summary: ScoreSummary, names: list[str]) -> list[str]:
                      f"{_opt(r.position_rmse_first_s_m)} | {_opt(r.time_to_lock_s, 1)} | "
                      f"{r.flights_not_locked} of {len(summary.test_sequences)} |")
     return lines
+
+
+def _gospa_words(summary: ScoreSummary) -> list[str]:
+    g = summary.gospa
+    return [f"GOSPA: order p = {g.order}, cut-off c = {g.cutoff_m:g} m, alpha = {g.alpha} (`score.gospa_cutoff_m`). "
+            "Each method gives one position a frame and there is one truth, so a frame's GOSPA is its error cut at "
+            "c (beyond c GOSPA counts a missed target and a false one, c^p / alpha each); pooled, the root mean "
+            "square over the scored frames, with the RMSE's two-level interval. Unlike the RMSE, a few seconds on "
+            "something else cannot outweigh the rest. Wrong object: the seconds whose error exceeds c (each scored "
+            "frame counts its flight's frame period), and their share of the scored test time."]
 
 
 def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
@@ -157,12 +176,14 @@ def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
         "## Every method, pooled over the test flights", "",
         *_table(summary, tables.every_method), "",
         "(error > loss: share of frames with a position error above the track-loss threshold.)", "",
-        "## Per flight (position RMSE m [95 % CI]; velocity RMSE m/s)", "",
+        *_gospa_words(summary), "",
+        "## Per flight (position RMSE m [95 % CI]; velocity RMSE m/s; seconds on a wrong object)", "",
         "| method | " + " | ".join(seqs) + " |", "|---|" + "---|" * len(seqs),
     ]
     for name in tables.per_flight:
         if name in summary.per_sequence:
-            cells = [f"{_pos(summary.per_sequence[name][s])}; {summary.per_sequence[name][s].velocity_rmse_mps:.2f}"
+            flights = summary.per_sequence[name]
+            cells = [f"{_pos(flights[s])}; {flights[s].velocity_rmse_mps:.2f}; {flights[s].wrong_object_s:.1f} s"
                      for s in seqs]
             lines.append(f"| {_label(name, summary.methods[name])} | " + " | ".join(cells) + " |")
     lines += ["", "## The paper's tables, in form", "",
