@@ -112,6 +112,10 @@ score:
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
   classifier_flights: null  # null: the classifier's own test flights (scripts/replicate.sh scores '*')
+  pools:  # test flights scored alone beside the whole pool (score.json `pools`, score.md)
+    # the paper tested on one V1 rooftop flight of an M300 (ranges under ~30 m): the demo's rooftop M300 test flights
+    paper_conditions: ["2023-08-24-12-20-44_m300", "2023-08-24-15-41-07_m300", "2023-08-24-16-02-44_m300",
+                       "2023-08-24-16-20-19_m300", "2023-08-24-17-15-08_m300"]
 
 tune:  # score's estimator settings, chosen by code on these flights (never the test split): data/tuned/score.json
   splits: [train, val]

@@ -472,6 +472,9 @@ class ScoreParams:
     # the flights (names or globs) the drone-type classifier is scored on; null: its own test
     # flights. ['*'] on shards of recordings it never saw, e.g. another seed of the world
     classifier_flights: list[str] | None = None
+    # named pools of test flights (names or globs), every method scored on each alone beside the
+    # whole pool (score.json `pools`), e.g. the paper's conditions: the flights like the paper's test
+    pools: dict[str, list[str]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

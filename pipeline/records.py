@@ -602,6 +602,16 @@ class ClassificationScores(Record):
 
 
 @dataclass(frozen=True)
+class PoolScores(Record):
+    """Every method scored on a named pool of the test flights alone (params score.pools), beside
+    the whole pool: e.g. the paper's conditions, its rooftop M300 flights."""
+
+    globs: list[str]  # as params names the pool
+    flights: list[str]  # the test flights they match
+    methods: dict[str, TrajectoryFigures]  # pooled over those flights, with their own intervals
+
+
+@dataclass(frozen=True)
 class GospaSettings(Record):
     """The GOSPA metric's settings (`metrics/score.json` key `gospa`)."""
 
@@ -623,6 +633,7 @@ class ScoreSummary(Record):
     coverage: Coverage
     methods: dict[str, MethodResult]
     per_sequence: dict[str, dict[str, TrajectoryFigures]]  # method -> sequence -> figures
+    pools: dict[str, PoolScores]  # params score.pools: each method on those test flights alone
     verdict: Verdict
     variants: dict[str, VariantInfo]
     classification: ClassificationScores | None = None

@@ -97,7 +97,7 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     summary = ScoreSummary(split=params.split, main=params.main, test_sequences=list(sequences), seeds=seeds,
                            bootstrap=mapping.plain(params.bootstrap), gospa=gospa_settings(params.gospa_cutoff_m),
                            coverage=scores.coverage, methods=scores.methods,
-                           per_sequence=scores.per_sequence, verdict=scores.verdict, variants=infos,
+                           per_sequence=scores.per_sequence, pools=scores.pools, verdict=scores.verdict, variants=infos,
                            classification=classification)
     out_dir.mkdir(parents=True, exist_ok=True)
     by_name = {str(m.name): m for m in methods}

@@ -22,6 +22,7 @@ DEMO_CHOICES = {
     "extract.workers": "two processes on the 2-core machine (default: one)",
     "cluster.splits.types": "the drone-type split of the demo's world (default: none)",
     "cluster.splits.val": "the demo's validation flights (default: none)",
+    "score.pools.paper_conditions": "the demo's rooftop M300 test flights, as the paper's test (default: no pool)",
 }
 
 

@@ -12,12 +12,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 
 import numpy as np
 
 from pipeline import mapping
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch
+from pipeline.errors import ConfigError
 from pipeline.evaluation.methods import Method
 from pipeline.evaluation.metrics import Resampler, errors, figures, frame_period_s, time_to_lock_s
 from pipeline.records import (
@@ -27,6 +29,7 @@ from pipeline.records import (
     FamilyVerdict,
     MethodKind,
     MethodResult,
+    PoolScores,
     TrajectoryFigures,
     Verdict,
 )
@@ -49,6 +52,7 @@ class WorldTruth:
 class Scores:
     methods: dict[str, MethodResult]
     per_sequence: dict[str, dict[str, TrajectoryFigures]]
+    pools: dict[str, PoolScores]
     verdict: Verdict
     coverage: Coverage
 
@@ -71,6 +75,19 @@ class _Flights:
         return cls(Resampler(lengths, blocks, boot.replicates, boot.seed + offset),
                    {s: Resampler([lengths[k]], [blocks[k]], boot.replicates, boot.seed + offset + 10 + k)
                     for k, s in enumerate(names)})
+
+
+def pool_members(pools: dict[str, list[str]], names: list[str]) -> dict[str, list[int]]:
+    """The indices into `names` (the test flights) of each pool's flights (`score.pools`: names or
+    globs); a glob that matches no test flight is a ConfigError naming the key."""
+    members = {}
+    for pool, globs in pools.items():
+        for glob in globs:
+            if not any(fnmatchcase(s, glob) for s in names):
+                raise ConfigError(f"params score.pools.{pool}: {glob!r} matches no test flight ({', '.join(names)}); "
+                                  "name test flights, or leave the pool out")
+        members[pool] = [k for k, s in enumerate(names) if any(fnmatchcase(s, g) for g in globs)]
+    return members
 
 
 def _whole(position_m: np.ndarray, world: WorldTruth, stamps_ns: np.ndarray, params: ScoreParams
@@ -132,6 +149,16 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     vel_lengths = [int(np.isfinite(seq_truth_vel[s]).all(1).sum()) for s in names]
     pos_flights = _Flights.of(names, lengths, blocks, params, 0)
     vel_flights = _Flights.of(names, vel_lengths, blocks, params, 1000)
+    pools = pool_members(params.pools, names)
+    boot = params.bootstrap
+
+    def drawn(counts: list[int], ks: list[int], offset: int) -> Resampler:
+        """A pool's own two-level draws over its flights `ks` (the whole pool's seeds untouched)."""
+        return Resampler([counts[k] for k in ks], [blocks[k] for k in ks], boot.replicates, boot.seed + offset)
+
+    pool_resamplers = {pool: (drawn(lengths, ks, 3000 + 100 * j), drawn(vel_lengths, ks, 3001 + 100 * j))
+                       for j, (pool, ks) in enumerate(pools.items())}
+    pool_figures: dict[str, dict[str, TrajectoryFigures]] = {pool: {} for pool in pools}
     whole = world is not None and all(s in world for s in names)
     if whole:
         assert world is not None
@@ -146,6 +173,11 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
                          params.gospa_cutoff_m)
         singles = {s: figures([pos_err[k]], [vel_err[k]], pos_flights.single[s], vel_flights.single[s],
                               params.track_loss_m, [periods_s[k]], params.gospa_cutoff_m) for k, s in enumerate(names)}
+        for pool, ks in pools.items():
+            pos_r, vel_r = pool_resamplers[pool]
+            pool_figures[pool][str(m.name)] = figures([pos_err[k] for k in ks], [vel_err[k] for k in ks], pos_r,
+                                                      vel_r, params.track_loss_m, [periods_s[k] for k in ks],
+                                                      params.gospa_cutoff_m)
         values = mapping.plain(pooled)
         if whole:
             assert world is not None
@@ -167,7 +199,9 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     coverage = Coverage(samples=len(batch), with_ground_truth=int(sum(lengths)),
                         with_truth_velocity=int(sum(vel_lengths)), with_lidar_points=int(lidar.sum()),
                         with_radar_points=int(radar.sum()), with_no_points=int((~lidar & ~radar).sum()))
-    return Scores(results, per_sequence, verdict(results), coverage)
+    scored_pools = {pool: PoolScores(globs=list(params.pools[pool]), flights=[names[k] for k in ks],
+                                     methods=pool_figures[pool]) for pool, ks in pools.items()}
+    return Scores(results, per_sequence, scored_pools, verdict(results), coverage)
 
 
 def beats(a: TrajectoryFigures, b: TrajectoryFigures, velocity: bool = False) -> bool:

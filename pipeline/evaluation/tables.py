@@ -14,6 +14,10 @@ ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2, Me
 # the report's "best of" lines: each causal family, classical then learned
 FAMILIES = ((Causality.yes, "causal end to end"), (Causality.estimator, "causal estimator"),
             (Causality.no, "offline"))
+# the paper's position RMSE (its Table 2), on one V1 rooftop M300 test flight: the anchors of the
+# paper's-conditions pool (`score.pools`)
+PAPER_KALMAN_RMSE_M = 2.79  # the LiDAR-only Kalman filter
+PAPER_FUSION_POST_RMSE_M = 1.67  # the fusion network with outlier fix and smoothing
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,8 @@ class ReportTables:
     best_by_family: list[tuple[str, MethodKind, str]]  # (family label, kind, method)
     whole_flight: list[str]  # the best sanity row of each label and the best of each family
     training_seeds: list[str]  # a variant and its reruns with other seeds (`<variant>_seed<k>`), form by form
+    pooled: list[str]  # the rows of each pool's table (`score.pools`): the paper's, the best, the oracle
+    paper_rmse_m: dict[str, float]  # the paper's own figure of the methods that stand for its rows
 
 
 def _name(estimator: Estimator | str, form: Form | None = None) -> str:
@@ -49,6 +55,9 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
     both = Form.outlier_fix_and_smoothing
     constant = _name(Estimator.constant)
     kalman_filter, kalman_rts = _name(Estimator.kalman, Form.tracker), _name(Estimator.kalman, Form.smoother)
+    paper = [kalman_filter, kalman_rts, _name(Estimator.kalman, both), _name(main, both),
+             _name(params.loss_ablation, Form.none), _name(main, Form.none), _name(main, Form.smoothing),
+             _name(main, Form.outlier_fix)]
     baseline = [n for n, r in m.items() if r.kind == MethodKind.baseline]
     kalman = [n for n in baseline if MethodName.parse(n).estimator == Estimator.kalman] or baseline
     beating = [n for n in kalman if beats(m[n], m[constant])]
@@ -62,15 +71,16 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
         oracle=oracle,
         per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, constant, kalman_filter, kalman_rts,
                                        _name(main, Form.causal), _name(main, both), *oracle])),
-        paper=[kalman_filter, kalman_rts, _name(Estimator.kalman, both), _name(main, both),
-               _name(params.loss_ablation, Form.none), _name(main, Form.none), _name(main, Form.smoothing),
-               _name(main, Form.outlier_fix)],
+        paper=paper,
         ablations=[_name(v, form) for v in params.ablations for form in (Form.causal, both)],
         baseline_check=BaselineCheck(constant, beating, best_beating),
         best_by_family=families,
         whole_flight=list(dict.fromkeys([*(f.best_sanity_position for f in summary.verdict.by_causality.values()),
                                          kalman_filter, kalman_rts, *(c for _, _, c in families), *oracle])),
-        training_seeds=_seed_rows(m))
+        training_seeds=_seed_rows(m),
+        pooled=list(dict.fromkeys([summary.verdict.best_sanity_position, *paper, *(c for _, _, c in families),
+                                   *oracle])),
+        paper_rmse_m={kalman_filter: PAPER_KALMAN_RMSE_M, _name(main, both): PAPER_FUSION_POST_RMSE_M})
 
 
 def plotted_methods(summary: ScoreSummary) -> list[str]:

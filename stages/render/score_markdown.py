@@ -145,6 +145,27 @@ def _gospa_words(summary: ScoreSummary) -> list[str]:
             "frame counts its flight's frame period), and their share of the scored test time."]
 
 
+def _pools(summary: ScoreSummary, tables: ReportTables) -> list[str]:
+    """Each pool of params score.pools beside the whole pool, the paper's own figures beside them."""
+    lines = []
+    for pool, scored in summary.pools.items():
+        lines += ["", f"## Pool `{pool}` beside the whole pool", "",
+                  f"{len(scored.flights)} of the {len(summary.test_sequences)} test flights (`score.pools.{pool}`): "
+                  + ", ".join(f"`{f}`" for f in scored.flights) + ". The paper tested on one V1 rooftop flight of an "
+                  "M300 (ranges under ~30 m): its LiDAR-only Kalman 2.79 m, its fusion with outlier fix and smoothing "
+                  "1.67 m (Table 2), shown beside the methods that stand for them. Each pool has its own two-level "
+                  "interval.", "",
+                  f"| method | causal | whole pool RMSE m [95 % CI] | `{pool}` RMSE m [95 % CI] | whole pool GOSPA m "
+                  f"[95 % CI] | `{pool}` GOSPA m [95 % CI] | `{pool}` wrong object | the paper m |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for n in tables.pooled:
+            if n in summary.methods and n in scored.methods:
+                r, p = summary.methods[n], scored.methods[n]
+                lines.append(f"| {_label(n, r)} | {r.causality} | {_pos(r)} | {_pos(p)} | {_gospa(r)} | {_gospa(p)} | "
+                             f"{_wrong(p)} | {_opt(tables.paper_rmse_m.get(n))} |")
+    return lines
+
+
 def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
     """metrics/score.md of `summary`; which rows each table holds is `tables`' choice."""
     cov = summary.coverage
@@ -192,7 +213,7 @@ def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
               *_table(summary, tables.paper), "",
               "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
               "modalities (each network sees only its own points, anchor included):", "",
-              *_table(summary, tables.ablations)]
+              *_table(summary, tables.ablations), *_pools(summary, tables)]
     if tables.training_seeds:
         lines += ["", "## Training seeds", "", "The same variant trained with another seed (`<variant>_seed<k>`): "
                   "how much training alone moves a figure.", "", *_table(summary, tables.training_seeds)]
