@@ -22,7 +22,7 @@ from pipeline.schema import MODALITIES
 
 
 class Preset(StrEnum):
-    demo = "demo"  # the default repro's flights, at half / quarter LiDAR density
+    demo = "demo"  # the default repro's flights, at the sensors' real LiDAR density
     full = "full"  # real density and flight length, for benchmarks
     challenge = "challenge"  # UG2+ challenge sequences: ~20 s train (with truth), 5-9 s val (without)
 

@@ -185,10 +185,23 @@ def test_each_sensor_has_its_own_clock_and_bag_time_is_later(demo_sim):
     assert len(set(phases.values())) == 4  # every sensor its own offset
 
 
-def test_full_preset_has_real_density():
-    world = preset_config(Preset.full)
+@pytest.mark.parametrize("preset", list(Preset))
+def test_every_preset_writes_the_sensors_real_rows(preset):
+    world = preset_config(preset)
     assert world.lidar.mid360_rows == 19968 and world.lidar.avia_rows == 24000
     assert replace(world.lidar).mid360_rows % 96 == 0
+
+
+@pytest.mark.parametrize("drone", ["phantom4", "mavic3"])
+def test_a_close_hover_of_a_small_type_puts_as_many_mid360_points_on_it_as_the_real_val_seq1(drone):
+    """MMAUD.md: in the real challenge val seq1 the Mid-360 puts 20-50 points within 0.5 m of the
+    drone at 2.0-2.6 m; the challenge preset's close hover of a small type at 2.0-2.7 m does too."""
+    world = preset_config(Preset.challenge)
+    index = next(i for i, f in enumerate(world.flights) if f.drone == drone and f.pattern == Pattern.close_hover)
+    counts = [int((f.source == Source.drone).sum()) for f in FlightSim(world, index).frames("mid360")
+              if 2.0 <= f.drone_range_m <= 2.7]
+    assert len(counts) >= 20
+    assert 20 <= np.median(counts) <= 50
 
 
 def test_the_short_flights_fly_every_type_near_mid_and_far_in_every_draw():

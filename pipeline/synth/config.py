@@ -3,7 +3,7 @@ real figures the world is built to match sit beside the settings (docs/WORLD.md 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from pipeline.config import CHALLENGE_CLASS_IDS, DEFAULT_CLASS_IDS, DEFAULT_TOPICS, Preset
 from pipeline.errors import ConfigError
@@ -293,22 +293,21 @@ def challenge_flights(duration_s: float | None = None) -> tuple[FlightConfig, ..
 def preset_config(preset: Preset, seed: int = 0, duration_s: float | None = None,
                   short_draws: int = SHORT_DRAWS) -> WorldConfig:
     """`demo`: the 17 flights of `DEMO_PLAN` (20-40 s each; all `duration_s` long when given),
-    then `short_draws` x twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`), at half Mid-360 / quarter
-    Avia row density, so the whole demo pipeline runs in minutes. `full`: real density (19,968 /
-    24,000 rows), four 180 s flights, for benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
-    `synth --format challenge`.
+    then `short_draws` x twelve 12 s ones (`SHORT_PLAN`, no longer than `duration_s`). `full`: four
+    180 s flights, for benchmarks. `challenge`: the UG2+ release's sequences (`CHALLENGE_PLAN`), for
+    `synth --format challenge`. Every preset writes the sensors' real rows (19,968 Mid-360,
+    24,000 Avia: `LidarConfig`), as a user's MMAUD bags hold them: at half / quarter density the
+    demo saw the drone on 58 % of its test frames where the real sensors' density sees it on 74 %.
 
-    At half density the Mid-360 forms a drone cluster mostly in the near part of a flight (hits
-    ~ density x area / range^2) and misses it farther out, as in MMAUD, so the radar has to
-    carry the far part.
+    The Mid-360 forms a drone cluster mostly in the near part of a flight (hits ~ density x
+    area / range^2) and misses it farther out, as in MMAUD, so the radar has to carry the far part.
     """
-    demo_density = replace(LidarConfig(), mid360_rows=96 * 104, avia_rows=6000)
     if preset == Preset.demo:
         short_s = min(SHORT_FLIGHT_S, duration_s or SHORT_FLIGHT_S)
         flights = demo_flights(duration_s) + short_flights(short_s, short_draws)
-        return WorldConfig(flights=flights, seed=seed, lidar=demo_density)
-    if preset == Preset.challenge:  # demo density: the release's full rows would be ~1 MB a frame
+        return WorldConfig(flights=flights, seed=seed)
+    if preset == Preset.challenge:
         clocks = {**WorldConfig(flights=()).clocks, "gt": Clock(20.0, 0.003, (0.005, 0.020))}
-        return WorldConfig(flights=challenge_flights(duration_s), seed=seed, lidar=demo_density,
-                           class_ids=dict(CHALLENGE_CLASS_IDS), clocks=clocks)
+        return WorldConfig(flights=challenge_flights(duration_s), seed=seed, class_ids=dict(CHALLENGE_CLASS_IDS),
+                           clocks=clocks)
     return WorldConfig(flights=_flights(duration_s or 180.0), seed=seed)
