@@ -80,8 +80,9 @@ def synth(
     flight: Annotated[list[str] | None, typer.Option(help="Only these drones / flight names (repeatable).")] = None,
     truth_dir: Annotated[Path | None, typer.Option(help="Where the world's exact truth goes (for score only; "
                                                         "default OUT_DIR/world_truth).")] = None,
-    report: Annotated[bool, typer.Option(help="Print the flights' dynamics beside MMAUD's real V1 figures, write "
-                                              "nothing.")] = False,
+    report: Annotated[bool, typer.Option(help="Print the flights' dynamics beside MMAUD's real V1 figures and, "
+                                              "per test flight, the share of frames each LiDAR sees the drone; "
+                                              "write nothing.")] = False,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
@@ -93,7 +94,7 @@ def synth(
     section = _run(lambda: load_section(params, "synth", preset=preset, seed=seed, format=fmt,
                                         compression=compression, workers=workers, duration_s=duration_s))
     if report:
-        for line in _run(lambda: stage.dynamics_report(section)):
+        for line in _run(lambda: [*stage.dynamics_report(section), "", *stage.visibility_report(section, quiet=quiet)]):
             OUT.print(line, highlight=False, soft_wrap=True)
         return
     _print(_run(lambda: stage.run(section, out_dir, flights=flight, quiet=quiet, truth_dir=truth_dir)))

@@ -33,7 +33,7 @@ from pipeline.synth.config import (
 )
 from pipeline.synth.messages import serialize_frame
 from pipeline.synth.stats import whole_flight_statistics
-from pipeline.synth.world import FlightSim
+from pipeline.synth.world import FlightSim, Source
 from stages.executors import run_tasks
 from stages.formats import challenge
 from stages.formats.atomic import (
@@ -80,6 +80,69 @@ def dynamics_report(params: SynthParams, flights_per_type: int = 5) -> list[str]
         lines.append(f"| {drone} world | " + " | ".join(f"{getattr(ours, n):.2f}" for n in names) + " |")
         lines.append(f"| {drone} real | " + " | ".join(f"{getattr(real, n):.2f}" for n in names) + " |")
     return lines
+
+
+SEEN_MIN_POINTS = 3  # a LiDAR "sees" the drone on a frame with at least this many returns on it
+
+
+@dataclass(frozen=True)
+class VisibilityJob:
+    world: WorldConfig
+    index: int
+
+
+def _drone_points_per_frame(job: VisibilityJob, ticker: Ticker) -> dict[str, np.ndarray]:
+    """Per LiDAR, the returns on the drone in each frame, by the world's own per-row source codes."""
+    sim = FlightSim(job.world, job.index)
+    counts = {}
+    for modality in ("mid360", "avia"):
+        per_frame = []
+        for frame in sim.frames(modality):
+            per_frame.append(int((frame.source == Source.drone).sum()))
+            ticker.tick()
+        counts[modality] = np.asarray(per_frame)
+    ticker.flush()
+    return counts
+
+
+def visibility_report(params: SynthParams, split: str = "test", quiet: bool = False) -> list[str]:
+    """Per flight of `split`, the share of frames on which each LiDAR puts at least
+    `SEEN_MIN_POINTS` returns on the drone, and pooled over them: what the world lets a method
+    see (the world's statistic, not a method's)."""
+    world = world_from_params(params)
+    indices = [i for i, f in enumerate(world.flights) if f.split == split]
+    tasks = [Task(world.flights[i].name, sum(len(FlightSim(world, i).schedule(m)[0]) for m in ("mid360", "avia")),
+                  VisibilityJob(world, i)) for i in indices]
+    counts = run_tasks(_drone_points_per_frame, tasks, workers=params.workers, description="visibility",
+                       unit="frame", quiet=quiet)
+    lines = [f"LiDAR frames with >= {SEEN_MIN_POINTS} returns on the drone, {split} flights "
+             f"(Mid-360 {world.lidar.mid360_rows} rows, Avia {world.lidar.avia_rows}; either: the Mid-360 frame or "
+             "the Avia frame nearest it):",
+             "| flight | Mid-360 | Avia | either | Mid-360 points on the drone, median where seen |",
+             "|---|---:|---:|---:|---:|"]
+    pooled = {"mid360": [], "avia": [], "either": []}
+    for index, count in zip(indices, counts, strict=True):
+        sim = FlightSim(world, index)
+        seen = {"mid360": count["mid360"] >= SEEN_MIN_POINTS, "avia": count["avia"] >= SEEN_MIN_POINTS}
+        nearest = _nearest(sim.schedule("avia")[0], sim.schedule("mid360")[0])
+        seen["either"] = seen["mid360"] | seen["avia"][nearest]
+        for key in pooled:
+            pooled[key].append(seen[key])
+        on_drone = count["mid360"][seen["mid360"]]
+        median = f"{np.median(on_drone):.0f}" if len(on_drone) else "-"
+        lines.append(f"| {world.flights[index].name} | {seen['mid360'].mean():.2f} | {seen['avia'].mean():.2f} | "
+                     f"{seen['either'].mean():.2f} | {median} |")
+    if indices:
+        share = {k: np.concatenate(v).mean() for k, v in pooled.items()}
+        lines.append(f"| **pooled** | **{share['mid360']:.2f}** | **{share['avia']:.2f}** | "
+                     f"**{share['either']:.2f}** | |")
+    return lines
+
+
+def _nearest(times_s: np.ndarray, at_s: np.ndarray) -> np.ndarray:
+    """Index of the element of sorted `times_s` nearest each of `at_s`."""
+    right = np.clip(np.searchsorted(times_s, at_s), 1, len(times_s) - 1)
+    return right - (np.abs(times_s[right - 1] - at_s) <= np.abs(times_s[right] - at_s))
 
 
 @dataclass(frozen=True)

@@ -204,6 +204,22 @@ def test_a_close_hover_of_a_small_type_puts_as_many_mid360_points_on_it_as_the_r
     assert 20 <= np.median(counts) <= 50
 
 
+def test_the_visibility_report_counts_the_worlds_own_drone_returns(tmp_path):
+    """`synth --report`: per test flight, the share of frames each LiDAR sees the drone; a
+    close hover at a few metres is seen on nearly every Mid-360 frame, and `either` (the Mid-360
+    frame or the Avia frame nearest it) is at least the Mid-360 alone."""
+    params = SynthParams(preset=Preset.demo, duration_s=3.0, short_draws=0, workers=1)
+    lines = synth.visibility_report(params, quiet=True)
+    rows = [line.split("|")[1:-1] for line in lines if line.startswith("| 2023")]
+    assert len(rows) == 9  # the nine M300 test flights
+    shares = {name.strip(): [float(v) for v in values[:3]] for name, *values in rows}
+    for mid360, avia, either in shares.values():
+        assert 0.0 <= mid360 <= 1.0 and 0.0 <= avia <= 1.0 and mid360 <= either <= 1.0
+    close = [v for name, v in shares.items() if name.endswith("14-10-55_m300") or name.endswith("16-57-30_m300")]
+    assert len(close) == 2 and all(v[0] >= 0.9 for v in close)
+    assert "**pooled**" in lines[-1]
+
+
 def test_the_short_flights_fly_every_type_near_mid_and_far_in_every_draw():
     world = preset_config(Preset.demo, seed=0)
     short = [f for f in world.flights if f.split == "types"]
