@@ -83,7 +83,10 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
 
     Returns (range_m (N,), hit (N,) int16: -1 none, 0 ground, 1..B box, B+1.. sphere).
     Each primitive is only tested against the rays inside its azimuth sector (rays sorted by
-    their pseudo-angle once), which makes a 20k-ray frame a few milliseconds.
+    their pseudo-angle once) and its elevation band, and only rays below the highest band are
+    sorted at all (the zenith-facing Avia's meet nothing but sky), which makes a 20k-ray frame
+    a few milliseconds. A ray outside a primitive's band cannot meet it, so leaving it out
+    changes no range: the bands are conservative by a margin far above rounding.
     """
     n = len(dirs)
     dirs = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
@@ -92,12 +95,20 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
     down = dirs[:, 2] < -1e-6
     best[down] = ground_z_m / dirs[down, 2]
     hit[down] = GROUND
-    angle = xm.pseudo_angle(dirs[:, 0], dirs[:, 1])
-    order = np.argsort(angle, kind="stable")
-    sorted_angle = angle[order]
+    tangent = dirs[:, 2] / np.sqrt(dirs[:, 0] * dirs[:, 0] + dirs[:, 1] * dirs[:, 1])  # tan(elevation)
+    box_bands = [_box_band(lo, hi) for lo, hi in boxes]
+    sphere_bands = [_sphere_band(sphere) for sphere in spheres]
+    highest = max((band[1] for band in box_bands + sphere_bands), default=-np.inf)
+    reachable = np.flatnonzero(tangent <= highest)
+    if not len(reachable):
+        return best, hit
+    angle = xm.pseudo_angle(dirs[reachable, 0], dirs[reachable, 1])
+    order = reachable[np.argsort(angle, kind="stable")]
+    sorted_angle = np.sort(angle, kind="stable")
     for b, (lo, hi) in enumerate(boxes):
         corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-        rays = _sector(order, sorted_angle, xm.pseudo_angle(corners[:, 0], corners[:, 1]))
+        rays = _in_band(_sector(order, sorted_angle, xm.pseudo_angle(corners[:, 0], corners[:, 1])), tangent,
+                        box_bands[b])
         if not len(rays):
             continue
         d = dirs[rays]
@@ -126,6 +137,7 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
             rays = _sector(order, sorted_angle, xm.pseudo_angle(edges[:, 0], edges[:, 1]))
         else:
             rays = order
+        rays = _in_band(rays, tangent, sphere_bands[s])
         if not len(rays):
             continue
         proj = xm.dot3(dirs[rays], centre)
@@ -135,6 +147,38 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
         best[rays[closer]] = t[closer]
         hit[rays[closer]] = 1 + len(boxes) + s
     return best, hit
+
+
+_BAND_MARGIN = 1e-9  # relative: rounding in the slab and sphere tests is ~1e-15
+
+
+def _band(z_lo: float, z_hi: float, near_m: float, far_m: float) -> tuple[float, float]:
+    """(lowest, highest) tan(elevation) of the points with height in [z_lo, z_hi] and horizontal
+    distance in [near_m, far_m] from the sensor, widened by the margin; unbounded where the
+    primitive stands over the sensor (near_m <= 0)."""
+    if near_m <= 0:
+        return -np.inf, np.inf
+    lowest = z_lo / near_m if z_lo < 0 else z_lo / far_m
+    highest = z_hi / near_m if z_hi >= 0 else z_hi / far_m
+    return lowest - _BAND_MARGIN * (1 + abs(lowest)), highest + _BAND_MARGIN * (1 + abs(highest))
+
+
+def _box_band(lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+    dx = max(lo[0], -hi[0], 0.0)  # the footprint's nearest point to the sensor's vertical line
+    dy = max(lo[1], -hi[1], 0.0)
+    far_m = float(np.sqrt(max(lo[0] * lo[0], hi[0] * hi[0]) + max(lo[1] * lo[1], hi[1] * hi[1])))
+    return _band(float(lo[2]), float(hi[2]), float(np.sqrt(dx * dx + dy * dy)), far_m)
+
+
+def _sphere_band(sphere: np.ndarray) -> tuple[float, float]:
+    cx, cy, cz, radius = (float(v) for v in sphere)
+    horizontal_m = float(np.sqrt(cx * cx + cy * cy))
+    return _band(cz - radius, cz + radius, horizontal_m - radius, horizontal_m + radius)
+
+
+def _in_band(rays: np.ndarray, tangent: np.ndarray, band: tuple[float, float]) -> np.ndarray:
+    t = tangent[rays]
+    return rays[(t >= band[0]) & (t <= band[1])]
 
 
 def _sector(order: np.ndarray, sorted_angle: np.ndarray, angles: np.ndarray) -> np.ndarray:
