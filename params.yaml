@@ -3,7 +3,7 @@ synth:
   preset: demo
   seed: 0
   format: ros1
-  compression: bz2
+  compression: lz4  # MMAUD's bags are bz2 (the default, tested); bz2 was 2/3 of synth's CPU at real density
   duration_s: null  # null: the preset's flight length (demo 60 s, full 180 s)
   short_draws: 4  # demo: draws of the twelve short flights (every type near, mid, far), 0-4
   # topics / types / class_ids may be overridden here, e.g.

@@ -20,6 +20,7 @@ DEMO_CHOICES = {
     "extract.topics.radar": "the demo names every topic",
     "extract.topics.gt": "the demo names every topic",
     "extract.workers": "two processes on the 2-core machine (default: one)",
+    "synth.compression": "lz4 chunks: bz2's compression was 2/3 of synth's CPU at real density (default: MMAUD's bz2)",
     "cluster.splits.types": "the drone-type split of the demo's world (default: none)",
     "cluster.splits.val": "the demo's validation flights (default: none)",
     "score.pools.paper_conditions": "the demo's rooftop M300 test flights, as the paper's test (default: no pool)",
