@@ -12,6 +12,7 @@ The learned methods' smoothers and trackers use the same settings (`score.smooth
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 
 import numpy as np
@@ -54,16 +55,22 @@ def with_setting(params: ScoreParams, key: str, value: float) -> ScoreParams:
 def tune(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
          tuning: TuneParams, on_step: Callable[[], None] | None = None) -> TuneRecord:
     """Coordinate search: `tuning.passes` times over the grid's settings in order, each set to the
-    value with the lowest RMSE of its method, the others held at their current values."""
+    value with the lowest RMSE of its method, the others held at their current values. A method
+    reads only its own section, so a section's settings met before (the current value of the
+    next key, every value again in a later pass) are scored once."""
     chosen = params
     candidates: list[TuneCandidate] = []
+    rmse_of: dict[tuple[str, str], float] = {}
     for round_ in range(tuning.passes):
         for key, values in tuning.grid.items():
             section = key.partition(".")[0]
             scored = []
             for value in values:
                 trial = with_setting(chosen, key, value)
-                rmse = _rmse(_positions(section, batch, sequences, prior_m, trial), batch, sequences)
+                settings = (section, json.dumps(mapping.plain(getattr(trial, section)), sort_keys=True))
+                if settings not in rmse_of:
+                    rmse_of[settings] = _rmse(_positions(section, batch, sequences, prior_m, trial), batch, sequences)
+                rmse = rmse_of[settings]
                 scored.append((rmse, value))
                 candidates.append(TuneCandidate(parameter=key, value=float(value), round=round_ + 1,
                                                 position_rmse_m=round(rmse, 4)))
