@@ -201,9 +201,6 @@ stages:
       - data/models/lidar_only
       - data/models/radar_only
       - data/models/fusion_nll
-      - data/models/fusion_nll_seed1
-      - data/models/temporal_offline
-      - data/models/temporal_causal
       - data/models/drone_type
       - pipeline/config.py
       - pipeline/dataset.py
@@ -277,6 +274,3 @@ plots:
         data/models/lidar_only/curve.json: val_rmse_m
         data/models/radar_only/curve.json: val_rmse_m
         data/models/fusion_nll/curve.json: val_rmse_m
-        data/models/fusion_nll_seed1/curve.json: val_rmse_m
-        data/models/temporal_offline/curve.json: val_rmse_m
-        data/models/temporal_causal/curve.json: val_rmse_m

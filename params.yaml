@@ -76,6 +76,20 @@ train:
     fusion_nll: &fusion_nll {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true,
                              uncertainty: true, reference_input: range,
                              target_within_m: 1.5, selection: median}  # docs/EVALUATION.md: which epoch
+    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split):
+    # trained on one long flight per type and the short flights' first two draws (09:00-12:50),
+    # tested on the other long flights of the types and the last two draws (13:00-16:50)
+    drone_type:
+      classifier:
+        train_flights: [2023-08-24-11-14-40_mavic2, 2023-08-24-11-31-05_mavic3, 2023-08-24-11-52-17_phantom4,
+                        2023-08-24-12-20-44_m300, '2023-08-25-09-*', '2023-08-25-1[0-2]-*']
+        test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
+                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
+  # Trained only when asked for (`mmaud-pipe train data/shards data/models/<name> --variant <name>`;
+  # `score` then scores every model it finds in data/models): on the half-density world none beat
+  # its baseline (metrics/score.md, 2360fe1), and together they were 38 % of the demo's training
+  # time (BENCHMARKS.md). Issue 35 measures them again on the real-density world.
+  on_request:
     # the headline variant trained again with another seed: how much training alone moves its figures
     fusion_nll_seed1: {<<: *fusion_nll, seed: 1}
     # learned temporal models: a GRU over per-frame encoders centred on the classical track;
@@ -88,15 +102,6 @@ train:
     # Doppler, kept clusters with the LSTM probability, the Avia median) as the drone or not, whose
     # probabilities weight the smoother's and the causal tracker's candidates; the LSTM filter is its baseline
     association: {epochs: 20, learning_rate: 0.002, association: {within_m: 1.0}}
-    # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split):
-    # trained on one long flight per type and the short flights' first two draws (09:00-12:50),
-    # tested on the other long flights of the types and the last two draws (13:00-16:50)
-    drone_type:
-      classifier:
-        train_flights: [2023-08-24-11-14-40_mavic2, 2023-08-24-11-31-05_mavic3, 2023-08-24-11-52-17_phantom4,
-                        2023-08-24-12-20-44_m300, '2023-08-25-09-*', '2023-08-25-1[0-2]-*']
-        test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
-                       2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
 
 score:
   main: fusion_paper  # the paper's fusion (Table 2)

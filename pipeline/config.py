@@ -387,14 +387,22 @@ class Variant:
 
 
 def train_variant(section_values: dict[str, Any], name: str) -> Variant:
-    """`train:` of params.yaml: shared values, with `variants.<name>` overriding them. Every
-    key is a field of FusionConfig or TrainParams."""
+    """`train:` of params.yaml: shared values, with `variants.<name>` (trained by `dvc repro`) or
+    `on_request.<name>` (trained only when asked for: `mmaud-pipe train --variant <name>`)
+    overriding them. Every key is a field of FusionConfig or TrainParams."""
     values = dict(section_values or {})
-    variants = values.pop("variants", None) or {}
-    if not isinstance(variants, dict):
-        raise ConfigError(f"params train.variants: expected a mapping, got {variants!r}")
+    variants: dict[str, Any] = {}
+    for key in ("variants", "on_request"):
+        given = values.pop(key, None) or {}
+        if not isinstance(given, dict):
+            raise ConfigError(f"params train.{key}: expected a mapping, got {given!r}")
+        twice = sorted(given.keys() & variants.keys())
+        if twice:
+            raise ConfigError(f"params train.on_request.{twice[0]}: also under train.variants; name it in one of them")
+        variants.update(given)
     if name not in variants:
-        raise ConfigError(f"params train.variants: no variant {name!r} (variants: {', '.join(sorted(variants))})")
+        raise ConfigError(f"params train.variants: no variant {name!r} (variants and on_request: "
+                          f"{', '.join(sorted(variants))})")
     model_keys, train_keys = mapping.field_names(FusionConfig), mapping.field_names(TrainParams)
     known = (*model_keys, *train_keys, "temporal", "classifier", "association")
     merged: dict[str, tuple[Any, str]] = {}

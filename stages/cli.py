@@ -210,7 +210,7 @@ def verify(shards_dir: Annotated[Path, typer.Argument(help="A shards directory w
 def train(
     shards_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="cluster's output.")],
     model_dir: Annotated[Path, typer.Argument(help="Where weights, config and curves go.")],
-    variant: Annotated[str, typer.Option(help="A key of params train.variants.")] = "fusion_paper",
+    variant: Annotated[str, typer.Option(help="A key of params train.variants or train.on_request.")] = "fusion_paper",
     epochs: Annotated[int | None, typer.Option(min=1, help="Override the epochs.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu (default) or cuda.")] = None,
     nproc: Annotated[int, typer.Option(min=1, help="Data-parallel training processes on this machine (one GPU "

@@ -70,6 +70,25 @@ def test_train_variants_override_shared_values_and_are_checked():
         train_variant(section, "c")
 
 
+def test_on_request_variants_are_trained_by_name_and_named_once():
+    section = {"epochs": 3, "variants": {"a": {}}, "on_request": {"extra": {"loss": "rmse"}}}
+    assert train_variant(section, "extra").train.loss is Loss.rmse and train_variant(section, "extra").train.epochs == 3
+    with pytest.raises(ConfigError, match=r"^params train.on_request.a: also under train.variants"):
+        train_variant({"variants": {"a": {}}, "on_request": {"a": {}}}, "a")
+    with pytest.raises(ConfigError, match=r"no variant 'c' \(variants and on_request: a, extra\)"):
+        train_variant(section, "c")
+
+
+def test_the_demo_trains_its_variants_and_leaves_the_on_request_ones_to_the_user():
+    """dvc.yaml trains `train.variants` only; every `train.on_request` variant is a valid variant."""
+    params = yaml.safe_load((Path(__file__).resolve().parent.parent / "params.yaml").read_text())
+    train = params["train"]
+    assert train["on_request"] and not train["on_request"].keys() & train["variants"].keys()
+    for name in train["on_request"]:
+        assert train_variant(train, name).name == name
+    assert "${train.variants}" in (Path(__file__).resolve().parent.parent / "dvc.yaml").read_text()
+
+
 def test_fingerprint_ignores_workers_only():
     assert config.fingerprint(ClusterParams(workers=1)) == config.fingerprint(ClusterParams(workers=2))
     assert config.fingerprint(ClusterParams(lidar_pad=32)) != config.fingerprint(ClusterParams())
