@@ -22,13 +22,13 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     for name in base["variants"]:
         train_stage.run(train_variant(base, name), small_shards, models / name, quiet=True)
     assert (models / "fusion_paper" / "curve.png").read_bytes()[:4] == b"\x89PNG"
-    params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=200))
+    params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=200), pools={"every": ["*"]})
     summary = score.run(params, small_shards, models, tmp_path / "out", metrics_path=tmp_path / "score.json",
                         report_path=tmp_path / "score.md", plots_dir=tmp_path / "plots")
     contract = json.loads((tmp_path / "score.json").read_text())
     assert contract["test_sequences"] == summary.test_sequences and len(contract["test_sequences"]) >= 1
     kinds = {r["kind"] for r in contract["methods"].values()}
-    assert kinds == {"sanity", "baseline", "learned"}
+    assert kinds == {"sanity", "baseline", "learned", "oracle"}
     for name in ("constant", "hold_last_cluster", "hold_last_radar", "reference_only:causal", "kalman:tracker",
                  "kalman:smoother", "fusion_paper:causal", "fusion_paper:both", "radar_only:both", "fusion_rmse:none",
                  "candidates:smoother", "candidates:tracker", "fusion_nll:smoother", "fusion_nll:tracker",
@@ -51,8 +51,20 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     assert contract["methods"]["candidates:smoother"]["kind"] == "baseline"
     assert contract["methods"]["constant"]["velocity_source"] == "zero"
     assert set(contract["per_sequence"]["constant"]) == set(contract["test_sequences"])
+    # the oracle association reads the truth: scored and shown, never judged
+    oracles = [n for n, r in methods.items() if r["kind"] == "oracle"]
+    assert sorted(oracles) == ["oracle_association:smoother", "oracle_association:tracker"]
+    verdict_names = json.dumps(contract["verdict"])
+    assert not any(n in verdict_names for n in oracles)
+    # GOSPA (c = 2 m) never above the RMSE; a pool of every test flight reads the whole pool's figures
+    assert contract["gospa"] == {"alpha": 2, "cutoff_m": 2.0, "order": 2}
+    assert all(r["gospa_m"] <= r["position_rmse_m"] + 1e-4 for r in methods.values())
+    every = contract["pools"]["every"]
+    assert every["flights"] == contract["test_sequences"] and set(every["methods"]) == set(methods)
+    assert all(every["methods"][n]["position_rmse_m"] == methods[n]["position_rmse_m"] for n in methods)
     report = (tmp_path / "score.md").read_text()
     assert "## Verdict" in report and "Best sanity row" in report and "Table 2" in report
+    assert "## Pool `every` beside the whole pool" in report and "(oracle: reads the truth)" in report
     rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert rows[0] == ["Sequence", "Timestamp", "Position", "Classification"]
     assert len(rows) - 1 == summary.coverage.samples
