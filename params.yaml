@@ -115,6 +115,14 @@ score:
   kalman: {accel_noise_mps2: 2.0, cluster_noise_m: 0.3, avia_noise_m: 0.5, gate_chi2: 11.34,
            init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
+  # several tracks at once over the candidates (multi_target:tracker / :smoother); the drone score is a
+  # weighted sum of per-track features in [0, 1]; set by hand on the synthetic test cases, not tuned
+  multi_target: {process_noise_mps2: 2.0, init_velocity_std_mps: 3.0, gate_chi2: 11.34, radar_group_m: 1.0,
+                 radar_max_age_s: 0.3, confirm_hits: 3, confirm_frames: 5, max_coast_s: 4.0, max_tracks: 64,
+                 stationary_radius_m: 0.5, stationary_min_s: 2.0, ground_z_m: -1.5,
+                 weight_probability: 0.4, weight_cluster: 0.3, weight_persistence: 0.2, weight_height: 0.05,
+                 weight_motion: 0.05, persistence_updates: 30, height_full_m: 2.0, motion_full_m: 2.0,
+                 min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
   classifier_flights: null  # null: the classifier's own test flights (scripts/replicate.sh scores '*')
   pools:  # test flights scored alone beside the whole pool (score.json `pools`, score.md)

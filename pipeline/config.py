@@ -274,6 +274,42 @@ class SmootherParams:
     min_std_m: float = 0.05  # floor on a network's predicted standard deviation
 
 
+@dataclass(frozen=True)
+class MultiTargetParams:
+    """The multi-target tracker over the frames' candidates (`pipeline.tracking.multi_target`):
+    track management, the clutter memory, the drone score (a weighted sum of per-track features
+    in [0, 1]) and the offline global association. Set by hand on the synthetic cases of
+    tests/test_multi_target.py before any flight was scored; not tuned (never on the test split)."""
+
+    process_noise_mps2: float = 2.0  # white acceleration of every track (hover-dominated flights)
+    init_velocity_std_mps: float = 3.0
+    gate_chi2: float = 11.34  # chi-square, 3 dof, 99 %
+    radar_group_m: float = 1.0  # a frame's radar points within this of a leader are one measurement
+    radar_max_age_s: float = 0.3  # older repeats of radar points do not drive the tracks
+    confirm_hits: int = 3  # M of the last N frames with an update confirm a tentative track
+    confirm_frames: int = 5
+    max_coast_s: float = 4.0  # a track without an update this long is deleted
+    max_tracks: int = 64  # the least recently updated tentative tracks go first beyond this
+    stationary_radius_m: float = 0.5  # clutter memory: a track without a kept cluster within this of its start ...
+    stationary_min_s: float = 2.0  # ... for this long from its birth is stationary clutter, for good
+    ground_z_m: float = -1.5  # the ground below the rig (as cluster.background)
+    weight_probability: float = 0.4  # mean LSTM probability of its cluster updates
+    weight_cluster: float = 0.3  # share of its updates from a kept Mid-360 cluster
+    weight_persistence: float = 0.2  # updates over persistence_updates, capped at 1
+    weight_height: float = 0.05  # mean height above ground over height_full_m, capped at 1
+    weight_motion: float = 0.05  # extent of its updates over motion_full_m, capped at 1
+    persistence_updates: int = 30
+    height_full_m: float = 2.0
+    motion_full_m: float = 2.0
+    min_drone_score: float = 0.15  # below this a track is not the drone (also the "none" reward offline)
+    switch_margin: float = 0.1  # causal: another track must score this much higher to take over
+    switch_cost: float = 2.0  # offline: the path's cost of changing track (or to / from none)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.confirm_hits <= self.confirm_frames:
+            raise ConfigError("multi_target: confirm_hits must be at least 1 and at most confirm_frames (M of N)")
+
+
 
 
 @dataclass(frozen=True)
@@ -476,6 +512,7 @@ class ScoreParams:
     kalman: KalmanParams = field(default_factory=KalmanParams)
     smoother: SmootherParams = field(default_factory=SmootherParams)  # the offline smoother's (`<estimator>:smoother`)
     tracker: SmootherParams = field(default_factory=SmootherParams)  # the causal tracker's (`<estimator>:tracker`)
+    multi_target: MultiTargetParams = field(default_factory=MultiTargetParams)  # several tracks at once
     bootstrap: BootstrapParams = field(default_factory=BootstrapParams)
     # the flights (names or globs) the drone-type classifier is scored on; null: its own test
     # flights. ['*'] on shards of recordings it never saw, e.g. another seed of the world

@@ -42,7 +42,8 @@ from pipeline.learning.model import has_evidence, masked_median, reference_point
 from pipeline.records import MethodKind
 from pipeline.tracking.baseline import track
 from pipeline.tracking.detections import Detections
-from pipeline.tracking.evidence import candidate_track, kept_clusters, network_evidence
+from pipeline.tracking.evidence import candidate_evidence, candidate_track, kept_clusters, network_evidence
+from pipeline.tracking.multi_target import track_drone
 from pipeline.tracking.postprocess import fill_gaps, fix_outliers, hold_gaps, moving_average, track_velocity
 
 
@@ -236,6 +237,29 @@ def smoother_methods(estimator: Estimator | VariantName, kind: MethodKind, descr
                    f"{description}; {what[form]}", *out[form][:2], position_std_m=out[form][2]) for form in forms]
 
 
+def multi_target_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
+                         params: ScoreParams) -> list[Method]:
+    """The multi-target tracker (`score.multi_target`) over the classical candidates: its causal
+    drone track (`tracker`), and its offline global association under the robust smoother
+    (`score.smoother`) (`smoother`)."""
+    n = len(batch)
+    pos, vel = {form: np.zeros((n, 3)) for form in SMOOTHER_FORMS}, {form: np.zeros((n, 3)) for form in SMOOTHER_FORMS}
+    offline_std = np.zeros((n, 3))
+    for idx in sequences.values():
+        candidates = [candidate_evidence(batch, int(i), params.smoother) for i in idx]
+        result = track_drone(batch.stamp_ns[idx], candidates, prior_m, params.multi_target, params.smoother)
+        for form, drone in ((Form.tracker, result.causal), (Form.smoother, result.offline)):
+            pos[form][idx], vel[form][idx] = drone.position_m, drone.velocity_mps
+        offline_std[idx] = result.offline.position_std_m
+    what = ("classical candidates, multi-target tracker (GNN, M-of-N, coasting, stationary-clutter memory, "
+            "drone score)")
+    return [Method(MethodName(Estimator.multi_target, Form.tracker), MethodKind.baseline, True, VelocitySource.state,
+                   f"{what}; the chosen drone track's filter", pos[Form.tracker], vel[Form.tracker]),
+            Method(MethodName(Estimator.multi_target, Form.smoother), MethodKind.baseline, False,
+                   VelocitySource.state, f"{what}; global association over the flight, robust smoother over "
+                   "its detections", pos[Form.smoother], vel[Form.smoother], position_std_m=offline_std)]
+
+
 def smoother_forms(wanted: MethodName | None) -> tuple[Form, ...]:
     """The smoother forms to build for `wanted` (every one when no single form is wanted)."""
     return (wanted.form,) if wanted is not None and wanted.form in SMOOTHER_FORMS else SMOOTHER_FORMS
@@ -287,4 +311,6 @@ def classical_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prio
                                     "classical: LiDAR clusters, Avia median and radar points (Doppler, repeat age) "
                                     "as candidates, no network", batch, sequences, prior_m, params,
                                     forms=smoother_forms(wanted))
+    if needed((Estimator.multi_target,)):
+        methods += multi_target_methods(batch, sequences, prior_m, params)
     return [m for m in methods if wanted is None or m.name == wanted]

@@ -35,6 +35,9 @@ class Estimator(StrEnum):
     reference_only_radar = "reference_only_radar"
     kalman = "kalman"  # the paper's LiDAR-only baseline
     candidates = "candidates"  # the classical candidates under the smoother and the tracker, no network
+    # the classical candidates under a multi-target tracker: tracker = its causal drone track,
+    # smoother = its offline global association, then the robust smoother (params score.multi_target)
+    multi_target = "multi_target"
     # those of the candidates within 1 m of the truth under the same smoother and tracker: the bound
     # of sensing (kind oracle; built by score, which has the truth)
     oracle_association = "oracle_association"
