@@ -11,4 +11,8 @@
   confirmation and re-seeding (`baseline.track` -> `TrackEstimate`); the robust smoother's and
   the causal tracker's (`smoother.smooth`, `smoother.track_causal` -> `Smoothed`); gap filling
   and post-processing of a per-frame track (`postprocess`).
+- multi-target tracking: several tracks at once with an initiator (M of N), a deleter (coast
+  limit), global-nearest-neighbour data association, a stationary-clutter memory and a drone
+  score per track; offline a global association (Viterbi over the tracks) under the robust
+  smoother (`multi_target.track_drone` -> `MultiTargetResult`).
 """
