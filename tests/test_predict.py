@@ -346,7 +346,9 @@ def test_the_html_report_loads_in_a_browser_with_its_plots_and_score_json_number
     every = next(t for t in parser.tables if t[0][:4] == ["method", "kind", "causal", "position RMSE m [95 % CI]"])
     methods = scored.summary.methods
     assert {row[0] for row in every[1:]} == set(methods)
-    for name, _kind, _causal, rmse, median, *_ in every[1:]:
+    column = {head: k for k, head in enumerate(every[0])}
+    for row in every[1:]:
+        name, rmse, median = row[0], row[column["position RMSE m [95 % CI]"]], row[column["median m"]]
         r = methods[name]
         assert rmse == f"{r.position_rmse_m:.2f} [{r.position_rmse_ci95_lo_m:.2f}, {r.position_rmse_ci95_hi_m:.2f}]"
         assert median == f"{r.position_median_m:.2f}"

@@ -44,7 +44,8 @@ def _label(name: str, r: MethodResult) -> str:
 
 
 def _method_row(name: str, r: MethodResult) -> str:
-    return (f"| {_label(name, r)} | {r.kind} | {r.causality} | {_pos(r)} | {_gospa(r)} | {_wrong(r)} | "
+    """A row of the method tables: the name as score.json has it (its kind column marks an oracle)."""
+    return (f"| {name} | {r.kind} | {r.causality} | {_pos(r)} | {_gospa(r)} | {_wrong(r)} | "
             f"{r.position_median_m:.2f} | "
             f"{r.position_p90_m:.2f} | {100 * r.track_loss_share:.1f} % | {_vel(r)} | {r.velocity_source} | "
             f"{_all_frames(r)} | {_opt(r.time_to_lock_s, 1)} |")
