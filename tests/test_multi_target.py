@@ -156,3 +156,16 @@ def test_the_drone_score_weighs_cluster_evidence_over_a_moving_radar_track():
     radar_mover = TrackFeatures(40, 0.0, 0.0, 1.0, 5.0, False, False)
     assert drone_score(drone, PARAMS) > drone_score(radar_mover, PARAMS) >= PARAMS.min_drone_score
     assert drone_score(replace(drone, stationary_clutter=True), PARAMS) == 0.0
+
+
+def test_offline_a_bird_seen_while_the_drone_coasts_does_not_take_its_gap():
+    rng = np.random.default_rng(6)
+    n = 100
+    drone = np.array([[0.1 * i, 0.0, 2.0] for i in range(n)])  # 1 m/s along x, unseen in frames 40-59
+    bird = np.array([[0.1 * i, 1.5, 2.0 + 0.02 * (i - 40)] for i in range(n)])  # beside it, only then
+    frames = [frame(([(noisy(rng, drone[i], 0.05), 0.9)] if not 40 <= i < 60 else [])
+                    + ([(noisy(rng, bird[i], 0.05), 0.55)] if 40 <= i < 60 else [])) for i in range(n)]
+    result = run(frames)
+    assert len([t for t in result.tracks if t.confirmed]) == 2
+    assert (result.offline.track_id[5:] == result.offline.track_id[5]).all()
+    assert errors(result.offline.position_m[40:60], drone[40:60]).max() < 0.3  # bridged, not the bird's

@@ -28,9 +28,9 @@ confirmed non-clutter track with the highest drone score at least `min_drone_sco
 another scores `switch_margin` higher or it is deleted; before any, the prior, and between
 tracks the last output held (velocity 0). Offline output: a best path (Viterbi) over per-frame
 states "track k" (every track ever confirmed and not clutter, over its life) and "none":
-reward per frame the track's drone score where it had an update, `min_drone_score` for
-"none" and where the track coasts inside its life (staying on it through a gap costs nothing),
-`switch_cost` per change; then the robust smoother
+reward per frame the track's drone score over its whole life (from its first update to its
+last, coasts included: one object throughout, so a nearer object seen while it coasts does not
+take its gap), `min_drone_score` for "none", `switch_cost` per change; then the robust smoother
 (`pipeline.tracking.smoother.smooth`) over only the detections the chosen track explained in
 the chosen frames, so a wrong stretch near the drone cannot win by being near.
 
@@ -201,7 +201,7 @@ class DroneTrack:
 
     position_m: np.ndarray  # (n, 3)
     velocity_mps: np.ndarray  # (n, 3)
-    position_std_m: np.ndarray  # (n, 3)
+    position_std_m: np.ndarray  # (n, 3) causal: the track's (held with its position; inf before any)
     track_id: np.ndarray  # (n,) int64 the track taken for the drone; NO_TRACK: none (prior or hold)
 
 
@@ -341,8 +341,9 @@ def global_association(tracks: list[_Track], n: int, params: MultiTargetParams) 
     reward[:, -1] = params.min_drone_score  # the last state: none
     for s, k in enumerate(eligible):
         t = tracks[k]
-        reward[t.born_frame : t.last_update_frame + 1, s] = params.min_drone_score  # coasting: as good as none
-        reward[list(t.explained), s] = scores[k]
+        # the whole of its life, coasts included: it is one object throughout, seen or not (a
+        # stretch on another object inside it would make two objects the drone at once)
+        reward[t.born_frame : t.last_update_frame + 1, s] = scores[k]
     value = reward[0].copy()
     stay = np.zeros((n, len(eligible) + 1), bool)  # whether the best way into (frame, state) stays in it
     came_from_best = np.zeros(n, np.int64)  # the best state of the frame before (the one a switch leaves)
