@@ -1,6 +1,6 @@
 """score stage: every estimator on the test flights, with the sanity predictors and the
 classical baseline (`pipeline.evaluation.builders`) and the oracle association (which reads the
-truth: `classical.oracle_methods`), scored by `pipeline.evaluation.scoring`.
+truth: `oracle.oracle_methods`), scored by `pipeline.evaluation.scoring`.
 
 Loads the shards and the trained variants, calls the evaluation, and writes the metrics
 JSON (the contract DVC reads), the Markdown report, per-sample predictions, PNG plots and
@@ -19,10 +19,10 @@ from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.builders import training_prior, trajectory_methods
-from pipeline.evaluation.classical import oracle_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
 from pipeline.evaluation.metrics import gospa_settings
+from pipeline.evaluation.oracle import oracle_methods
 from pipeline.evaluation.scoring import WorldTruth, exact_truth_m, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones

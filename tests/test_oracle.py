@@ -1,4 +1,4 @@
-"""The oracle association (pipeline/evaluation/classical.py): of a frame's classical candidates
+"""The oracle association (pipeline/evaluation/oracle.py): of a frame's classical candidates
 it keeps only those within 1 m of the truth, then runs the smoother and the tracker of
 `candidates:*` over them."""
 
@@ -9,7 +9,7 @@ import torch
 
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
-from pipeline.evaluation.classical import ORACLE_RADIUS_M, oracle_methods, oracle_scale
+from pipeline.evaluation.oracle import ORACLE_RADIUS_M, oracle_methods, oracle_scale
 from pipeline.records import MethodKind
 from pipeline.schema import MAX_CLUSTERS
 from pipeline.tracking.evidence import candidate_evidence

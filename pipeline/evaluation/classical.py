@@ -11,9 +11,7 @@ baseline, learned) and whether it is causal:
 - the LiDAR-only Kalman baseline as a tracker (the causal filter with track management) and
   offline (the RTS smoother over each track, and the paper's post-processing on the tracker's);
 - the robust smoother and causal tracker over the frames' candidates, with a network's
-  estimate as one more candidate when given;
-- the oracle association: the same smoother and tracker over the candidates near the truth
-  (`oracle_methods`: it reads the truth, so only `score` builds it).
+  estimate as one more candidate when given.
 `classical_methods` builds those that need no trained model: `score` (through `builders`) and
 `tune` both call it, so a tuned setting is chosen on the very method that is scored.
 """
@@ -37,7 +35,6 @@ from pipeline.evaluation.methods import (
     VariantName,
     VelocitySource,
 )
-from pipeline.learning.association import candidate_positions
 from pipeline.learning.model import has_evidence, masked_median, reference_point
 from pipeline.records import MethodKind
 from pipeline.tracking.baseline import track
@@ -263,30 +260,6 @@ def multi_target_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], p
 def smoother_forms(wanted: MethodName | None) -> tuple[Form, ...]:
     """The smoother forms to build for `wanted` (every one when no single form is wanted)."""
     return (wanted.form,) if wanted is not None and wanted.form in SMOOTHER_FORMS else SMOOTHER_FORMS
-
-
-# --- the oracle association: what sensing allows (docs/EVALUATION.md rule 16) ---------------------
-
-ORACLE_RADIUS_M = 1.0  # a candidate this near the truth is taken to be the drone's
-
-
-def oracle_scale(batch: SampleBatch, truth_m: np.ndarray, radius_m: float = ORACLE_RADIUS_M) -> np.ndarray:
-    """(N, T) the candidates' weights as `candidate_evidence` reads them (`var_scale`): 1 (kept
-    as they are) for a candidate within `radius_m` of the truth `truth_m` (N, 3), inf (dropped)
-    for every other one and for every candidate of a frame without truth (NaN)."""
-    positions, valid, _ = candidate_positions(batch)
-    distance_m = np.linalg.norm(positions.numpy() - truth_m[:, None], axis=2)  # NaN where no truth
-    return np.where(valid.numpy() & (distance_m <= radius_m), 1.0, np.inf)
-
-
-def oracle_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray, params: ScoreParams,
-                   truth_m: np.ndarray) -> list[Method]:
-    """The smoother and the tracker of `candidates:*` (same params) over only the candidates
-    within `ORACLE_RADIUS_M` of the truth `truth_m` (N, 3): the distance from them to a method is
-    association, from them to zero sensing. Kind `oracle`: never best, never judged."""
-    return smoother_methods(Estimator.oracle_association, MethodKind.oracle,
-                            f"oracle (reads the truth): the classical candidates within {ORACLE_RADIUS_M:g} m of the "
-                            "truth only", batch, sequences, prior_m, params, var_scale=oracle_scale(batch, truth_m))
 
 
 # --- every method without a trained model -----------------------------------------------------
