@@ -120,7 +120,7 @@ def visibility_report(params: SynthParams, split: str = "test", quiet: bool = Fa
              "the Avia frame nearest it):",
              "| flight | Mid-360 | Avia | either | Mid-360 points on the drone, median where seen |",
              "|---|---:|---:|---:|---:|"]
-    pooled = {"mid360": [], "avia": [], "either": []}
+    pooled: dict[str, list[np.ndarray]] = {"mid360": [], "avia": [], "either": []}
     for index, count in zip(indices, counts, strict=True):
         sim = FlightSim(world, index)
         seen = {"mid360": count["mid360"] >= SEEN_MIN_POINTS, "avia": count["avia"] >= SEEN_MIN_POINTS}
