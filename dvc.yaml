@@ -196,11 +196,9 @@ stages:
       - data/world_truth/demo
       - data/tuned/score.json
       - data/models/fusion_paper
-      - data/models/fusion_token
       - data/models/fusion_rmse
       - data/models/lidar_only
       - data/models/radar_only
-      - data/models/fusion_nll
       - data/models/drone_type
       - pipeline/config.py
       - pipeline/dataset.py
@@ -269,8 +267,6 @@ plots:
       x: epoch
       y:
         data/models/fusion_paper/curve.json: val_rmse_m
-        data/models/fusion_token/curve.json: val_rmse_m
         data/models/fusion_rmse/curve.json: val_rmse_m
         data/models/lidar_only/curve.json: val_rmse_m
         data/models/radar_only/curve.json: val_rmse_m
-        data/models/fusion_nll/curve.json: val_rmse_m

@@ -67,15 +67,9 @@ train:
   dropout: 0.1
   variants:
     fusion_paper: {attention: paper, modalities: fusion, loss: smooth_l1}
-    fusion_token: {attention: token, modalities: fusion, loss: smooth_l1}
     fusion_rmse: {attention: paper, modalities: fusion, loss: rmse}
     lidar_only: {modalities: lidar, loss: smooth_l1}
     radar_only: {modalities: radar, loss: smooth_l1}
-    # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
-    # only the anchor's range and elevation (nothing to memorise the training flights by)
-    fusion_nll: &fusion_nll {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true,
-                             uncertainty: true, reference_input: range,
-                             target_within_m: 1.5, selection: median}  # docs/EVALUATION.md: which epoch
     # the drone-type classifier: held-out flights, every type on both sides (not the trajectories' split):
     # trained on one long flight per type and the short flights' first two draws (09:00-12:50),
     # tested on the other long flights of the types and the last two draws (13:00-16:50)
@@ -86,10 +80,18 @@ train:
         test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
                        2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
   # Trained only when asked for (`mmaud-pipe train data/shards data/models/<name> --variant <name>`;
-  # `score` then scores every model it finds in data/models): on the half-density world none beat
-  # its baseline (metrics/score.md, 2360fe1), and together they were 38 % of the demo's training
-  # time (BENCHMARKS.md). Issue 35 measures them again on the real-density world.
+  # `score` then scores every model it finds in data/models): beyond the paper's rows, and none beat
+  # its own anchor or baseline, on the half-density world (2360fe1) nor on the real-density one
+  # (fusion_token, fusion_nll: metrics/score.md at 0cbb104); together 62 % of the
+  # demo's training time on an AMD EPYC (BENCHMARKS.md).
   on_request:
+    # the paper's fusion with a non-degenerate attention over the other modality's point tokens
+    fusion_token: {attention: token, modalities: fusion, loss: smooth_l1}
+    # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
+    # only the anchor's range and elevation (nothing to memorise the training flights by)
+    fusion_nll: &fusion_nll {attention: token, modalities: fusion, loss: smooth_l1, radar_motion: true,
+                             uncertainty: true, reference_input: range,
+                             target_within_m: 1.5, selection: median}  # docs/EVALUATION.md: which epoch
     # the headline variant trained again with another seed: how much training alone moves its figures
     fusion_nll_seed1: {<<: *fusion_nll, seed: 1}
     # learned temporal models: a GRU over per-frame encoders centred on the classical track;
@@ -142,6 +144,6 @@ tune:  # score's estimator settings, chosen by code on these flights (never the 
     kalman.max_coast_s: [1.0, 2.0, 4.0]
 
 predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
-  method: fusion_nll:smoother
+  method: multi_target:smoother
   classifier: drone_type
   split: null  # every sequence of the shards

@@ -546,7 +546,7 @@ class PredictParams:
     """`predict`: which estimator and classifier to run on new recordings (the estimators
     themselves are defined by the `score` section)."""
 
-    method: str = "fusion_nll:smoother"  # a method name of metrics/score.json
+    method: str = "multi_target:smoother"  # a method name of metrics/score.json
     classifier: str | None = "drone_type"  # a classifier variant; None: no type prediction
     split: str | None = None  # None: every sequence of the shards
 

@@ -18,7 +18,7 @@ VOCABULARY = Path("pipeline/evaluation/methods.py")
 # (file, literal) spelled outside the vocabulary on purpose, each with its reason
 ALLOWED_LITERALS = {
     # predict.method's default, a params value like params.yaml's: parsed by MethodName.parse where it is read
-    (Path("pipeline/config.py"), "fusion_nll:smoother"),
+    (Path("pipeline/config.py"), "multi_target:smoother"),
 }
 # colon splits that are not of method names
 ALLOWED_SPLITS = {
