@@ -34,7 +34,7 @@ class BaselineCheck:
 class ReportTables:
     every_method: list[str]  # sanity rows, then baselines, learned methods and the oracle rows, by name
     oracle: list[str]  # the oracle rows (they read the truth): beside the methods in each trajectory table
-    per_flight: list[str]
+    per_flight: list[str]  # sanity and paper rows, the best of each family (a few flights decide a pool), the oracle
     paper: list[str]  # Table 2 and Table 3 of the paper, in form
     ablations: list[str]  # attention form and modalities
     baseline_check: BaselineCheck
@@ -70,7 +70,8 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
         every_method=sorted(m, key=lambda n: (ORDER[m[n].kind], n)),
         oracle=oracle,
         per_flight=list(dict.fromkeys([summary.verdict.best_sanity_position, constant, kalman_filter, kalman_rts,
-                                       _name(main, Form.causal), _name(main, both), *oracle])),
+                                       _name(main, Form.causal), _name(main, both), *(c for _, _, c in families),
+                                       *oracle])),
         paper=paper,
         ablations=[_name(v, form) for v in params.ablations for form in (Form.causal, both)],
         baseline_check=BaselineCheck(constant, beating, best_beating),
