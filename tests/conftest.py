@@ -80,11 +80,15 @@ def clean_dir(tmp_path) -> Path:
     return d
 
 
+HALF_MID360_ROWS = 96 * 104  # half the sensor's rows: enough for Mid-360 drone clusters, and a fast suite
+
+
 def small_world(seed: int = 0, duration_s: float = 8.0):
-    """Demo density and distances (the drone forms Mid-360 clusters), short flights."""
+    """The demo's distances at half the Mid-360's rows (the drone still forms Mid-360 clusters),
+    short flights: for the stages' mechanics; the real density has its own tests (test_synth, test_dvc)."""
     world = _one_flight_per_type(preset_config(Preset.demo, seed=seed, duration_s=duration_s))
     gt = replace(world.gt, start_delay_s=0.8, end_early_s=0.6, gap_s=1.0)
-    return replace(world, lidar=replace(world.lidar, avia_rows=1200), gt=gt)
+    return replace(world, lidar=replace(world.lidar, mid360_rows=HALF_MID360_ROWS, avia_rows=1200), gt=gt)
 
 
 @pytest.fixture(scope="session")

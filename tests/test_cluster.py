@@ -25,6 +25,7 @@ from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
 from pipeline.synth.world import FlightSim, Source
+from tests.conftest import HALF_MID360_ROWS
 
 
 def test_features_are_mean_std_and_extent():
@@ -69,8 +70,10 @@ def _labelled_sequence(sim: FlightSim, bg: BackgroundParams, hp: HdbscanParams, 
 @pytest.fixture(scope="module")
 def labelled():
     world = preset_config(Preset.demo, seed=0, duration_s=25.0)
-    # close hovers, so that enough frames carry a drone cluster to measure rates on
-    world = replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0) for f in world.flights))
+    # close hovers, so that enough frames carry a drone cluster to measure rates on (at half the
+    # Mid-360's rows: the subject is the clustering, not the density)
+    world = replace(world, flights=tuple(replace(f, pattern=Pattern.close_hover, window=0.0) for f in world.flights),
+                    lidar=replace(world.lidar, mid360_rows=HALF_MID360_ROWS))
     bg, hp, tp = BackgroundParams(), HdbscanParams(), TrackletParams()
     # flights 0-2: the training split's mavic2, mavic3 and phantom4; flight 3: the test split's m300
     return {world.flights[i].drone: _labelled_sequence(FlightSim(world, i), bg, hp, tp) for i in range(4)}
@@ -140,7 +143,7 @@ def test_causal_clustering_never_reads_a_later_frame():
     """Frames after t replaced by others: with cluster.causal every output up to frame t is the
     same, bit for bit; the paper's whole-sequence map and whole-block tracklets do change."""
     world = preset_config(Preset.demo, seed=0, duration_s=12.0)
-    sim = FlightSim(world, 3)
+    sim = FlightSim(replace(world, lidar=replace(world.lidar, mid360_rows=HALF_MID360_ROWS)), 3)
     frames = [f.xyz[f.xyz.any(axis=1)] for f in sim.frames("mid360")]
     stamps = np.arange(len(frames), dtype=np.int64) * 100_000_000
     t = 75  # mid-window, mid-block
