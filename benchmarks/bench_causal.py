@@ -8,9 +8,12 @@ sequence, whole-block tracklet probabilities) on the same full-density Mid-360 f
 smoother over the same frames (needs `dvc repro` first for data/shards);
 (c) the learned association live: scoring each test frame's candidates one frame at a time
 (batch 1) and the causal tracker weighted by the scores, against the classical causal tracker
-over the same frames (needs data/models/association).
+over the same frames (needs data/models/association, trained on request);
+(d) the multi-target tracker (`pipeline.tracking.multi_target.track_drone`: the causal pass, the
+global association and the smoother over the chosen detections, an upper bound of the live pass
+alone) against the one-track causal tracker over the same candidates, same run (needs data/shards).
 
-    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards] [--models data/models]
+    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards] [--models data/models] [--parts a,b,d]
 """
 
 from __future__ import annotations
@@ -29,10 +32,11 @@ from benchmarks.bench_cluster import frames_full_density
 from benchmarks.common import OUT, report
 from pipeline.cluster.lstm_filter import ClusterLSTM
 from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
-from pipeline.config import ClusterParams, SmootherParams
+from pipeline.config import ClusterParams, MultiTargetParams, SmootherParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.learning.variant import association_params
-from pipeline.tracking.evidence import candidate_track
+from pipeline.tracking.evidence import candidate_evidence, candidate_track
+from pipeline.tracking.multi_target import track_drone
 from stages.formats.shards import load_split
 
 
@@ -75,6 +79,33 @@ def bench_tracker(shards: Path) -> dict:
             "tracker_over_smoother": round(times[True] / times[False], 2)}
 
 
+def bench_multi_target(shards: Path) -> dict:
+    test, train = load_split(shards, "test"), load_split(shards, "train")
+    prior = truth_mean(train.gt_position_m.numpy(), train.gt_valid.numpy())
+    smoother, multi = SmootherParams(), MultiTargetParams()
+    flights = sequences_of(test)
+    first = next(iter(flights.values()))
+    candidate_track(test, first, prior, smoother, causal=True)  # first calls out of the timing
+    warm = [candidate_evidence(test, int(i), smoother) for i in first]
+    track_drone(test.stamp_ns[first], warm, prior, multi, smoother)
+    start = time.perf_counter()
+    for idx in flights.values():
+        candidate_track(test, idx, prior, smoother, causal=True)
+    one_track = (time.perf_counter() - start) / len(test) * 1e3
+    start = time.perf_counter()
+    candidates = {name: [candidate_evidence(test, int(i), smoother) for i in idx] for name, idx in flights.items()}
+    building = (time.perf_counter() - start) / len(test) * 1e3
+    start = time.perf_counter()
+    for name, idx in flights.items():
+        track_drone(test.stamp_ns[idx], candidates[name], prior, multi, smoother)
+    multi_ms = (time.perf_counter() - start) / len(test) * 1e3
+    # both with building the frame's candidates (`candidate_evidence`), as a live system would
+    return {"frames": len(test), "candidates_ms_per_frame": round(building, 3),
+            "one_track_causal_tracker_ms_per_frame": round(one_track, 3),
+            "multi_target_causal_and_offline_ms_per_frame": round(building + multi_ms, 3),
+            "multi_over_one_track": round((building + multi_ms) / one_track, 2)}
+
+
 def bench_association(shards: Path, models: Path) -> dict:
     from pipeline.learning.association import drone_probability, variance_scale
     from stages.formats.models import load_model
@@ -106,7 +137,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--shards", type=Path, default=Path("data/shards"))
     parser.add_argument("--models", type=Path, default=Path("data/models"))
-    parser.add_argument("--parts", default="a,b,c")
+    parser.add_argument("--parts", default="a,b,d")
     args = parser.parse_args()
     torch.set_num_threads(1)
     parts = args.parts.split(",")
@@ -117,6 +148,8 @@ def main() -> None:
         results["tracker_one_core"] = bench_tracker(args.shards)
     if "c" in parts:
         results["association_one_core"] = bench_association(args.shards, args.models)
+    if "d" in parts:
+        results["multi_target_one_core"] = bench_multi_target(args.shards)
     report(results, OUT / "bench_causal.json")
 
 
