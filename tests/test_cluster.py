@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
+from pipeline.cluster.background import (
+    _static_of,
+    _window_keys,
+    causal_static_voxels,
+    foreground_mask,
+    static_voxels,
+)
 from pipeline.cluster.clusters import cluster_features, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, drone_probability, train_filter
 from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
@@ -166,3 +172,32 @@ def test_the_causal_background_is_learned_from_past_windows_only():
     kept = [foreground_mask(f, m, params).sum() for f, m in zip(frames, maps, strict=True)]
     assert kept[:30] == [50] * 30 and kept[30:] == [0] * 70  # the wall is clutter until the map has it
     np.testing.assert_array_equal(maps[-1], static_voxels(frames[:90], params))  # the windows before the last
+
+
+def causal_static_voxels_recomputed(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
+    """The causal map as first built (the reference; benchmarks/quadratic_causal.py times the same):
+    each window's map rebuilt from the keys of every window before it."""
+    per_window = _window_keys(frames, params)
+    maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
+            for w in range(len(per_window))]
+    return [maps[f // params.window_frames] for f in range(len(frames))]
+
+
+def test_the_running_window_counts_give_the_recomputed_causal_maps():
+    """The incremental map (counts merged once per finished window) equals, frame by frame, the map
+    rebuilt from every past window: a wall, a drone that hovers then leaves, a walker, noise."""
+    rng = np.random.default_rng(3)
+    wall = np.array([[10.0 + 0.2 * i, 0.0, 1.0] for i in range(50)])
+    frames = []
+    for f in range(130):
+        drone = np.array([[5.0, 5.0, 3.0]]) if f < 70 else np.array([[5.0 + 0.3 * (f - 70), 5.0, 3.0]])
+        walker = np.array([[-8.0 + 0.1 * f, 2.0, 0.0]])
+        noise = rng.uniform(-30, 30, (20, 3))
+        frames.append(np.concatenate([wall + rng.normal(0, 0.05, wall.shape), drone, walker, noise]))
+    for params in (BackgroundParams(window_frames=10, static_min_windows=3),
+                   BackgroundParams(window_frames=7, static_min_windows=1, static_min_fraction=0.3, compact_m=0.0)):
+        incremental, recomputed = causal_static_voxels(frames, params), causal_static_voxels_recomputed(frames, params)
+        assert len(incremental) == len(recomputed) == len(frames)
+        assert any(len(m) for m in incremental)
+        for a, b in zip(incremental, recomputed, strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)

@@ -47,7 +47,13 @@ def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.nda
     if not per_window:
         return np.empty(0, np.int64)
     keys, counts = np.unique(np.concatenate(per_window), return_counts=True)
-    needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * len(per_window))))
+    return _static_of_counts(keys, counts, len(per_window), params)
+
+
+def _static_of_counts(keys: np.ndarray, counts: np.ndarray, windows: int, params: BackgroundParams) -> np.ndarray:
+    """Sorted keys of the voxels static given each voxel's window count over `windows` windows,
+    dilated by one voxel in every direction."""
+    needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * windows)))
     static = keys[counts >= needed]
     if not len(static):
         return static
@@ -58,6 +64,36 @@ def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.nda
     return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
 
 
+class WindowCounts:
+    """Running per-voxel window counts, as a live system keeps them: each finished window's unique
+    keys are merged in once (`add`), so the map after window w costs one merge, not a pass over
+    windows 0..w."""
+
+    def __init__(self) -> None:
+        self.keys = np.empty(0, np.int64)  # sorted, unique
+        self.counts = np.empty(0, np.int64)  # windows in which each key had a point
+        self.windows = 0
+
+    def add(self, window_keys: np.ndarray) -> None:
+        """Count one finished window; `window_keys` sorted and unique (as `np.unique` gives them)."""
+        pos = np.searchsorted(self.keys, window_keys)
+        seen = pos < len(self.keys)
+        seen[seen] = self.keys[pos[seen]] == window_keys[seen]
+        self.counts[pos[seen]] += 1
+        fresh = window_keys[~seen]
+        if len(fresh):
+            at = pos[~seen]
+            self.keys = np.insert(self.keys, at, fresh)
+            self.counts = np.insert(self.counts, at, 1)
+        self.windows += 1
+
+    def static(self, params: BackgroundParams) -> np.ndarray:
+        """Sorted keys of the voxels static over the windows counted so far, dilated by one voxel."""
+        if not self.windows:
+            return np.empty(0, np.int64)
+        return _static_of_counts(self.keys, self.counts, self.windows, params)
+
+
 def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
     """Sorted keys of the sequence's static voxels (every window of it), dilated by one voxel."""
     return _static_of(_window_keys(frames, params), params) if frames else np.empty(0, np.int64)
@@ -66,10 +102,13 @@ def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndar
 def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
     """Per frame: the static voxels of the windows finished before the frame's own window (the
     past only, as a live system has it). The first `static_min_windows` windows have none: the
-    background is learned while the recording runs, so early frames keep their clutter."""
-    per_window = _window_keys(frames, params)
-    maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
-            for w in range(len(per_window))]
+    background is learned while the recording runs, so early frames keep their clutter. The
+    window counts are kept running (`WindowCounts`): one merge and one map per finished window."""
+    counts = WindowCounts()
+    maps = []
+    for w, keys in enumerate(_window_keys(frames, params)):
+        maps.append(counts.static(params) if w >= params.static_min_windows else np.empty(0, np.int64))
+        counts.add(keys)
     return [maps[f // params.window_frames] for f in range(len(frames))]
 
 
