@@ -7,4 +7,5 @@ bash scripts/setup.sh
 export PATH="$PWD/.venv/bin:$PATH" DVC_NO_ANALYTICS=1
 ruff check pipeline stages tests benchmarks
 mypy
-pytest "$@"
+# two workers, a test file each at a time (a module's fixtures are built once): `-n 0` runs serially
+pytest -n 2 --dist loadfile "$@"

@@ -38,6 +38,12 @@ def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     return {**{k: v for k, v in os.environ.items() if k not in PORTABLE_KERNELS}, **(extra or {})}
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow tests first (stable otherwise): under pytest-xdist (scripts/test.sh) one worker
+    starts the long dvc runs while the others take the rest, instead of meeting them last."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),
                                   reason="Debian python3-rosbag not installed (scripts/setup.sh installs it)")
 

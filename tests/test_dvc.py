@@ -83,19 +83,11 @@ def test_second_clone_pulls_and_needs_no_work(first_clone, tmp_path):
     assert {"cluster", "score"} <= ran and any(r.startswith("train@") for r in ran)
 
 
-def test_independent_runs_record_identical_hashes(first_clone, tmp_path):
-    third = tmp_path / "third"
-    _run(["git", "clone", "-q", str(first_clone), str(third)], tmp_path)
-    _run(["dvc", "repro", "--force", "cluster"], third)  # rebuilds synth, extract, cluster from scratch
-    first, again = _lock_outs(first_clone), _lock_outs(third)
-    for stage in ("synth", "extract", "cluster"):
-        assert first[stage] == again[stage], stage
-
-
-def test_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
-    """Every stage, synth to score, rerun with numpy's SIMD above x86-64-v2 and glibc's AVX / FMA
-    libm hidden (torch, MKL, oneDNN and OpenBLAS run their portable kernels in both runs:
-    stages/kernels.py): a result that depends on the CPU's features differs here."""
+def test_an_independent_run_on_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
+    """Every stage, synth to score, rerun from scratch in another clone with numpy's SIMD above
+    x86-64-v2 and glibc's AVX / FMA libm hidden (torch, MKL, oneDNN and OpenBLAS run their portable
+    kernels in both runs: stages/kernels.py): a result that depends on the run (time, order, paths)
+    or on the CPU's features differs here."""
     other = tmp_path / "other_cpu"
     _run(["git", "clone", "-q", str(first_clone), str(other)], tmp_path)
     _run(["dvc", "repro", "--force"], other, RESTRICTED_ISA)
