@@ -16,9 +16,16 @@ from pipeline.cluster.background import (
     static_voxels,
 )
 from pipeline.cluster.clusters import cluster_features, cluster_frame
-from pipeline.cluster.lstm_filter import ClusterLSTM, drone_probability, train_filter
-from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
-from pipeline.cluster.tracklets import build_tracklets, tracklet_features
+from pipeline.cluster.lstm_filter import ClusterLSTM, PrefixProbabilities, drone_probability, train_filter
+from pipeline.cluster.sequence import (
+    SequenceTracklets,
+    _tracklet_probabilities,
+    apply_cluster_filter,
+    foreground_clusters,
+    label_tracklets,
+    static_background,
+)
+from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_features
 from pipeline.config import (
     BackgroundParams,
     ClusterFilterParams,
@@ -201,3 +208,54 @@ def test_the_running_window_counts_give_the_recomputed_causal_maps():
         assert any(len(m) for m in incremental)
         for a, b in zip(incremental, recomputed, strict=True):
             assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+def _tracklet_sequence(seed: int) -> SequenceTracklets:
+    """Random 9-D features on 40 frames, tracklets of 1 to 15 frames starting anywhere, gaps in some."""
+    rng = np.random.default_rng(seed)
+    tracklets, per_frame = [], [0] * 40
+    for _ in range(25):
+        start = int(rng.integers(0, 38))
+        frames = sorted({start, *rng.integers(start, min(start + 20, 40), int(rng.integers(0, 15))).tolist()})
+        tracklets.append(Tracklet(0, frames, [0] * len(frames)))
+        for f in frames:
+            tracklets[-1].clusters[frames.index(f)] = per_frame[f]
+            per_frame[f] += 1
+    features = [rng.normal(0, 2, (n, 9)).astype(np.float32) for n in per_frame]
+    return SequenceTracklets("s", None, features, [np.zeros((n, 3)) for n in per_frame], tracklets,
+                             np.full(len(tracklets), -1), None)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_the_stepped_lstm_gives_every_prefix_probability(layers):
+    """Each tracklet's LSTM state stepped once per frame gives, at every frame, the probability
+    of the prefix ending there as the whole prefix rerun from its first frame does (1e-5)."""
+    torch.manual_seed(layers)
+    model = ClusterLSTM(16, layers)
+    model.feature_mean.copy_(torch.linspace(-1, 1, 9))
+    model.feature_std.copy_(torch.linspace(0.5, 2, 9))
+    seq = _tracklet_sequence(layers)
+    stepped = _tracklet_probabilities(model, seq, causal=True)
+    for t, feats in enumerate(seq.tracklet_features()):
+        rerun = drone_probability(model, [feats[: k + 1] for k in range(len(feats))])
+        assert np.abs(stepped[t] - rerun).max() < 1e-5
+    assert np.ptp(np.concatenate(stepped)) > 0.01  # the probabilities do differ between prefixes
+
+
+def test_a_stepped_probability_never_depends_on_a_later_frame():
+    """The same tracklets with every feature after frame 20 replaced: the probabilities of the
+    frames up to 20 are the same, bit for bit, and the state of a finished tracklet is dropped."""
+    torch.manual_seed(0)
+    model = ClusterLSTM(8, 1)
+    seq = _tracklet_sequence(5)
+    rng = np.random.default_rng(9)
+    later = [f if k <= 20 else rng.normal(0, 5, f.shape).astype(np.float32) for k, f in enumerate(seq.features)]
+    a = _tracklet_probabilities(model, seq, causal=True)
+    b = _tracklet_probabilities(model, replace(seq, features=later), causal=True)
+    for t, tracklet in enumerate(seq.tracklets):
+        early = np.array(tracklet.frames) <= 20
+        assert np.array_equal(a[t][early], b[t][early])
+        assert tracklet.frames[-1] <= 20 or not np.array_equal(a[t], b[t])
+    prefixes = PrefixProbabilities(model)
+    prefixes.step([0, 1], np.zeros((2, 9), np.float32), [False, True])
+    assert list(prefixes.state) == [0]

@@ -34,6 +34,14 @@ class ClusterLSTM(nn.Module):
         _, (h, _) = self.lstm(packed)
         return self.head(h[-1])
 
+    def step(self, features: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+             ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """One frame of B tracklets: features (B, 9), state (h, c) each (layers, B, hidden), zeros
+        for a tracklet's first frame -> logits (B, 2) of the prefix ending here, the next state."""
+        x = ((features - self.feature_mean) / self.feature_std)[:, None, :]  # (B, 1, 9)
+        _, (h, c) = self.lstm(x, state)
+        return self.head(h[-1]), (h, c)
+
 
 def pad_sequences(sequences: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     lengths = torch.tensor([len(s) for s in sequences], dtype=torch.int64)
@@ -78,6 +86,34 @@ def drone_probability(model: ClusterLSTM, sequences: list[np.ndarray], batch: in
         x, lengths = pad_sequences(sequences[start : start + batch])
         out.append(torch.softmax(model(x, lengths), dim=1)[:, 1].numpy())
     return np.concatenate(out).astype(np.float32)
+
+
+class PrefixProbabilities:
+    """The drone probability of each open tracklet's prefix, stepped once per frame: each
+    tracklet's LSTM state (h, c) is kept between its frames, so a frame costs one LSTM step per
+    tracklet seen in it, not a rerun of every prefix from its first frame."""
+
+    def __init__(self, model: ClusterLSTM) -> None:
+        self.model = model
+        self.layers, self.hidden = model.lstm.num_layers, model.lstm.hidden_size
+        self.state: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # tracklet -> (h, c), (layers, hidden)
+
+    @torch.no_grad()
+    def step(self, tracklets: list[int], features: np.ndarray, last: list[bool]) -> np.ndarray:
+        """One frame: the tracklets seen in it (each once), their (B, 9) features, and whether
+        this is each one's last frame (its state is then dropped) -> (B,) probabilities."""
+        if not tracklets:
+            return np.zeros(0, np.float32)
+        zero = torch.zeros(self.layers, self.hidden)
+        h0 = torch.stack([self.state.get(t, (zero, zero))[0] for t in tracklets], dim=1)
+        c0 = torch.stack([self.state.get(t, (zero, zero))[1] for t in tracklets], dim=1)
+        logits, (h, c) = self.model.step(torch.from_numpy(np.asarray(features, np.float32)), (h0, c0))
+        for i, (t, done) in enumerate(zip(tracklets, last, strict=True)):
+            if done:
+                self.state.pop(t, None)
+            else:
+                self.state[t] = (h[:, i], c[:, i])
+        return torch.softmax(logits, dim=1)[:, 1].numpy().astype(np.float32)
 
 
 def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> FilterMetrics:

@@ -18,7 +18,13 @@ import numpy as np
 
 from pipeline.cluster.background import causal_static_voxels, foreground_mask, static_voxels
 from pipeline.cluster.clusters import FrameClusters, cluster_frame
-from pipeline.cluster.lstm_filter import ClusterLSTM, classification_metrics, drone_probability, train_filter
+from pipeline.cluster.lstm_filter import (
+    ClusterLSTM,
+    PrefixProbabilities,
+    classification_metrics,
+    drone_probability,
+    train_filter,
+)
 from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_features, tracklet_label
 from pipeline.config import ClusterParams
 from pipeline.dataset import ModelInputs
@@ -152,8 +158,9 @@ def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracklets],
 def _tracklet_probabilities(model: ClusterLSTM, seq: SequenceTracklets, causal: bool) -> list[np.ndarray]:
     """Per tracklet, the drone probability at each of its frames: the whole tracklet's at every frame,
     or (causal) the probability of its prefix ending there. Causal prefixes are scored one frame
-    at a time, as a live system would: a batch holds only the prefixes ending at that frame, so
-    no later frame can change one of them, not even in the last bit (batch sizes do)."""
+    at a time, as a live system would: each tracklet seen in the frame steps its LSTM state once
+    (`PrefixProbabilities`), in a batch of only that frame's tracklets, so no later frame can
+    change one of them, not even in the last bit (batch sizes do)."""
     features = seq.tracklet_features()
     if not causal:
         return [np.full(len(f), p, np.float32) for f, p in zip(features, drone_probability(model, features),
@@ -163,9 +170,12 @@ def _tracklet_probabilities(model: ClusterLSTM, seq: SequenceTracklets, causal: 
     for t, tracklet in enumerate(seq.tracklets):
         for k, f in enumerate(tracklet.frames):
             ending.setdefault(f, []).append((t, k))
+    prefixes = PrefixProbabilities(model)
     for f in sorted(ending):
-        prob = drone_probability(model, [features[t][: k + 1] for t, k in ending[f]])
-        for (t, k), p in zip(ending[f], prob, strict=True):
+        seen = ending[f]
+        prob = prefixes.step([t for t, _ in seen], np.stack([features[t][k] for t, k in seen]),
+                             [k == len(features[t]) - 1 for t, k in seen])
+        for (t, k), p in zip(seen, prob, strict=True):
             out[t][k] = p
     return out
 
