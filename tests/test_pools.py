@@ -13,8 +13,9 @@ import yaml
 from pipeline.config import BootstrapParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import ConfigError
-from pipeline.evaluation.methods import Estimator, Form, Method, MethodName, VelocitySource
+from pipeline.evaluation.methods import Estimator, Form, Method, MethodName, VariantName, VelocitySource
 from pipeline.evaluation.scoring import score
+from pipeline.evaluation.tables import paper_tables
 from pipeline.records import MethodKind
 from pipeline.schema import MAX_CLUSTERS
 from pipeline.synth.config import Pattern, demo_flights
@@ -83,3 +84,26 @@ def test_params_yaml_pools_the_demos_rooftop_m300_test_flights_as_the_papers_con
     rooftop_m300 = [f.name for f in demo_flights() if f.split == "test" and f.drone == "m300"
                     and f.pattern == Pattern.rooftop]
     assert sorted(chosen) == sorted(rooftop_m300) and len(chosen) == 5
+
+
+def test_the_papers_orderings_are_read_in_the_whole_pool_and_in_each_pool():
+    """The fusion 0.5 m off on the rooftop flights and 3 m on the carpark one, the Kalman 1 m off
+    everywhere: on the rooftop pool the paper's ordering (fusion below Kalman) holds by interval; in
+    the whole pool the fusion reads 1.78 m, above the Kalman's 1 m, its interval reaching below."""
+    batch = three_flights()
+    rooftop = batch.sequence != CARPARK
+    kalman = MethodName(Estimator.kalman, Form.tracker)
+    fused = MethodName(VariantName("fusion_paper"), Form.outlier_fix_and_smoothing)
+    methods = [_method(MethodName(Estimator.constant), MethodKind.sanity, np.full(len(batch), 4.0)),
+               _method(kalman, MethodKind.baseline, np.ones(len(batch))),
+               _method(fused, MethodKind.learned, np.where(rooftop, 0.5, 3.0))]
+    params = ScoreParams(bootstrap=BootstrapParams(replicates=200), pools={"rooftop": ROOFTOP})
+    scores = score(batch, methods, sequences_of(batch), params)
+    table2, table3 = paper_tables(scores.methods, scores.pools, "fusion_paper", "fusion_rmse")
+    assert [row.method for row in table2.rows] == [str(kalman), str(fused)]
+    assert [row.paper_position_m for row in table2.rows] == [2.79, 1.67]
+    readings = {c.pool: (c.lower, c.higher, c.reading) for c in table2.claims}
+    assert readings == {"whole pool": (str(fused), str(kalman), "reversed"),
+                        "rooftop": (str(fused), str(kalman), "by_interval")}
+    assert round(next(c.lower_m for c in table2.claims if c.pool == "whole pool"), 2) == 1.78
+    assert table3.rows == [r for r in table3.rows if r.method == str(fused)] and table3.claims == []

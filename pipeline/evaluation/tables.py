@@ -3,12 +3,13 @@ renders them; the choice of rows, and the comparisons its sentences state, are m
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from pipeline.config import ScoreParams
 from pipeline.evaluation.methods import Estimator, Form, MethodName, VariantName
 from pipeline.evaluation.scoring import beats, best
-from pipeline.records import Causality, MethodKind, ScoreSummary
+from pipeline.records import Causality, MethodKind, PoolScores, ScoreSummary, TrajectoryFigures
 
 ORDER = {MethodKind.sanity: 0, MethodKind.baseline: 1, MethodKind.learned: 2, MethodKind.oracle: 3}
 # the report's "best of" lines: each causal family, classical then learned
@@ -18,6 +19,40 @@ FAMILIES = ((Causality.yes, "causal end to end"), (Causality.estimator, "causal 
 # paper's-conditions pool (`score.pools`)
 PAPER_KALMAN_RMSE_M = 2.79  # the LiDAR-only Kalman filter
 PAPER_FUSION_POST_RMSE_M = 1.67  # the fusion network with outlier fix and smoothing
+
+
+@dataclass(frozen=True)
+class PaperRow:
+    """One row of the paper's Table 2 or 3: its label, its figures, the method that stands for it here."""
+
+    label: str
+    method: str
+    paper_position_m: float
+    paper_velocity_mps: float
+
+
+@dataclass(frozen=True)
+class PaperClaim:
+    """An ordering the paper's table shows, `lower` below `higher` on position RMSE, as it reads
+    here in one pool: `by_interval` (the whole interval below), `nominal` (the figure below, the
+    intervals overlap), `reversed` (the figure above, intervals overlap), `reversed_by_interval`."""
+
+    lower: str
+    higher: str
+    pool: str  # "whole pool" or a pool of params score.pools
+    reading: str
+    lower_m: float
+    higher_m: float
+
+
+@dataclass(frozen=True)
+class PaperTable:
+    title: str
+    rows: list[PaperRow]
+    claims: list[PaperClaim]
+    # the paper's post-processing rows by position RMSE, lowest first, beside the same rows here per pool
+    paper_order: list[str] | None = None
+    order_here: dict[str, list[str]] | None = None
 
 
 @dataclass(frozen=True)
@@ -43,6 +78,7 @@ class ReportTables:
     training_seeds: list[str]  # a variant and its reruns with other seeds (`<variant>_seed<k>`), form by form
     pooled: list[str]  # the rows of each pool's table (`score.pools`): the paper's, the best, the oracle
     paper_rmse_m: dict[str, float]  # the paper's own figure of the methods that stand for its rows
+    paper_form: list[PaperTable]  # Tables 2 and 3 in the paper's form, whole pool and each pool, orderings checked
 
 
 def _name(estimator: Estimator | str, form: Form | None = None) -> str:
@@ -81,7 +117,52 @@ def report_tables(summary: ScoreSummary, params: ScoreParams) -> ReportTables:
         training_seeds=_seed_rows(m),
         pooled=list(dict.fromkeys([summary.verdict.best_sanity_position, *paper, *(c for _, _, c in families),
                                    *oracle])),
-        paper_rmse_m={kalman_filter: PAPER_KALMAN_RMSE_M, _name(main, both): PAPER_FUSION_POST_RMSE_M})
+        paper_rmse_m={kalman_filter: PAPER_KALMAN_RMSE_M, _name(main, both): PAPER_FUSION_POST_RMSE_M},
+        paper_form=paper_tables(summary.methods, summary.pools, summary.main, params.loss_ablation))
+
+
+def _reading(lower: TrajectoryFigures, higher: TrajectoryFigures) -> str:
+    if beats(lower, higher):
+        return "by_interval"
+    if beats(higher, lower):
+        return "reversed_by_interval"
+    return "nominal" if lower.position_rmse_m < higher.position_rmse_m else "reversed"
+
+
+def paper_tables(methods: Mapping[str, TrajectoryFigures], pools: Mapping[str, PoolScores], main: str,
+                 loss_ablation: str) -> list[PaperTable]:
+    """The paper's Table 2 (its LiDAR-only Kalman baseline against its fusion with outlier fix and
+    smoothing) and Table 3 (RMSE loss against Smooth L1, then the post-processing), each row beside
+    the method that stands for it, and each ordering the paper reports checked in the whole pool and
+    in every pool of params score.pools. Rows whose method was not scored are left out."""
+    both = Form.outlier_fix_and_smoothing
+    figures_by_pool: dict[str, Mapping[str, TrajectoryFigures]] = {"whole pool": methods}
+    figures_by_pool |= {name: scored.methods for name, scored in pools.items()}
+    kalman, fused = _name(Estimator.kalman, Form.tracker), _name(main, both)
+    table2 = [PaperRow("baseline (LiDAR-only Kalman)", kalman, PAPER_KALMAN_RMSE_M, 1.73),
+              PaperRow("multi-modal bidirectional attention (outlier fix + smoothing)", fused,
+                       PAPER_FUSION_POST_RMSE_M, 1.38)]
+    post = {Form.none: ("Smooth L1 loss (no post-processing)", 1.78, 5.26),
+            Form.smoothing: ("smoothing (window 5)", 1.75, 1.59),
+            Form.outlier_fix: ("outlier fix (threshold 2 m)", 1.61, 3.13),
+            both: ("outlier fix + smoothing", 1.67, 1.38)}
+    table3 = [PaperRow("RMSE loss (no post-processing)", _name(loss_ablation, Form.none), 3.20, 7.36),
+              *(PaperRow(label, _name(main, form), position, velocity) for form, (label, position, velocity)
+                in post.items())]
+
+    def claims(pairs: list[tuple[str, str]]) -> list[PaperClaim]:
+        return [PaperClaim(lo, hi, pool, _reading(figures[lo], figures[hi]), figures[lo].position_rmse_m,
+                           figures[hi].position_rmse_m)
+                for lo, hi in pairs for pool, figures in figures_by_pool.items() if lo in figures and hi in figures]
+
+    post_rows = [r for r in table3[1:] if r.method in methods]
+    paper_order = [r.method for r in sorted(post_rows, key=lambda r: r.paper_position_m)]
+    order_here = {pool: sorted((r.method for r in post_rows if r.method in figures),
+                               key=lambda n: figures[n].position_rmse_m) for pool, figures in figures_by_pool.items()}
+    return [PaperTable("Table 2: the baseline against the fusion", [r for r in table2 if r.method in methods],
+                       claims([(fused, kalman)])),
+            PaperTable("Table 3: the loss, then the post-processing", [r for r in table3 if r.method in methods],
+                       claims([(_name(main, Form.none), table3[0].method)]), paper_order, order_here)]
 
 
 def plotted_methods(summary: ScoreSummary) -> list[str]:

@@ -167,6 +167,44 @@ def _pools(summary: ScoreSummary, tables: ReportTables) -> list[str]:
     return lines
 
 
+_READINGS = {"by_interval": "holds, by interval", "nominal": "holds nominally only (the intervals overlap)",
+             "reversed": "does not hold (reversed nominally; the intervals overlap)",
+             "reversed_by_interval": "does not hold: reversed by interval"}
+
+
+def _paper_form(summary: ScoreSummary, tables: ReportTables) -> list[str]:
+    """Tables 2 and 3 as the paper prints them, its figures beside ours in the whole pool and in each
+    pool, then a sentence per ordering the paper reports: whether it holds here."""
+    pools = list(summary.pools)
+    lines = []
+    for table in tables.paper_form:
+        lines += ["", f"### {table.title}", "",
+                  "| the paper's row | method here | the paper: position m; velocity m/s | whole pool: position m "
+                  "[95 % CI]; velocity m/s | " + " | ".join(f"`{p}`: position m [95 % CI]" for p in pools) + " |",
+                  "|---|---|---|---|" + "---|" * len(pools)]
+        for row in table.rows:
+            r = summary.methods[row.method]
+            cells = [_pos(summary.pools[p].methods[row.method]) if row.method in summary.pools[p].methods else "-"
+                     for p in pools]
+            lines.append(f"| {row.label} | `{row.method}` | {row.paper_position_m:.2f}; {row.paper_velocity_mps:.2f} "
+                         f"| {_pos(r)}; {r.velocity_rmse_mps:.2f} | " + " | ".join(cells) + " |")
+        lines.append("")
+        by_pair: dict[tuple[str, str], list[str]] = {}
+        for c in table.claims:
+            by_pair.setdefault((c.lower, c.higher), []).append(
+                f"{c.pool}: {_READINGS[c.reading]} ({c.lower_m:.2f} vs {c.higher_m:.2f} m)")
+        paper_m = {row.method: row.paper_position_m for row in table.rows}
+        for (lower, higher), readings in by_pair.items():
+            lines.append(f"- The paper's `{lower}` below `{higher}` ({paper_m[lower]:.2f} vs {paper_m[higher]:.2f} m): "
+                         + "; ".join(readings) + ".")
+        if table.paper_order and table.order_here:
+            order = ", ".join(f"`{m}`" for m in table.paper_order)
+            here = "; ".join(f"{pool}: " + ("the same" if o == table.paper_order else ", ".join(f"`{m}`" for m in o))
+                             for pool, o in table.order_here.items())
+            lines.append(f"- The paper's post-processing rows by position RMSE, lowest first: {order}. Here, {here}.")
+    return lines
+
+
 def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
     """metrics/score.md of `summary`; which rows each table holds is `tables`' choice."""
     cov = summary.coverage
@@ -214,7 +252,7 @@ def render_score_markdown(summary: ScoreSummary, tables: ReportTables) -> str:
               *_table(summary, tables.paper), "",
               "Cross-attention (paper form: one key, softmax = 1; token form over the other modality's points) and "
               "modalities (each network sees only its own points, anchor included):", "",
-              *_table(summary, tables.ablations), *_pools(summary, tables)]
+              *_table(summary, tables.ablations), *_paper_form(summary, tables), *_pools(summary, tables)]
     if tables.training_seeds:
         lines += ["", "## Training seeds", "", "The same variant trained with another seed (`<variant>_seed<k>`): "
                   "how much training alone moves a figure.", "", *_table(summary, tables.training_seeds)]
