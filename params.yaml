@@ -79,6 +79,10 @@ train:
                         2023-08-24-12-20-44_m300, '2023-08-25-09-*', '2023-08-25-1[0-2]-*']
         test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
                        2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
+    # a learned correction of the LiDAR candidates (kept clusters, Avia median) toward the prism, applied before the
+    # multi-target tracker (depth_correction:smoother / :tracker against multi_target:*); seconds on one core
+    depth_correction: {epochs: 200, batch_size: 256, learning_rate: 0.003, threads: 1,
+                       depth_correction: {hidden_size: 8}}
   # Trained only when asked for (`mmaud-pipe train data/shards data/models/<name> --variant <name>`;
   # `score` then scores every model it finds in data/models): beyond the paper's rows, and none beat
   # its own anchor or baseline, on the half-density world (2360fe1) nor on the real-density one

@@ -409,10 +409,22 @@ class AssociationParams:
 
 
 @dataclass(frozen=True)
+class DepthCorrectionParams:
+    """The learned depth / bias correction of the LiDAR candidates (`pipeline.learning.depth_correction`):
+    an offset per kept cluster and Avia median that the multi-target tracker's candidates take."""
+
+    within_m: float = 1.0  # a training candidate this close to the truth (the prism) holds the drone
+    geometry_radius_m: float = 1.0  # the frame's points of the candidate's sensor this close to it are its shape
+    hidden_size: int = 8  # of 8 / 16 / 32, the lowest validation median (the val flights hold 65 such candidates)
+    max_offset_m: float = 1.0  # no correction is longer (the targets' own bound; clutter is extrapolation)
+
+
+@dataclass(frozen=True)
 class Variant:
     """One trained model: its name (a key of `train.variants`), shape and training values;
     `temporal` set: a sequence model whose per-frame encoders take their shape from `model`;
-    `classifier` set: the drone-type classifier; `association` set: the learned association."""
+    `classifier` set: the drone-type classifier; `association` set: the learned association;
+    `depth_correction` set: the learned correction of the LiDAR candidates."""
 
     name: str
     model: FusionConfig = field(default_factory=FusionConfig)
@@ -420,6 +432,7 @@ class Variant:
     temporal: TemporalConfig | None = None
     classifier: ClassifierParams | None = None
     association: AssociationParams | None = None
+    depth_correction: DepthCorrectionParams | None = None
 
 
 def train_variant(section_values: dict[str, Any], name: str) -> Variant:
@@ -440,7 +453,7 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
         raise ConfigError(f"params train.variants: no variant {name!r} (variants and on_request: "
                           f"{', '.join(sorted(variants))})")
     model_keys, train_keys = mapping.field_names(FusionConfig), mapping.field_names(TrainParams)
-    known = (*model_keys, *train_keys, "temporal", "classifier", "association")
+    known = (*model_keys, *train_keys, "temporal", "classifier", "association", "depth_correction")
     merged: dict[str, tuple[Any, str]] = {}
     for where, given in (("params train", values), (f"params train.variants.{name}", variants[name] or {})):
         if not isinstance(given, dict):
@@ -455,7 +468,7 @@ def train_variant(section_values: dict[str, Any], name: str) -> Variant:
                                **{k: v for k, (v, _) in merged.items() if k in train_keys})
     nested: dict[str, Any] = {}
     for key, cls in (("temporal", TemporalConfig), ("classifier", ClassifierParams),
-                     ("association", AssociationParams)):
+                     ("association", AssociationParams), ("depth_correction", DepthCorrectionParams)):
         if key in merged:
             value, where = merged[key]
             nested[key] = mapping.build(cls, value, where, ConfigError)

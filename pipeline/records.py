@@ -425,6 +425,7 @@ class ModelRecord(Record):
     temporal: dict[str, Any] | None = None  # a sequence model's config (TemporalConfig)
     classifier: dict[str, Any] | None = None  # the drone-type classifier's config (ClassifierParams)
     association: dict[str, Any] | None = None  # the learned association's config (AssociationParams)
+    depth_correction: dict[str, Any] | None = None  # the LiDAR candidates' correction (DepthCorrectionParams)
     class_ids: dict[str, int] | None = None  # classifier: drone type -> the class id the recordings use
     calibration: ClassifierCalibration | None = None  # classifier: its held-out calibration
     prior_m: list[float] | None = None  # the training flights' mean position (a temporal model starts there)

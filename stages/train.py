@@ -15,6 +15,7 @@ from pipeline.errors import ConfigError
 from pipeline.learning import distributed
 from pipeline.learning.association import choose_min_probability, train_association
 from pipeline.learning.classify import TypeClassifier, train_classifier, training_set
+from pipeline.learning.depth_correction import train_depth_correction
 from pipeline.learning.distributed import ProcessRank
 from pipeline.learning.temporal import train_temporal
 from pipeline.learning.train import TrainingRun, train
@@ -56,9 +57,10 @@ def run(variant: Variant, shards_dir: Path, model_dir: Path, *, quiet: bool = Fa
         raise ConfigError(f"--nproc {nproc} under torchrun (already {process.size} processes): use one or the other")
     processes = max(nproc, process.size)
     if processes > 1 and (variant.temporal is not None or variant.classifier is not None
-                          or variant.association is not None):
+                          or variant.association is not None or variant.depth_correction is not None):
         kind = ("a temporal model" if variant.temporal is not None else "the drone-type classifier"
-                if variant.classifier is not None else "the learned association")
+                if variant.classifier is not None else "the learned association"
+                if variant.association is not None else "the depth correction")
         raise ConfigError(f"params train.variants.{variant.name}: trains {kind}, and only the per-frame fusion "
                           f"network trains in several processes; train it in one (without --nproc or torchrun)")
     # the lock's holder: this process when it spawns the ranks, else rank 0 (torchrun's ranks are peers)
@@ -98,6 +100,9 @@ def _run(variant: Variant, shards_dir: Path, model_dir: Path, quiet: bool, *, pr
                 chosen, _ = choose_min_probability(trained.model, validation, variant.association, prior,
                                                    SmootherParams())
                 variant = replace(variant, association=replace(variant.association, min_probability=chosen))
+        elif variant.depth_correction is not None:
+            trained = train_depth_correction(batch, validation, variant.depth_correction, variant.train,
+                                             on_epoch=on_epoch)
         elif variant.temporal is not None:
             trained = train_temporal(batch, validation, variant.model, variant.temporal, variant.train, prior,
                                      on_epoch=on_epoch)

@@ -10,13 +10,20 @@ import numpy as np
 from pipeline.config import Modalities, ScoreParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import ConfigError, FormatError
-from pipeline.evaluation.classical import classical_methods, per_frame_forms, smoother_forms, smoother_methods
+from pipeline.evaluation.classical import (
+    classical_methods,
+    multi_target_methods,
+    per_frame_forms,
+    smoother_forms,
+    smoother_methods,
+)
 from pipeline.evaluation.methods import ANCHORS, Form, Method, MethodName, PerFrame, VariantName, VelocitySource
 from pipeline.learning.association import CandidateScorer, drone_probability, variance_scale
+from pipeline.learning.depth_correction import DepthCorrector, lidar_offsets
 from pipeline.learning.model import FusionNet, has_evidence
 from pipeline.learning.temporal import TemporalNet, flight_inputs, predict_flight
 from pipeline.learning.train import predict_distribution
-from pipeline.learning.variant import TrainedVariant, association_params
+from pipeline.learning.variant import TrainedVariant, association_params, depth_correction_params
 from pipeline.records import MethodKind, ModelRecord
 
 
@@ -33,6 +40,14 @@ def trajectory_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], pri
             if needed(v.name):
                 methods += _association_methods(VariantName(v.name), v.model, v.record, batch, sequences, prior_m,
                                                 params, wanted)
+            continue
+        if isinstance(v.model, DepthCorrector):
+            if needed(v.name):
+                offsets = lidar_offsets(v.model, batch, depth_correction_params(v.record))
+                what = (f"depth correction {v.name}: each kept cluster and Avia median moved by a small network's "
+                        "offset to the prism (trained on the training flights' truth)")
+                methods += multi_target_methods(batch, sequences, prior_m, params,
+                                                corrected=(VariantName(v.name), what, offsets))
             continue
         if isinstance(v.model, TemporalNet):
             if needed(v.name):

@@ -235,26 +235,42 @@ def smoother_methods(estimator: Estimator | VariantName, kind: MethodKind, descr
 
 
 def multi_target_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m: np.ndarray,
-                         params: ScoreParams) -> list[Method]:
+                         params: ScoreParams, corrected: tuple[VariantName, str, np.ndarray] | None = None
+                         ) -> list[Method]:
     """The multi-target tracker (`score.multi_target`) over the classical candidates: its causal
     drone track (`tracker`), and its offline global association under the robust smoother
-    (`score.smoother`) (`smoother`)."""
+    (`score.smoother`) (`smoother`). With `corrected` (a depth-correction variant's name, its
+    description and its (N, clusters pad + 1, 3) offsets of the LiDAR candidates) the same
+    tracker with the same settings over the corrected candidates: learned methods whose anchors
+    are the classical ones."""
     n = len(batch)
     pos, vel = {form: np.zeros((n, 3)) for form in SMOOTHER_FORMS}, {form: np.zeros((n, 3)) for form in SMOOTHER_FORMS}
     offline_std = np.zeros((n, 3))
+    offsets = None if corrected is None else corrected[2]
     for idx in sequences.values():
-        candidates = [candidate_evidence(batch, int(i), params.smoother) for i in idx]
+        candidates = [candidate_evidence(batch, int(i), params.smoother,
+                                         lidar_offset_m=None if offsets is None else offsets[int(i)]) for i in idx]
         result = track_drone(batch.stamp_ns[idx], candidates, prior_m, params.multi_target, params.smoother)
         for form, drone in ((Form.tracker, result.causal), (Form.smoother, result.offline)):
             pos[form][idx], vel[form][idx] = drone.position_m, drone.velocity_mps
         offline_std[idx] = result.offline.position_std_m
     what = ("classical candidates, multi-target tracker (GNN, M-of-N, coasting, stationary-clutter memory, "
             "drone score)")
-    return [Method(MethodName(Estimator.multi_target, Form.tracker), MethodKind.baseline, True, VelocitySource.state,
-                   f"{what}; the chosen drone track's filter", pos[Form.tracker], vel[Form.tracker]),
-            Method(MethodName(Estimator.multi_target, Form.smoother), MethodKind.baseline, False,
+    estimator: Estimator | VariantName = Estimator.multi_target
+    kind = MethodKind.baseline
+    if corrected is not None:
+        estimator, what, kind = corrected[0], f"{corrected[1]}; {what}", MethodKind.learned
+
+    def anchor(form: Form) -> MethodName | None:
+        return None if corrected is None else MethodName(Estimator.multi_target, form)
+
+    return [Method(MethodName(estimator, Form.tracker), kind, True, VelocitySource.state,
+                   f"{what}; the chosen drone track's filter", pos[Form.tracker], vel[Form.tracker],
+                   anchor=anchor(Form.tracker)),
+            Method(MethodName(estimator, Form.smoother), kind, False,
                    VelocitySource.state, f"{what}; global association over the flight, robust smoother over "
-                   "its detections", pos[Form.smoother], vel[Form.smoother], position_std_m=offline_std)]
+                   "its detections", pos[Form.smoother], vel[Form.smoother], position_std_m=offline_std,
+                   anchor=anchor(Form.smoother))]
 
 
 def smoother_forms(wanted: MethodName | None) -> tuple[Form, ...]:

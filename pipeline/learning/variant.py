@@ -8,11 +8,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import mapping
-from pipeline.config import AssociationParams, ClassifierParams
+from pipeline.config import AssociationParams, ClassifierParams, DepthCorrectionParams
 from pipeline.dataset import SampleBatch
 from pipeline.errors import FormatError
 from pipeline.learning.association import CandidateScorer
 from pipeline.learning.classify import UNKNOWN, FlightTypes, TypeClassifier, classify_flights
+from pipeline.learning.depth_correction import DepthCorrector
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
 from pipeline.records import ModelRecord
@@ -21,11 +22,11 @@ from pipeline.records import ModelRecord
 @dataclass(frozen=True)
 class TrainedVariant:
     """A trained model of `train.variants` as loaded from disk: a per-frame fusion network, a
-    temporal model, the drone-type classifier or a learned association, with the record of what
-    built it."""
+    temporal model, the drone-type classifier, a learned association or a depth correction, with
+    the record of what built it."""
 
     name: str
-    model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer
+    model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer | DepthCorrector
     record: ModelRecord
 
 
@@ -35,6 +36,11 @@ def classifier_params(record: ModelRecord) -> ClassifierParams:
 
 def association_params(record: ModelRecord) -> AssociationParams:
     return mapping.build(AssociationParams, record.association, f"variant {record.variant}: association",
+                         FormatError)
+
+
+def depth_correction_params(record: ModelRecord) -> DepthCorrectionParams:
+    return mapping.build(DepthCorrectionParams, record.depth_correction, f"variant {record.variant}: depth_correction",
                          FormatError)
 
 

@@ -18,11 +18,13 @@ def kept_clusters(batch: SampleBatch, i: int) -> np.ndarray:
 
 
 def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
-                       var_scale: np.ndarray | None = None) -> Detections:
+                       var_scale: np.ndarray | None = None, lidar_offset_m: np.ndarray | None = None) -> Detections:
     """Frame i's raw candidates: radar points (with repeat age, and Doppler where the source
     carries it) first, then the kept Mid-360 cluster centroids and the Avia points' median.
     `var_scale` (T,): what each candidate's variance is multiplied by, in the padded order of
-    `pipeline.learning.association.candidate_positions` (inf: the candidate is dropped)."""
+    `pipeline.learning.association.candidate_positions` (inf: the candidate is dropped).
+    `lidar_offset_m` (clusters pad + 1, 3): added to each kept cluster centroid and (the last
+    row) to the Avia median, a learned correction (`pipeline.learning.depth_correction`)."""
     n = int(batch.radar_mask[i].sum())
     radar = batch.radar_points[i, :n].numpy().astype(np.float64)
     doppler = batch.radar_doppler[i, :n].numpy().astype(np.float64)
@@ -31,6 +33,9 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
     n_avia = int(batch.lidar_avia_count[i])
     avia = (np.median(batch.lidar_points[i, :n_avia].numpy().astype(np.float64), axis=0, keepdims=True) if n_avia
             else np.zeros((0, 3)))
+    if lidar_offset_m is not None:
+        clusters = clusters + lidar_offset_m[: len(clusters)]
+        avia = avia + lidar_offset_m[len(lidar_offset_m) - 1 :][: len(avia)]
     positions = np.concatenate([radar, clusters, avia])
     var = np.concatenate([np.full((n, 3), params.radar_noise_m**2),
                           np.full((len(clusters), 3), params.cluster_noise_m**2),

@@ -1,5 +1,5 @@
-"""A trained variant on disk (fusion network, temporal model, drone-type classifier or learned
-association):
+"""A trained variant on disk (fusion network, temporal model, drone-type classifier, learned
+association or depth correction):
 `data/models/<variant>/`.
 
 Weights are safetensors (no pickle from data) with their config in the metadata as well as
@@ -15,10 +15,18 @@ from pathlib import Path
 import torch
 
 from pipeline import mapping
-from pipeline.config import AssociationParams, ClassifierParams, FusionConfig, TemporalConfig, Variant
+from pipeline.config import (
+    AssociationParams,
+    ClassifierParams,
+    DepthCorrectionParams,
+    FusionConfig,
+    TemporalConfig,
+    Variant,
+)
 from pipeline.errors import FormatError, InputError
 from pipeline.learning.association import CandidateScorer
 from pipeline.learning.classify import TypeClassifier
+from pipeline.learning.depth_correction import DepthCorrector
 from pipeline.learning.model import FusionNet
 from pipeline.learning.temporal import TemporalNet
 from pipeline.learning.variant import TrainedVariant
@@ -27,6 +35,7 @@ from pipeline.schema import MODEL_CONFIG, MODEL_CURVE, MODEL_CURVE_PLOT, MODEL_W
 from stages.formats.atomic import TMP_PREFIX, atomic_path, sha256_file
 
 RETRAIN = "retrain it with `mmaud-pipe train`"
+Model = FusionNet | TemporalNet | TypeClassifier | CandidateScorer | DepthCorrector
 
 
 def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -34,7 +43,7 @@ def state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.contiguous() for k, v in model.state_dict().items()}
 
 
-def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer, variant: Variant,
+def save_model(model: Model, variant: Variant,
                manifest_sha256: str, curve: list[EpochRecord], best_epoch: int, curve_png: bytes, model_dir: Path,
                prior_m: list[float] | None = None, class_ids: dict[str, int] | None = None,
                calibration: ClassifierCalibration | None = None, world_size: int = 1) -> dict[str, str]:
@@ -47,6 +56,8 @@ def save_model(model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer
                          temporal=mapping.plain(variant.temporal) if variant.temporal else None, prior_m=prior_m,
                          classifier=mapping.plain(variant.classifier) if variant.classifier else None,
                          association=mapping.plain(variant.association) if variant.association else None,
+                         depth_correction=(mapping.plain(variant.depth_correction) if variant.depth_correction
+                                           else None),
                          class_ids=class_ids, calibration=calibration,
                          world_size=world_size)
     text = record.to_json()
@@ -65,17 +76,17 @@ def is_model_dir(path: Path) -> bool:
     return not path.name.startswith(TMP_PREFIX) and (path / MODEL_CONFIG).exists()
 
 
-def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifier | CandidateScorer, ModelRecord]:
+def load_model(model_dir: Path) -> tuple[Model, ModelRecord]:
     """Weights + the config that built them, in eval mode: a per-frame FusionNet, a
     TemporalNet when the record carries a temporal config, a TypeClassifier for a classifier,
-    a CandidateScorer for a learned association."""
+    a CandidateScorer for a learned association, a DepthCorrector for a depth correction."""
     from safetensors.torch import load_file
 
     where = str(model_dir / MODEL_CONFIG)
     try:
         record = ModelRecord.from_json((model_dir / MODEL_CONFIG).read_text(), where)
         config = mapping.build(FusionConfig, record.model, f"{where}: model", FormatError)
-        model: FusionNet | TemporalNet | TypeClassifier | CandidateScorer = FusionNet(config)
+        model: Model = FusionNet(config)
         if record.temporal is not None:
             temporal = mapping.build(TemporalConfig, record.temporal, f"{where}: temporal", FormatError)
             model = TemporalNet(config, temporal)
@@ -85,6 +96,9 @@ def load_model(model_dir: Path) -> tuple[FusionNet | TemporalNet | TypeClassifie
         if record.association is not None:
             model = CandidateScorer(mapping.build(AssociationParams, record.association, f"{where}: association",
                                                   FormatError))
+        if record.depth_correction is not None:
+            model = DepthCorrector(mapping.build(DepthCorrectionParams, record.depth_correction,
+                                                 f"{where}: depth_correction", FormatError))
         model.load_state_dict(load_file(str(model_dir / MODEL_WEIGHTS)))
     except FormatError as err:
         raise FormatError(f"{err}; {RETRAIN}") from err
