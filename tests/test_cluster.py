@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from pipeline.cluster.background import (
+    _compact_components,
     _static_of,
     _window_keys,
     causal_static_voxels,
@@ -188,6 +189,40 @@ def causal_static_voxels_recomputed(frames: list[np.ndarray], params: Background
     maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
             for w in range(len(per_window))]
     return [maps[f // params.window_frames] for f in range(len(frames))]
+
+
+def _compact_on_a_grid(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
+    """The compact components as first built (the reference): labels on a dense grid of the box."""
+    from scipy import ndimage
+
+    lo = voxels.min(axis=0)
+    grid = np.zeros(tuple(voxels.max(axis=0) - lo + 1), bool)
+    local = voxels - lo
+    grid[local[:, 0], local[:, 1], local[:, 2]] = True
+    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    compact = np.zeros(labels.max() + 1, bool)
+    for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        compact[k] = box is not None and all(s.stop - s.start <= max_extent_voxels for s in box)
+    return compact[labels[local[:, 0], local[:, 1], local[:, 2]]]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_sparse_compact_components_equal_the_dense_grid_ones(seed):
+    """Walls, drone-sized blobs, diagonal chains (26-connected only through a corner) and lone
+    voxels: the neighbour-pair graph finds the same compact voxels as labels on a dense grid."""
+    rng = np.random.default_rng(seed)
+    base = np.array([1 << 20] * 3)
+    parts = [base + rng.integers(0, 60, (300, 3)),  # scattered: many lone voxels and small clumps
+             base + np.stack([np.arange(40), np.zeros(40, int), np.zeros(40, int)], axis=1) + [0, 70, 0],  # a wall
+             base + np.stack([np.arange(8)] * 3, axis=1) + [70, 0, 0],  # a corner-to-corner chain, extent 8
+             base + rng.integers(0, 4, (30, 3)) + [0, 0, 70]]  # a drone-sized blob
+    voxels = np.unique(np.concatenate(parts), axis=0)
+    voxels = voxels[rng.permutation(len(voxels))]
+    for extent in (0.0, 1.0, 3.0, 5.0, 8.0, 100.0):
+        got = _compact_components(voxels, extent)
+        want = np.zeros(len(voxels), bool) if extent <= 0 else _compact_on_a_grid(voxels, extent)
+        assert np.array_equal(got, want), extent
+    assert 0 < _compact_components(voxels, 5.0).sum() < len(voxels)
 
 
 def test_the_running_window_counts_give_the_recomputed_causal_maps():

@@ -21,6 +21,7 @@ from pipeline.config import BackgroundParams
 
 _OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], np.int64)
 _BIAS = 1 << 20  # voxel indices shifted positive before packing into one int64 key
+_FORWARD = _OFFSETS[13 + 1 :]  # the 13 neighbours after a voxel: each 26-neighbour pair once
 
 
 def voxel_keys(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -113,21 +114,40 @@ def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> 
 
 
 def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
-    """(V,) whether each voxel (integer coordinates) belongs to a 26-connected component whose
-    extent is at most `max_extent_voxels` in every axis."""
-    from scipy import ndimage
+    """(V,) whether each voxel (unique integer coordinates, each in [1, 2**21 - 2]) belongs to a
+    26-connected component whose extent is at most `max_extent_voxels` in every axis. The
+    components come from the voxels' own neighbour pairs (a sparse graph), not a dense grid of
+    their bounding box: a static map spans ~10^6 grid cells for ~10^4 voxels, and the causal
+    clustering builds one map per window."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
     if max_extent_voxels <= 0 or not len(voxels):
         return np.zeros(len(voxels), bool)
-    lo = voxels.min(axis=0)
-    grid = np.zeros(tuple(voxels.max(axis=0) - lo + 1), bool)
-    local = voxels - lo
-    grid[local[:, 0], local[:, 1], local[:, 2]] = True
-    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
-    compact = np.zeros(labels.max() + 1, bool)
-    for k, box in enumerate(ndimage.find_objects(labels), start=1):
-        compact[k] = box is not None and all(s.stop - s.start <= max_extent_voxels for s in box)
-    return compact[labels[local[:, 0], local[:, 1], local[:, 2]]]
+    n = len(voxels)
+    keys = _pack(voxels)
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    rows, cols = [], []
+    for offset in _FORWARD:
+        neighbour = _pack(voxels + offset)
+        pos = np.searchsorted(ordered, neighbour).clip(0, n - 1)
+        hit = ordered[pos] == neighbour
+        rows.append(np.flatnonzero(hit))
+        cols.append(order[pos[hit]])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n)).tocsr()
+    count, labels = connected_components(graph, directed=False)
+    lo = np.full((count, 3), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((count, 3), np.iinfo(np.int64).min, np.int64)
+    np.minimum.at(lo, labels, voxels)
+    np.maximum.at(hi, labels, voxels)
+    compact = (hi - lo + 1 <= max_extent_voxels).all(axis=1)
+    return compact[labels]
+
+
+def _pack(voxels: np.ndarray) -> np.ndarray:
+    return (voxels[:, 0] << 42) | (voxels[:, 1] << 21) | voxels[:, 2]
 
 
 def foreground_mask(xyz: np.ndarray, static_keys: np.ndarray, params: BackgroundParams) -> np.ndarray:
