@@ -142,7 +142,7 @@ def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndar
     hi = np.full((count, 3), np.iinfo(np.int64).min, np.int64)
     np.minimum.at(lo, labels, voxels)
     np.maximum.at(hi, labels, voxels)
-    compact = (hi - lo + 1 <= max_extent_voxels).all(axis=1)
+    compact: np.ndarray = np.all(hi - lo + 1 <= max_extent_voxels, axis=1)
     return compact[labels]
 
 
