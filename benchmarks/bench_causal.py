@@ -1,9 +1,13 @@
 """Live budget: ms per frame on one core for what a live system runs each frame.
 
 (a) causal clustering (`cluster.causal`: the background map from past windows, refreshed once
-per window, its share counted per frame; HDBSCAN on the frame's foreground; the LSTM filter on
-every tracklet prefix ending at the frame) against the paper's offline path (one map of the whole
-sequence, whole-block tracklet probabilities) on the same full-density Mid-360 frames, same run;
+per window from running window counts, its share counted per frame; HDBSCAN on the frame's
+foreground; each open tracklet's LSTM state stepped once per frame) against the same causal
+clustering as first built (each window's map from every past window, every tracklet prefix rerun
+from its first frame: `benchmarks/quadratic_causal.py`) and the paper's offline path (one map of
+the whole sequence, whole-block tracklet probabilities), on the same full-density Mid-360 frames,
+same run, in CPU time; then the live end to end: the incremental causal clustering + the
+multi-target tracker's causal pass over every cluster of each frame;
 (b) the causal tracker over the candidates of the demo's test shards against the offline
 smoother over the same frames (needs `dvc repro` first for data/shards);
 (c) the learned association live: scoring each test frame's candidates one frame at a time
@@ -13,7 +17,8 @@ over the same frames (needs data/models/association, trained on request);
 global association and the smoother over the chosen detections, an upper bound of the live pass
 alone) against the one-track causal tracker over the same candidates, same run (needs data/shards).
 
-    python -m benchmarks.bench_causal [--frames 200] [--shards data/shards] [--models data/models] [--parts a,b,d]
+    python -m benchmarks.bench_causal [--frames 200] [--repeats 2] [--shards data/shards] [--models data/models]
+                                      [--parts a,b,d]
 """
 
 from __future__ import annotations
@@ -30,37 +35,100 @@ import torch
 
 from benchmarks.bench_cluster import frames_full_density
 from benchmarks.common import OUT, report
+from benchmarks.quadratic_causal import causal_static_voxels_recomputed, prefix_probabilities_rerun
 from pipeline.cluster.lstm_filter import ClusterLSTM
 from pipeline.cluster.sequence import apply_cluster_filter, foreground_clusters, label_tracklets, static_background
 from pipeline.config import ClusterParams, MultiTargetParams, SmootherParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.learning.variant import association_params
+from pipeline.tracking.detections import Detections
 from pipeline.tracking.evidence import candidate_evidence, candidate_track
-from pipeline.tracking.multi_target import track_drone
+from pipeline.tracking.multi_target import track_drone, track_drone_causal
 from stages.formats.shards import load_split
 
 
-def _clustering_ms(frames: list[np.ndarray], params: ClusterParams) -> float:
+def _clustering(frames: list[np.ndarray], params: ClusterParams, quadratic: bool = False
+                ) -> tuple[float, list[np.ndarray], list[np.ndarray]]:
+    """CPU seconds of map + HDBSCAN + tracklets + LSTM filter over `frames`, the keep probabilities
+    per frame and the cluster centroids per frame; `quadratic`: the causal clustering as first
+    built (benchmarks/quadratic_causal.py)."""
     stamps = np.arange(len(frames), dtype=np.int64) * 100_000_000
     torch.manual_seed(0)
     model = ClusterLSTM(params.filter.hidden_size, params.filter.num_layers)  # the filter's shape; weights untrained
-    start = time.perf_counter()
-    static = static_background(frames, params)
+    start = time.process_time()
+    static = causal_static_voxels_recomputed(frames, params.background) if quadratic else \
+        static_background(frames, params)
     clusters = [c for _fg, c in foreground_clusters(frames, static, params)]
     seq = label_tracklets("s", None, stamps, clusters, np.zeros((len(frames), 3)), np.zeros(len(frames), bool), 0, 0,
                           0, params)
-    apply_cluster_filter(model, [seq], {"s": "test"}, params)
-    return (time.perf_counter() - start) / len(frames) * 1e3
+    if quadratic:
+        keep = [np.zeros(len(c), np.float32) for c in seq.centroids]
+        for t, prob in zip(seq.tracklets, prefix_probabilities_rerun(model, seq), strict=True):
+            for f, c, p in zip(t.frames, t.clusters, prob, strict=True):
+                keep[f][c] = p
+    else:
+        keep = apply_cluster_filter(model, [seq], {"s": "test"}, params).keep_probability["s"]
+    return time.process_time() - start, keep, seq.centroids
 
 
-def bench_clustering(n_frames: int) -> dict:
-    frames, _ = frames_full_density(n_frames)
-    _clustering_ms(frames[:20], ClusterParams())  # imports and first calls out of the timing
-    offline = _clustering_ms(frames, ClusterParams())
-    causal = _clustering_ms(frames, ClusterParams(causal=True))
-    return {"frames": len(frames), "points_per_frame": int(np.mean([len(f) for f in frames])),
-            "offline_ms_per_frame": round(offline, 2), "causal_ms_per_frame": round(causal, 2),
-            "causal_over_offline": round(causal / offline, 2)}
+def _tracker_s(centroids: list[np.ndarray], keep: list[np.ndarray]) -> float:
+    """CPU seconds of the multi-target tracker's causal pass (`track_drone_causal`, what runs live)
+    over every cluster of each frame as a detection (the untrained filter's choice would be
+    arbitrary: all of them is the most the tracker is offered), the frames' detections built
+    inside the timing."""
+    stamps = np.arange(len(centroids), dtype=np.int64) * 100_000_000
+    smoother = SmootherParams()
+    start = time.process_time()
+    detections = [Detections(c.astype(np.float64), np.full((len(c), 3), smoother.cluster_noise_m**2),
+                             from_cluster=np.ones(len(c), bool), drone_probability=p.astype(np.float64))
+                  for c, p in zip(centroids, keep, strict=True)]
+    track_drone_causal(stamps, detections, np.zeros(3), MultiTargetParams())
+    return time.process_time() - start
+
+
+def _seconds(frames: list[np.ndarray]) -> dict[str, float]:
+    """Every path over the same frames, one after another in this run."""
+    offline, _, _ = _clustering(frames, ClusterParams())
+    quadratic, keep_quadratic, _ = _clustering(frames, ClusterParams(causal=True), quadratic=True)
+    incremental, keep, centroids = _clustering(frames, ClusterParams(causal=True))
+    worst = max(float(np.abs(a - b).max(initial=0.0)) for a, b in zip(keep, keep_quadratic, strict=True))
+    return {"offline": offline, "quadratic": quadratic, "incremental": incremental,
+            "tracker": _tracker_s(centroids, keep), "worst": worst,
+            "clusters": float(sum(len(c) for c in centroids))}
+
+
+def bench_clustering(n_frames: int, repeats: int) -> dict:
+    """Offline, the quadratic causal clustering (the baseline) and the incremental one, then the
+    live end to end (incremental causal clustering + the tracker): per frame over the first
+    `n_frames` frames (the first `static_min_windows` windows have no map yet: their frames are
+    clustered whole, the warm-up), and per frame of the next `n_frames` (the recording's cost
+    over 2 n_frames less its cost over n_frames: the steady state, where the quadratic paths grow);
+    each the best of `repeats` runs, in CPU time of this process (one thread: the machine's other
+    load does not count)."""
+    frames, _ = frames_full_density(2 * n_frames)
+    _clustering(frames[:20], ClusterParams())  # imports and first calls out of the timing
+    _tracker_s([np.zeros((2, 3))] * 20, [np.zeros(2, np.float32)] * 20)
+    runs = [(_seconds(frames[:n_frames]), _seconds(frames)) for _ in range(repeats)]  # best of: the core is shared
+    first = {key: min(r[0][key] for r in runs) for key in runs[0][0]}
+    both = {key: min(r[1][key] for r in runs) for key in runs[0][1]}
+
+    def ms(key: str, marginal: bool) -> float:
+        return round(((both[key] - first[key]) if marginal else first[key]) / n_frames * 1e3, 2)
+
+    out: dict[str, object] = {"frames": n_frames, "repeats": repeats,
+                              "points_per_frame": int(np.mean([len(f) for f in frames]))}
+    for name, marginal in ((f"first_{n_frames}_frames", False), (f"next_{n_frames}_frames", True)):
+        quadratic, incremental = ms("quadratic", marginal), ms("incremental", marginal)
+        tracker = ms("tracker", marginal)
+        out[name] = {"offline_ms_per_frame": ms("offline", marginal), "causal_quadratic_ms_per_frame": quadratic,
+                     "causal_incremental_ms_per_frame": incremental,
+                     "multi_target_tracker_ms_per_frame": tracker,
+                     "live_end_to_end_ms_per_frame": round(incremental + tracker, 2),
+                     "live_end_to_end_before_ms_per_frame": round(quadratic + tracker, 2)}
+    out["clusters_per_frame_first"] = round(first["clusters"] / n_frames, 2)
+    out["clusters_per_frame_next"] = round((both["clusters"] - first["clusters"]) / n_frames, 2)
+    out["max_keep_probability_difference"] = float(f"{max(first['worst'], both['worst']):.2g}")
+    return out
 
 
 def bench_tracker(shards: Path) -> dict:
@@ -135,6 +203,7 @@ def bench_association(shards: Path, models: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--shards", type=Path, default=Path("data/shards"))
     parser.add_argument("--models", type=Path, default=Path("data/models"))
     parser.add_argument("--parts", default="a,b,d")
@@ -143,7 +212,7 @@ def main() -> None:
     parts = args.parts.split(",")
     results = {}
     if "a" in parts:
-        results["clustering_one_core"] = bench_clustering(args.frames)
+        results["clustering_one_core"] = bench_clustering(args.frames, args.repeats)
     if "b" in parts:
         results["tracker_one_core"] = bench_tracker(args.shards)
     if "c" in parts:

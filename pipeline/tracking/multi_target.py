@@ -380,6 +380,12 @@ def _offline(stamps_ns: np.ndarray, detections: list[Detections], tracks: list[_
     return DroneTrack(result.position_m, result.velocity_mps, result.position_std_m, ident)
 
 
+def track_drone_causal(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarray,
+                       params: MultiTargetParams) -> DroneTrack:
+    """The causal pass alone (what a live system runs per frame): the drone's causal track."""
+    return _run(np.asarray(stamps_ns, np.int64), detections, prior_m, params)[0]
+
+
 def track_drone(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarray,
                 params: MultiTargetParams, smoother: SmootherParams) -> MultiTargetResult:
     """The drone's causal and offline tracks over one flight (frames in time order), and every
