@@ -178,6 +178,10 @@ def cluster(
                                                     help="Apply this trained LSTM filter (a shards dir's filter/) "
                                                          "instead of training one: recordings without ground "
                                                          "truth.")] = None,
+    causal: Annotated[bool, typer.Option("--causal", help="Past frames only (params cluster.causal: true): "
+                                                          "trackers over these shards are live.")] = False,
+    split: Annotated[list[str] | None, typer.Option(help="Only the sequences of this split (params "
+                                                         "cluster.splits); repeatable.")] = None,
     params: ParamsOption = None,
     quiet: QuietOption = False,
 ) -> None:
@@ -186,8 +190,10 @@ def cluster(
     from stages.params import load_section
 
     def call() -> Any:
-        section = load_section(params, "cluster", workers=workers, executor=executor, ray_address=ray_address)
-        return stage.run(section, extracted_dir, shards_dir, metrics_path=metrics, quiet=quiet, filter_dir=filter_dir)
+        section = load_section(params, "cluster", workers=workers, executor=executor, ray_address=ray_address,
+                               causal=True if causal else None)
+        return stage.run(section, extracted_dir, shards_dir, metrics_path=metrics, quiet=quiet, filter_dir=filter_dir,
+                         only_splits=tuple(split or ()))
 
     _print(_run(call))
 

@@ -30,7 +30,7 @@ from pipeline.cluster.sequence import (
     train_and_score_cluster_filter,
 )
 from pipeline.config import RUNTIME_ONLY, ClusterFilterParams, ClusterParams, fingerprint
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.records import (
     ClusterSummary,
     FilterRecord,
@@ -147,12 +147,33 @@ def _without_runtime(values: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None = None,
-        quiet: bool = False, filter_dir: Path | None = None) -> ClusterSummary:
+        quiet: bool = False, filter_dir: Path | None = None, only_splits: tuple[str, ...] = ()) -> ClusterSummary:
     """Holds `shards_dir` for the whole run: a second run into it is a BusyError. With
     `filter_dir` (a trained run's `filter/`) the LSTM filter is not trained but applied, so
-    recordings without ground truth can be clustered."""
+    recordings without ground truth can be clustered. With `only_splits` only the sequences of
+    those splits (`params.splits`) are clustered and written (the demo's live shards: the test
+    flights, with the filter trained offline)."""
     with output_lock(shards_dir, "cluster"), disk_full_as_error(shards_dir):
-        return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet, filter_dir=filter_dir)
+        return _run(params, extracted_dir, shards_dir, metrics_path=metrics_path, quiet=quiet, filter_dir=filter_dir,
+                    only_splits=only_splits)
+
+
+def _of_splits(files: list[Path], params: ClusterParams, only_splits: tuple[str, ...]) -> list[Path]:
+    """The extracted sequences whose split is among `only_splits` (all when it is empty)."""
+    if not only_splits:
+        return files
+    unknown = sorted(set(only_splits) - {*params.splits, "other"})
+    if unknown:
+        raise ConfigError(f"--split {unknown[0]!r}: not a split of params cluster.splits ({', '.join(params.splits)})")
+    chosen = []
+    for path in files:
+        first = pq.ParquetFile(path).read_row_group(0, columns=["sequence", "drone"]).slice(0, 1).to_pylist()
+        if first and split_of(first[0]["sequence"], first[0]["drone"], params.splits) in only_splits:
+            chosen.append(path)
+    if not chosen:
+        raise InputError(f"{files[0].parent if files else 'extracted'}: no sequence of split(s) "
+                         f"{', '.join(only_splits)}; check params cluster.splits")
+    return chosen
 
 
 def _filter(sequences: list[SequenceTracklets], splits: dict[str, str], params: ClusterParams, filter_dir: Path | None
@@ -166,8 +187,8 @@ def _filter(sequences: list[SequenceTracklets], splits: dict[str, str], params: 
 
 
 def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metrics_path: Path | None,
-         quiet: bool, filter_dir: Path | None) -> ClusterSummary:
-    files = finished_extraction(extracted_dir)
+         quiet: bool, filter_dir: Path | None, only_splits: tuple[str, ...]) -> ClusterSummary:
+    files = _of_splits(finished_extraction(extracted_dir), params, only_splits)
     import torch
 
     torch.set_num_threads(1)
