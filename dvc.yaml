@@ -111,6 +111,54 @@ stages:
       - metrics/cluster.json:
           cache: false
 
+  # the test flights clustered causally (past frames only) with the filter the offline stage trained:
+  # score's `<estimator>:live` rows, causal end to end; data/shards is not touched
+  cluster_live:
+    cmd: >-
+      mmaud-pipe cluster data/extracted data/shards_live --causal --split test --filter data/shards/filter
+      --metrics metrics/cluster_live.json --quiet
+    deps:
+      - data/extracted
+      - data/shards  # its filter/
+      - pipeline/cluster
+      - pipeline/config.py
+      - pipeline/dataset.py
+      - pipeline/errors.py
+      - pipeline/mapping.py
+      - pipeline/padding.py
+      - pipeline/records.py
+      - pipeline/schema.py
+      - pipeline/recording/align.py
+      - pipeline/recording/codec.py
+      - pipeline/recording/rosmsg.py
+      - stages/__init__.py
+      - stages/cli.py
+      - stages/cluster.py
+      - stages/executors.py
+      - stages/formats/atomic.py
+      - stages/formats/cluster_filter.py
+      - stages/formats/decoded.py
+      - stages/formats/extracted.py
+      - stages/formats/foreground.py
+      - stages/formats/shards.py
+      - stages/kernels.py
+      - stages/params.py
+      - stages/progress.py
+    params:
+      - cluster.lidar_pad
+      - cluster.radar_pad
+      - cluster.radar_max_range_m
+      - cluster.splits
+      - cluster.background
+      - cluster.hdbscan
+      - cluster.tracklets
+      - cluster.filter
+    outs:
+      - data/shards_live
+    metrics:
+      - metrics/cluster_live.json:
+          cache: false
+
   train:
     foreach: ${train.variants}
     do:
@@ -127,7 +175,9 @@ stages:
         - pipeline/schema.py
         - pipeline/tracking/detections.py
         - pipeline/tracking/evidence.py
+        - pipeline/tracking/kalman.py
         - pipeline/tracking/motion.py
+        - pipeline/tracking/multi_target.py
         - pipeline/tracking/smoother.py
         - stages/__init__.py
         - stages/cli.py
@@ -190,9 +240,10 @@ stages:
   score:
     cmd: >-
       mmaud-pipe score data/shards data/models data/score --metrics metrics/score.json --report metrics/score.md
-      --plots-dir plots --world-truth data/world_truth/demo --tuned data/tuned/score.json
+      --plots-dir plots --world-truth data/world_truth/demo --tuned data/tuned/score.json --live data/shards_live
     deps:
       - data/shards
+      - data/shards_live
       - data/world_truth/demo
       - data/tuned/score.json
       - data/models/fusion_paper

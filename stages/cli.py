@@ -278,6 +278,9 @@ def score(
     tum_dir: Annotated[Path | None, typer.Option(help="Also write TUM trajectories here (evo's format): "
                                                       "SEQUENCE/truth.tum and SEQUENCE/<variant>.<post>.tum "
                                                       "for every method.")] = None,
+    live: Annotated[Path | None, typer.Option(exists=True, file_okay=False,
+                                              help="The test flights clustered with `cluster --causal`: their "
+                                                   "causal trackers scored too, as <estimator>:live.")] = None,
     classifier_flights: Annotated[list[str] | None, typer.Option(
         help="Score the drone-type classifier on these flights (names or globs, repeatable; default: params "
              "score.classifier_flights, else its own test flights), e.g. '*' on recordings it never saw.")] = None,
@@ -292,7 +295,7 @@ def score(
                                         tuned))
     summary = _run(lambda: stage.run(section, shards_dir, models_dir, out_dir, metrics_path=metrics,
                                      report_path=report, plots_dir=plots_dir, world_truth_dir=world_truth,
-                                     tum_dir=tum_dir))
+                                     tum_dir=tum_dir, live_shards_dir=live))
     OUT.print(stage.markdown_text(summary, section))
 
 

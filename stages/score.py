@@ -20,6 +20,7 @@ from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.builders import training_prior, trajectory_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
+from pipeline.evaluation.live import live_methods
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
 from pipeline.evaluation.metrics import gospa_settings
 from pipeline.evaluation.oracle import oracle_methods
@@ -32,7 +33,7 @@ from pipeline.schema import ERROR_PLOT, PLOTS_DIR, PREDICTIONS_FILE, SUBMISSION_
 from stages.formats.atomic import disk_full_as_error, output_lock, write_bytes_atomic, write_json
 from stages.formats.models import load_variants
 from stages.formats.predictions import write_predictions, write_submission
-from stages.formats.shards import concat_splits, load_all_splits, read_manifest, split_of_batches
+from stages.formats.shards import concat_splits, load_all_splits, load_split, read_manifest, split_of_batches
 from stages.formats.tum import TRUTH_NAME, method_file, write_tum
 from stages.formats.world_truth import read_world_truth, truth_at_frames, truth_file
 from stages.render import plots
@@ -41,14 +42,17 @@ from stages.render.score_markdown import render_score_markdown
 
 def run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None = None,
         report_path: Path | None = None, plots_dir: Path | None = None, world_truth_dir: Path | None = None,
-        tum_dir: Path | None = None) -> ScoreSummary:
+        tum_dir: Path | None = None, live_shards_dir: Path | None = None) -> ScoreSummary:
     """Holds `out_dir` for the whole run: a second run into it is a BusyError. With
     `world_truth_dir` (synthetic recordings: what `synth` wrote beside them) every method is also
     scored on every frame of every test flight; with `tum_dir` every method's track and the
-    recorded truth of every test flight are written as TUM files (for evo)."""
+    recorded truth of every test flight are written as TUM files (for evo); with
+    `live_shards_dir` (the same test flights clustered with `cluster --causal`) the causal
+    trackers over them are scored too, as `<estimator>:live` (`pipeline.evaluation.live`)."""
     with output_lock(out_dir, "score"), disk_full_as_error(out_dir):
         return _run(params, shards_dir, models_dir, out_dir, metrics_path=metrics_path, report_path=report_path,
-                    plots_dir=plots_dir, world_truth_dir=world_truth_dir, tum_dir=tum_dir)
+                    plots_dir=plots_dir, world_truth_dir=world_truth_dir, tum_dir=tum_dir,
+                    live_shards_dir=live_shards_dir)
 
 
 def _world_truth(world_truth_dir: Path | None, batch: SampleBatch, sequences: dict[str, np.ndarray]
@@ -71,7 +75,7 @@ def _world_truth(world_truth_dir: Path | None, batch: SampleBatch, sequences: di
 
 def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path, *, metrics_path: Path | None,
          report_path: Path | None, plots_dir: Path | None, world_truth_dir: Path | None,
-         tum_dir: Path | None) -> ScoreSummary:
+         tum_dir: Path | None, live_shards_dir: Path | None) -> ScoreSummary:
     variants = load_variants(models_dir)
     if params.main not in [v.name for v in variants]:
         raise InputError(f"{models_dir}: no trained model {params.main!r} (found {[v.name for v in variants]}); "
@@ -83,6 +87,8 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     world, world_seed = _world_truth(world_truth_dir, batch, sequences)
     methods = trajectory_methods(batch, sequences, prior, variants, params)
     methods += oracle_methods(batch, sequences, prior, params, exact_truth_m(batch, sequences, world))
+    if live_shards_dir is not None:
+        methods += live_methods(_causal_test_split(live_shards_dir, params.split), batch, prior, params)
     clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
     scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {
@@ -113,6 +119,14 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
         write_bytes_atomic(report_path, markdown_text(summary, params).encode())
     _plots(batch, sequences, by_name, summary, plots_dir or out_dir / PLOTS_DIR)
     return summary
+
+
+def _causal_test_split(live_shards_dir: Path, split: str) -> SampleBatch:
+    """The test split of shards clustered causally; an InputError when they were not."""
+    if not read_manifest(live_shards_dir).params.get("causal", False):
+        raise InputError(f"{live_shards_dir}: these shards were not clustered causally; write them with "
+                         "`mmaud-pipe cluster --causal --split test --filter <shards>/filter`")
+    return load_split(live_shards_dir, split)
 
 
 def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarray], methods: list[Method]) -> None:

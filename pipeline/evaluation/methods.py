@@ -59,6 +59,9 @@ class Form(StrEnum):
     # the filter with its track management (params score.kalman)
     tracker = "tracker"
     gru = "gru"  # a temporal network over a whole flight
+    # the estimator's causal tracker over the causally clustered shards (`cluster --causal`):
+    # causal end to end (`LIVE_TRACKERS`)
+    live = "live"
 
 
 POST_PROCESSING = (Form.none, Form.smoothing, Form.outlier_fix, Form.outlier_fix_and_smoothing)
@@ -94,6 +97,11 @@ TUNED_BY = {"smoother": MethodName(Estimator.candidates, Form.smoother),
             "kalman": MethodName(Estimator.kalman, Form.tracker)}
 
 
+# the causal trackers scored again over the causally clustered shards, each as `<estimator>:live`
+LIVE_TRACKERS = (MethodName(Estimator.multi_target, Form.tracker), MethodName(Estimator.kalman, Form.tracker),
+                 MethodName(Estimator.candidates, Form.tracker))
+
+
 class VelocitySource(StrEnum):
     state = "state"  # the estimator's own velocity (filter / smoother state, temporal model)
     central_difference = "central_difference"  # of the track: offline methods
@@ -116,6 +124,8 @@ class Method:
     reads_clusters: bool = True
     anchor: MethodName | None = None  # a per-frame network's own anchor without the network, in the same form
     position_std_m: np.ndarray | None = None  # (N, 3) the estimator's own 1-sigma, where it has one
+    # its clusters came from causally clustered shards (`cluster --causal`), whatever the main shards are
+    clusters_causal: bool = False
 
 
 @dataclass(frozen=True)

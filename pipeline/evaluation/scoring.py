@@ -137,7 +137,8 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
     """Figures of every method, per flight and pooled, with two-level bootstrap intervals; with
     the world's truth (`world`, per test flight) also over every frame of every flight. A causal
     method that reads the kept clusters is live-capable (`yes`) only when the clustering was
-    (`clusters_causal`: the shards of `cluster.causal`), else `estimator`."""
+    (`clusters_causal`: the shards of `cluster.causal`, or the method's own `clusters_causal`:
+    the live rows), else `estimator`."""
     truth = recorded_truth_m(batch)
     truth_vel = batch.gt_velocity_mps.numpy().astype(np.float64)
     names = list(sequences)
@@ -188,7 +189,7 @@ def score(batch: SampleBatch, methods: list[Method], sequences: dict[str, np.nda
             singles = {s: TrajectoryFigures(**_with_whole(singles[s], [parts[k][0]], [parts[k][1]], [parts[k][2]],
                                                           all_flights.single[s]))
                        for k, s in enumerate(names)}
-        live = m.causal and (clusters_causal or not m.reads_clusters)
+        live = m.causal and (clusters_causal or m.clusters_causal or not m.reads_clusters)
         name = str(m.name)
         results[name] = MethodResult(**values, kind=m.kind, causal=live,
                                      estimator_causal=m.causal, velocity_source=m.velocity_source.value,

@@ -1,0 +1,33 @@
+"""The live rows: the causal trackers (`methods.LIVE_TRACKERS`) over the causally clustered
+shards (`cluster --causal`, the demo's data/shards_live), each as `<estimator>:live`, scored
+beside the main shards' methods on the same test frames: causal end to end (`yes`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from pipeline.config import ScoreParams
+from pipeline.dataset import SampleBatch, sequences_of
+from pipeline.errors import InputError
+from pipeline.evaluation.classical import classical_methods
+from pipeline.evaluation.methods import LIVE_TRACKERS, Form, Method, MethodName
+
+
+def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
+    """`<estimator>:live` of each of `LIVE_TRACKERS`, built by the same builders with the same
+    settings over `live` (the causal shards' test split), in `batch`'s frame order; `live` must
+    hold exactly `batch`'s frames (same flights, same stamps) or an InputError says so."""
+    if not (np.array_equal(live.sequence, batch.sequence) and np.array_equal(live.stamp_ns, batch.stamp_ns)):
+        raise InputError(f"the causal shards hold other test frames ({len(live)}) than the shards ({len(batch)}); "
+                         "cluster both from the same extract output, the causal ones with `mmaud-pipe cluster "
+                         "--causal --split test --filter <shards>/filter`")
+    sequences = sequences_of(live)
+    out = []
+    for wanted in LIVE_TRACKERS:
+        for m in classical_methods(live, sequences, prior_m, params, wanted):
+            out.append(replace(m, name=MethodName(m.name.estimator, Form.live), clusters_causal=True,
+                               description=f"{m.description}; over the causally clustered shards"))
+    return out

@@ -1,0 +1,63 @@
+"""The live rows (issue 34, item 3): the test flights clustered causally with the offline stage's
+filter (`cluster --causal --split test --filter`), and the causal trackers over them scored as
+`<estimator>:live`, causal end to end."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pipeline.config import ClusterParams, ScoreParams
+from pipeline.dataset import sequences_of, truth_mean
+from pipeline.errors import ConfigError, InputError
+from pipeline.evaluation.classical import classical_methods
+from pipeline.evaluation.live import live_methods
+from pipeline.evaluation.methods import LIVE_TRACKERS, Estimator, Form, MethodName
+from pipeline.evaluation.scoring import score
+from stages import cluster
+from stages.formats.shards import load_split, read_manifest
+
+
+@pytest.fixture(scope="module")
+def live_shards(small_extracted, small_shards, tmp_path_factory):
+    out = tmp_path_factory.mktemp("live") / "shards_live"
+    summary = cluster.run(ClusterParams(workers=1, causal=True), small_extracted, out, quiet=True,
+                          filter_dir=small_shards / "filter", only_splits=("test",))
+    return out, summary
+
+
+def test_the_live_shards_hold_the_test_flights_only_clustered_causally(live_shards, small_shards):
+    out, summary = live_shards
+    manifest = read_manifest(out)
+    assert set(manifest.splits.values()) == {"test"} and {s.split for s in summary.sequences.values()} == {"test"}
+    assert manifest.params["causal"] is True and not read_manifest(small_shards).params["causal"]
+    assert manifest.filter.trained is False  # the offline stage's filter, applied
+    live, offline = load_split(out, "test"), load_split(small_shards, "test")
+    assert np.array_equal(live.sequence, offline.sequence) and np.array_equal(live.stamp_ns, offline.stamp_ns)
+
+
+def test_a_split_that_params_do_not_name_is_a_config_error(small_extracted, small_shards, tmp_path):
+    with pytest.raises(ConfigError, match="--split 'tst'"):
+        cluster.run(ClusterParams(workers=1), small_extracted, tmp_path / "s", quiet=True,
+                    filter_dir=small_shards / "filter", only_splits=("tst",))
+
+
+def test_the_live_rows_are_causal_end_to_end_and_refuse_other_frames(live_shards, small_shards):
+    live, batch = load_split(live_shards[0], "test"), load_split(small_shards, "test")
+    prior = truth_mean(batch.gt_position_m.numpy(), batch.gt_valid.numpy())
+    params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
+    methods = live_methods(live, batch, prior, params)
+    assert [m.name for m in methods] == [MethodName(t.estimator, Form.live) for t in LIVE_TRACKERS]
+    offline = live_methods(batch, batch, prior, params)  # the same builders over the offline shards
+    assert any(not np.array_equal(a.position_m, b.position_m) for a, b in zip(methods, offline, strict=True))
+    as_offline = [replace(m, clusters_causal=False, name=MethodName(m.name.estimator, Form.tracker)) for m in offline]
+    constant = classical_methods(batch, sequences_of(batch), prior, params, MethodName(Estimator.constant))
+    results = score(batch, methods + as_offline + constant, sequences_of(batch), params).methods
+    for m in methods:
+        assert results[str(m.name)].causal and results[str(m.name)].estimator_causal, m.name
+    for m in as_offline:  # over the offline shards the same trackers are causal estimators only
+        assert not results[str(m.name)].causal and results[str(m.name)].estimator_causal, m.name
+    with pytest.raises(InputError, match="other test frames"):
+        live_methods(live.select(np.arange(len(live) - 1)), batch, prior, params)
