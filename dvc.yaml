@@ -175,9 +175,7 @@ stages:
         - pipeline/schema.py
         - pipeline/tracking/detections.py
         - pipeline/tracking/evidence.py
-        - pipeline/tracking/kalman.py
         - pipeline/tracking/motion.py
-        - pipeline/tracking/multi_target.py
         - pipeline/tracking/smoother.py
         - stages/__init__.py
         - stages/cli.py
