@@ -74,13 +74,13 @@ def test_second_clone_pulls_and_needs_no_work(first_clone, tmp_path):
     assert "Data and pipelines are up to date" in _run(["dvc", "repro"], second)
     assert (second / "data" / "shards" / "manifest.json").exists()
     _run(["mmaud-pipe", "verify", "data/shards"], second)
-    # one cluster param changes: only cluster, the trainings and score rerun
+    # one variant's param changes: only that training, score and report rerun (a cluster param
+    # reran cluster, cluster_live and every training: the same wiring, 140 s more of CI)
     params = yaml.safe_load((second / "params.yaml").read_text())
-    params["cluster"]["hdbscan"]["min_cluster_size"] = 4
+    params["train"]["variants"]["radar_only"]["learning_rate"] = 0.002
     (second / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     ran = _ran(_run(["dvc", "repro"], second))
-    assert "synth" not in ran and "extract" not in ran
-    assert {"cluster", "score"} <= ran and any(r.startswith("train@") for r in ran)
+    assert ran == {"train@radar_only", "score", "report"}, ran
 
 
 def test_an_independent_run_on_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
