@@ -15,6 +15,7 @@ from pipeline.cluster.background import (
     causal_static_voxels,
     foreground_mask,
     static_voxels,
+    voxel_keys,
 )
 from pipeline.cluster.clusters import cluster_features, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, PrefixProbabilities, drone_probability, train_filter
@@ -175,19 +176,37 @@ def test_the_causal_background_is_learned_from_past_windows_only():
     frames = [wall.copy() for _ in range(100)]
     params = BackgroundParams(window_frames=10, static_min_windows=3)
     maps = causal_static_voxels(frames, params)
-    assert all(len(m) == 0 for m in maps[:30])  # three windows must pass before anything is static
-    assert all(len(m) > 0 for m in maps[30:])
+    assert all(len(m) == 0 for m in maps[:10])  # one window must pass before anything is static
+    assert all(len(m) > 0 for m in maps[10:])
     kept = [foreground_mask(f, m, params).sum() for f, m in zip(frames, maps, strict=True)]
-    assert kept[:30] == [50] * 30 and kept[30:] == [0] * 70  # the wall is clutter until the map has it
+    assert kept[:10] == [50] * 10 and kept[10:] == [0] * 90  # the wall is clutter until the map has it
     np.testing.assert_array_equal(maps[-1], static_voxels(frames[:90], params))  # the windows before the last
+
+
+def test_before_static_min_windows_the_causal_map_holds_what_every_window_so_far_held():
+    """A wall seen from the start and a drone hovering 3 m beside it: from the second window on
+    the wall is background; the drone (compact, touching nothing) never is. A bird that crossed
+    the first window only is not background in the second."""
+    wall = np.array([[10.0 + 0.2 * i, 0.0, 1.0] for i in range(50)])
+    drone = np.array([[10.0, 3.0, 1.0], [10.2, 3.0, 1.1], [10.1, 3.2, 1.0]])
+    bird = np.array([[5.0, -4.0, 3.0]])
+    frames = [np.concatenate([wall, drone, bird if f < 10 else np.zeros((0, 3))]) for f in range(40)]
+    params = BackgroundParams(window_frames=10, static_min_windows=3)
+    maps = causal_static_voxels(frames, params)
+    kept = [foreground_mask(f, m, params) for f, m in zip(frames, maps, strict=True)]
+    assert all(k.sum() == 54 for k in kept[:10])  # no map in the first window
+    for k in kept[10:]:
+        assert not k[:50].any() and k[50:53].all()  # the wall goes, the drone stays
+    bird_voxels = voxel_keys(bird, params.voxel_m)
+    assert not np.isin(bird_voxels, maps[19]).any() and not np.isin(bird_voxels, maps[39]).any()
 
 
 def causal_static_voxels_recomputed(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
     """The causal map as first built (the reference; benchmarks/quadratic_causal.py times the same):
     each window's map rebuilt from the keys of every window before it."""
     per_window = _window_keys(frames, params)
-    maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
-            for w in range(len(per_window))]
+    maps = [_static_of(per_window[:w], replace(params, static_min_windows=min(params.static_min_windows, w)))
+            if w else np.empty(0, np.int64) for w in range(len(per_window))]
     return [maps[f // params.window_frames] for f in range(len(frames))]
 
 

@@ -51,10 +51,13 @@ def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.nda
     return _static_of_counts(keys, counts, len(per_window), params)
 
 
-def _static_of_counts(keys: np.ndarray, counts: np.ndarray, windows: int, params: BackgroundParams) -> np.ndarray:
-    """Sorted keys of the voxels static given each voxel's window count over `windows` windows,
+def _static_of_counts(keys: np.ndarray, counts: np.ndarray, windows: int, params: BackgroundParams,
+                      min_windows: int | None = None) -> np.ndarray:
+    """Sorted keys of the voxels static given each voxel's window count over `windows` windows
+    (in at least `min_windows`, default `static_min_windows`, and the fraction's share of them),
     dilated by one voxel in every direction."""
-    needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * windows)))
+    floor = params.static_min_windows if min_windows is None else min_windows
+    needed = max(floor, int(np.ceil(params.static_min_fraction * windows)))
     static = keys[counts >= needed]
     if not len(static):
         return static
@@ -89,10 +92,12 @@ class WindowCounts:
         self.windows += 1
 
     def static(self, params: BackgroundParams) -> np.ndarray:
-        """Sorted keys of the voxels static over the windows counted so far, dilated by one voxel."""
+        """Sorted keys of the voxels static over the windows counted so far, dilated by one voxel;
+        before `static_min_windows` windows exist, those in every window so far."""
         if not self.windows:
             return np.empty(0, np.int64)
-        return _static_of_counts(self.keys, self.counts, self.windows, params)
+        return _static_of_counts(self.keys, self.counts, self.windows, params,
+                                 min(params.static_min_windows, self.windows))
 
 
 def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndarray:
@@ -102,13 +107,17 @@ def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndar
 
 def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
     """Per frame: the static voxels of the windows finished before the frame's own window (the
-    past only, as a live system has it). The first `static_min_windows` windows have none: the
-    background is learned while the recording runs, so early frames keep their clutter. The
-    window counts are kept running (`WindowCounts`): one merge and one map per finished window."""
+    past only, as a live system has it). The first window has none: the background is learned
+    while the recording runs. Until `static_min_windows` windows are finished a voxel is static
+    when it had points in every one of them (a live system cannot wait those 6 s for its first
+    map: the frames before it are clustered whole, ~150 clusters each at real density); the
+    compact rule keeps a drone that hovered there. No setting: one window is the first moment a
+    map can exist. The window counts are kept
+    running (`WindowCounts`): one merge and one map per finished window."""
     counts = WindowCounts()
     maps = []
     for w, keys in enumerate(_window_keys(frames, params)):
-        maps.append(counts.static(params) if w >= params.static_min_windows else np.empty(0, np.int64))
+        maps.append(counts.static(params) if w else np.empty(0, np.int64))
         counts.add(keys)
     return [maps[f // params.window_frames] for f in range(len(frames))]
 
