@@ -35,7 +35,9 @@ def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.nda
     if not per_window:
         return np.empty(0, np.int64)
     keys, counts = np.unique(np.concatenate(per_window), return_counts=True)
-    needed = max(params.static_min_windows, int(np.ceil(params.static_min_fraction * len(per_window))))
+    # the map's rule as the pipeline has it (d792e47): until static_min_windows, every window so far
+    floor = min(params.static_min_windows, len(per_window))
+    needed = max(floor, int(np.ceil(params.static_min_fraction * len(per_window))))
     static = keys[counts >= needed]
     if not len(static):
         return static
@@ -49,8 +51,7 @@ def causal_static_voxels_recomputed(frames: list[np.ndarray], params: Background
     """Per frame: the static voxels of the windows finished before the frame's own window, each
     window's map built again from the keys of all the windows before it."""
     per_window = _window_keys(frames, params)
-    maps = [_static_of(per_window[:w], params) if w >= params.static_min_windows else np.empty(0, np.int64)
-            for w in range(len(per_window))]
+    maps = [_static_of(per_window[:w], params) if w else np.empty(0, np.int64) for w in range(len(per_window))]
     return [maps[f // params.window_frames] for f in range(len(frames))]
 
 
