@@ -15,7 +15,9 @@ from pipeline.cluster.sequence import SequenceTracklets
 from pipeline.config import BackgroundParams
 
 
-def _compact_on_a_grid(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
+def compact_on_a_grid(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
+    """The compact components as first built: labels on a dense grid of the voxels' box (also
+    tests/test_cluster.py's reference for the sparse neighbour graph that replaced it)."""
     from scipy import ndimage
 
     if max_extent_voxels <= 0 or not len(voxels):
@@ -42,7 +44,7 @@ def _static_of(per_window: list[np.ndarray], params: BackgroundParams) -> np.nda
     if not len(static):
         return static
     v = np.stack([(static >> 42) & 0x1FFFFF, (static >> 21) & 0x1FFFFF, static & 0x1FFFFF], axis=1)
-    v = v[~_compact_on_a_grid(v, params.compact_m / params.voxel_m)]
+    v = v[~compact_on_a_grid(v, params.compact_m / params.voxel_m)]
     dilated = (v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)
     return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
 

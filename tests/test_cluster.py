@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.quadratic_causal import causal_static_voxels_recomputed, compact_on_a_grid
 from pipeline.cluster.background import (
     _compact_components,
-    _static_of,
-    _window_keys,
     causal_static_voxels,
     foreground_mask,
     static_voxels,
@@ -201,30 +200,6 @@ def test_before_static_min_windows_the_causal_map_holds_what_every_window_so_far
     assert not np.isin(bird_voxels, maps[19]).any() and not np.isin(bird_voxels, maps[39]).any()
 
 
-def causal_static_voxels_recomputed(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
-    """The causal map as first built (the reference; benchmarks/quadratic_causal.py times the same):
-    each window's map rebuilt from the keys of every window before it."""
-    per_window = _window_keys(frames, params)
-    maps = [_static_of(per_window[:w], replace(params, static_min_windows=min(params.static_min_windows, w)))
-            if w else np.empty(0, np.int64) for w in range(len(per_window))]
-    return [maps[f // params.window_frames] for f in range(len(frames))]
-
-
-def _compact_on_a_grid(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
-    """The compact components as first built (the reference): labels on a dense grid of the box."""
-    from scipy import ndimage
-
-    lo = voxels.min(axis=0)
-    grid = np.zeros(tuple(voxels.max(axis=0) - lo + 1), bool)
-    local = voxels - lo
-    grid[local[:, 0], local[:, 1], local[:, 2]] = True
-    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
-    compact = np.zeros(labels.max() + 1, bool)
-    for k, box in enumerate(ndimage.find_objects(labels), start=1):
-        compact[k] = box is not None and all(s.stop - s.start <= max_extent_voxels for s in box)
-    return compact[labels[local[:, 0], local[:, 1], local[:, 2]]]
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_sparse_compact_components_equal_the_dense_grid_ones(seed):
     """Walls, drone-sized blobs, diagonal chains (26-connected only through a corner) and lone
@@ -239,7 +214,7 @@ def test_the_sparse_compact_components_equal_the_dense_grid_ones(seed):
     voxels = voxels[rng.permutation(len(voxels))]
     for extent in (0.0, 1.0, 3.0, 5.0, 8.0, 100.0):
         got = _compact_components(voxels, extent)
-        want = np.zeros(len(voxels), bool) if extent <= 0 else _compact_on_a_grid(voxels, extent)
+        want = np.zeros(len(voxels), bool) if extent <= 0 else compact_on_a_grid(voxels, extent)
         assert np.array_equal(got, want), extent
     assert 0 < _compact_components(voxels, 5.0).sum() < len(voxels)
 

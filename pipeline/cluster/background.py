@@ -25,8 +25,7 @@ _FORWARD = _OFFSETS[13 + 1 :]  # the 13 neighbours after a voxel: each 26-neighb
 
 
 def voxel_keys(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
-    v = np.floor(xyz / voxel_m).astype(np.int64) + _BIAS
-    return (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+    return _pack(np.floor(xyz / voxel_m).astype(np.int64) + _BIAS)
 
 
 def crop(xyz: np.ndarray, params: BackgroundParams) -> np.ndarray:
@@ -64,8 +63,7 @@ def _static_of_counts(keys: np.ndarray, counts: np.ndarray, windows: int, params
     parts = [(static >> 42) & 0x1FFFFF, (static >> 21) & 0x1FFFFF, static & 0x1FFFFF]
     v = np.stack(parts, axis=1)
     v = v[~_compact_components(v, params.compact_m / params.voxel_m)]
-    dilated = (v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)
-    return np.unique((dilated[:, 0] << 42) | (dilated[:, 1] << 21) | dilated[:, 2])
+    return np.unique(_pack((v[:, None, :] + _OFFSETS[None, :, :]).reshape(-1, 3)))
 
 
 class WindowCounts:
@@ -156,6 +154,7 @@ def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndar
 
 
 def _pack(voxels: np.ndarray) -> np.ndarray:
+    """(V, 3) non-negative integer voxel coordinates -> one int64 key each (21 bits an axis)."""
     return (voxels[:, 0] << 42) | (voxels[:, 1] << 21) | voxels[:, 2]
 
 
