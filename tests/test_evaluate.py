@@ -64,6 +64,11 @@ def test_score_stage_writes_the_contract_tables_plots_and_submission(small_shard
     assert all(every["methods"][n]["position_rmse_m"] == methods[n]["position_rmse_m"] for n in methods)
     report = (tmp_path / "score.md").read_text()
     assert "## Verdict" in report and "Best sanity row" in report and "Table 2" in report
+    # the verdict stays at most a dozen lines however many methods are scored; every name is in the tables
+    verdict = report.split("## Verdict", 1)[1].split("\n## ", 1)[0]
+    bullets = [line for line in verdict.splitlines() if line.startswith("- ")]
+    assert 6 <= len(bullets) <= 12 and len(methods) > 40, (len(bullets), len(methods))
+    assert "`fusion_paper:*` (all" in verdict or "fusion_paper:both" in verdict
     assert "## Pool `every` beside the whole pool" in report and "(oracle: reads the truth)" in report
     rows = list(csv.reader((tmp_path / "out" / "mmaud_results.csv").open()))
     assert rows[0] == ["Sequence", "Timestamp", "Position", "Classification"]

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
-from pipeline.evaluation.tables import ReportTables
+from collections.abc import Iterable
+
+from pipeline.evaluation.methods import MethodName
+from pipeline.evaluation.tables import FAMILIES, ReportTables
 from pipeline.learning.rig import Z as RIG_Z
 from pipeline.records import MethodKind, MethodResult, ScoreSummary, TrajectoryFigures
+
+_FAMILY_LABEL = {str(causality): label for causality, label in FAMILIES}  # "yes" -> "causal end to end"
 
 
 def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
@@ -55,7 +60,27 @@ def _listing(names: list[str]) -> str:
     return ", ".join(f"`{n}`" for n in names) if names else "none"
 
 
+def _grouped(names: list[str], universe: Iterable[str]) -> str:
+    """`names` listed, an estimator all of whose methods in `universe` are among them as
+    `<estimator>:*` (so the verdict stays a few lines however many forms a variant has)."""
+    def estimator(name: str) -> str:
+        return str(MethodName.parse(name).estimator)
+
+    chosen, pool = set(names), list(universe)
+    parts: list[str] = []
+    for est in dict.fromkeys(estimator(n) for n in names):
+        forms = [n for n in pool if estimator(n) == est]
+        if len(forms) > 1 and all(f in chosen for f in forms):
+            parts.append(f"`{est}:*` ({'both' if len(forms) == 2 else f'all {len(forms)}'} forms)")
+        else:
+            parts += [f"`{n}`" for n in names if estimator(n) == est]
+    return ", ".join(parts) if parts else "none"
+
+
 def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
+    """At most a dozen lines: the best sanity row, what beats it and what does not (grouped by
+    estimator), the best of each causal label against its own sanity row, the oracle, the networks
+    against their anchors. Every row is in the tables below."""
     m, v = summary.methods, summary.verdict
     bp, bv = m[v.best_sanity_position], m[v.best_sanity_velocity]
     learned = [n for n, r in m.items() if r.kind == MethodKind.learned]
@@ -63,54 +88,44 @@ def _verdict(summary: ScoreSummary, tables: ReportTables) -> list[str]:
     lines = [
         f"- Best sanity row on position: `{v.best_sanity_position}`, {_pos(bp)} m; on velocity: "
         f"`{v.best_sanity_velocity}`, {_vel(bv)} m/s.",
-        f"- Beat it on position (whole interval below): {_listing(v.beat_sanity_position)}.",
-        f"- Beat it on velocity: {_listing(v.beat_sanity_velocity)}.",
+        f"- Beat it (whole interval below) on position: {_listing(v.beat_sanity_position)}; on velocity: "
+        f"{_listing(v.beat_sanity_velocity)}.",
     ]
     lost_pos = [n for n in learned if n in v.not_beating_sanity_position]
-    lost_vel = [n for n in learned if n in v.not_beating_sanity_velocity]
-    if len(lost_pos) == len(learned):
-        lines.append(f"- **No learned method beats `{v.best_sanity_position}` on position**: the networks, as "
-                     "trained here, have not learned more than that simple predictor gives.")
-    elif lost_pos:
-        lines.append(f"- Learned methods that do **not** beat it on position: {_listing(lost_pos)}.")
     worse_pos = [n for n in learned if m[n].position_rmse_m >= bp.position_rmse_m]
-    if worse_pos:
-        lines.append(f"- Learned methods whose position RMSE is not even nominally below "
-                     f"`{v.best_sanity_position}`'s ({bp.position_rmse_m:.2f} m): {_listing(worse_pos)}.")
-    if len(lost_vel) == len(learned):
-        lines.append(f"- **No learned method beats `{v.best_sanity_velocity}` on velocity.**")
-    elif lost_vel:
-        lines.append(f"- Learned methods that do **not** beat it on velocity: {_listing(lost_vel)}.")
+    if lost_pos:
+        lead = ("**No learned method beats it on position**" if len(lost_pos) == len(learned)
+                else f"Learned methods that do **not** beat it on position ({len(lost_pos)} of {len(learned)})")
+        lines.append(f"- {lead}: {_grouped(lost_pos, m)}; {len(worse_pos)} of them not even nominally below "
+                     f"{bp.position_rmse_m:.2f} m.")
+    lost_vel = [n for n in learned if n in v.not_beating_sanity_velocity]
     lost_base = [n for n in baseline if n in v.not_beating_sanity_position]
-    if lost_base:
-        lines.append(f"- Baseline forms that do not beat it on position: {_listing(lost_base)}.")
+    lines.append(f"- Not beating it on velocity: {len(lost_vel)} of {len(learned)} learned methods; on position, "
+                 f"baselines: {_grouped(lost_base, m)}.")
     check = tables.baseline_check
     if check.best is None:
         lines.append("- **The classical baseline does not beat the constant predictor: it is broken, not beaten.**")
     else:
-        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: {_listing(check.beating)} (best "
-                     f"`{check.best}`, {_pos(m[check.best])} m vs {_pos(m[check.constant])} m).")
-    for label, kind, chosen in tables.best_by_family:
-        lines.append(f"- Best {kind} method, {label}: `{chosen}`, {_pos(m[chosen])} m, {_vel(m[chosen])} m/s.")
-    if tables.oracle:
-        lines.append("- The oracle association (it reads the truth: only the candidates within 1 m of it, under the "
-                     "same smoother and tracker; never best, never judged): "
-                     + "; ".join(f"`{n}` {_pos(m[n])} m" for n in tables.oracle)
-                     + ". Between it and a method lies association; between it and zero, sensing.")
-    lines += ["", "Like with like: each causal label against the best sanity row that looks no further ahead "
-              "(`yes` rows for `yes` methods; `yes` and `estimator` rows for `estimator` methods; all for `no`):", ""]
+        lines.append(f"- The classical (Kalman) baseline beats the constant predictor: best `{check.best}`, "
+                     f"{_pos(m[check.best])} m vs {_pos(m[check.constant])} m.")
+    best = {(label, kind): chosen for label, kind, chosen in tables.best_by_family}
     for label, family in v.by_causality.items():
         row = m[family.best_sanity_position]
-        lines.append(f"- causal `{label}`: best sanity row `{family.best_sanity_position}`, {_pos(row)} m. Beat it on "
-                     f"position: {_listing(family.beat_sanity_position)}; on velocity "
-                     f"(`{family.best_sanity_velocity}`): {_listing(family.beat_sanity_velocity)}.")
+        found = [f"best {kind} `{chosen}` {_pos(m[chosen])} m" for (lab, kind), chosen in best.items()
+                 if lab == _FAMILY_LABEL[label]]
+        lines.append(f"- Causal `{label}`: best sanity row `{family.best_sanity_position}`, {_pos(row)} m; beat it "
+                     f"on position: {_listing(family.beat_sanity_position)}; " + "; ".join(found) + ".")
+    if tables.oracle:
+        lines.append("- The oracle association (reads the truth: only the candidates within 1 m of it; never best, "
+                     "never judged): " + "; ".join(f"`{n}` {_pos(m[n])} m" for n in tables.oracle)
+                     + ". Between it and a method lies association; between it and zero, sensing.")
     beating = [n for n, a in v.against_anchor.items() if a.beats_position]
     losing = [n for n, a in v.against_anchor.items() if not a.beats_position]
-    lines += ["", "Each per-frame network against its own anchor without the network (same modalities, same form):",
-              "", f"- beats it on position (whole interval below): {_listing(beating)};",
-              f"- does **not**: {_listing(losing)};",
-              f"- lower median error than its anchor: "
-              f"{_listing([n for n, a in v.against_anchor.items() if a.lower_median])}."]
+    median = [n for n, a in v.against_anchor.items() if a.lower_median]
+    forms = list(v.against_anchor)
+    lines.append(f"- Each per-frame network against its own anchor (same modalities, same form; `:*` its forms "
+                 f"with an anchor): beats it on position: {_listing(beating)}. Does **not**: "
+                 f"{_grouped(losing, forms)}. Lower median: {_grouped(median, forms)}.")
     return lines
 
 
