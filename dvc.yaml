@@ -249,7 +249,6 @@ stages:
       - data/models/lidar_only
       - data/models/radar_only
       - data/models/drone_type
-      - data/models/depth_correction
       - pipeline/config.py
       - pipeline/dataset.py
       - pipeline/errors.py

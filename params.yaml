@@ -79,16 +79,18 @@ train:
                         2023-08-24-12-20-44_m300, '2023-08-25-09-*', '2023-08-25-1[0-2]-*']
         test_flights: [2023-08-24-13-05-12_mavic2, 2023-08-24-13-26-37_mavic3, 2023-08-24-13-48-03_phantom4,
                        2023-08-24-14-10-55_m300, 2023-08-24-14-33-21_m300, '2023-08-25-1[3-6]-*']
-    # a learned correction of the LiDAR candidates (kept clusters, Avia median) toward the prism, applied before the
-    # multi-target tracker (depth_correction:smoother / :tracker against multi_target:*); seconds on one core
-    depth_correction: {epochs: 200, batch_size: 256, learning_rate: 0.003, threads: 1,
-                       depth_correction: {hidden_size: 8}}
   # Trained only when asked for (`mmaud-pipe train data/shards data/models/<name> --variant <name>`;
   # `score` then scores every model it finds in data/models): beyond the paper's rows, and none beat
   # its own anchor or baseline, on the half-density world (2360fe1) nor on the real-density one
   # (fusion_token, fusion_nll: metrics/score.md at 0cbb104); together 62 % of the
   # demo's training time on an AMD EPYC (BENCHMARKS.md).
   on_request:
+    # a learned correction of the LiDAR candidates (kept clusters, Avia median) toward the prism, applied before the
+    # multi-target tracker (depth_correction:smoother / :tracker against multi_target:*); seconds on one core.
+    # On request since it beat neither anchor by interval (0.83 [0.22, 1.40] vs 0.83 [0.25, 1.39] m; median
+    # 0.18 vs 0.23 m: metrics/score.md at aad9f77) and stands for no paper row (issue 35 item 4)
+    depth_correction: {epochs: 200, batch_size: 256, learning_rate: 0.003, threads: 1,
+                       depth_correction: {hidden_size: 8}}
     # the paper's fusion with a non-degenerate attention over the other modality's point tokens
     fusion_token: {attention: token, modalities: fusion, loss: smooth_l1}
     # beyond the paper: radar Doppler and point age as inputs, a per-axis uncertainty head, and
