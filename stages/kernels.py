@@ -42,6 +42,21 @@ PORTABLE_KERNELS = {  # x86-64 only; elsewhere only ATen's scalar code is asked 
 }
 
 
+# Scheduling, not arithmetic: an OpenMP thread (torch's intra-op pool) that spins while it waits
+# takes the core from the thread it waits for whenever a machine runs more threads than cores
+# (two cluster workers of two threads each, two pytest workers, a neighbour's job). On the EPYC,
+# 2 cores under load: `train --variant radar_only --epochs 5` 120-173 s spinning, 25-34 s with
+# PASSIVE; the same weights to the byte (BENCHMARKS.md, "Threads that wait").
+THREAD_WAITS = {"OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def use_passive_thread_waits() -> None:
+    """Let idle OpenMP threads sleep instead of spin, unless the environment says otherwise
+    (before torch loads its OpenMP runtime, which reads the setting once)."""
+    for key, value in THREAD_WAITS.items():
+        os.environ.setdefault(key, value)
+
+
 def use_portable_kernels() -> None:
     """Set every portable-kernel variable not already in the environment (before numpy and torch load)."""
     if os.environ.get(NATIVE_SWITCH) == "1":

@@ -4,6 +4,9 @@ the best validation epoch is kept."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -86,3 +89,14 @@ def test_median_selection_keeps_the_epoch_with_the_lowest_median_error(small_sha
 def test_a_target_radius_must_be_positive():
     with pytest.raises(ConfigError, match="target_within_m"):
         TrainParams(target_within_m=0.0)
+
+
+def test_stages_let_idle_openmp_threads_sleep_unless_told_otherwise():
+    # spinning waits on an oversubscribed machine cost 4-6x the training time (stages/kernels.py)
+    probe = "import os, stages; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    assert subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "PASSIVE"
+    told = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                          capture_output=True, text=True, check=True)
+    assert told.stdout.strip() == "ACTIVE"
