@@ -7,6 +7,8 @@ and the grid labelling as the references the new ones are checked against).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from pipeline.cluster.background import _OFFSETS, _window_keys
@@ -54,7 +56,10 @@ def causal_static_voxels_recomputed(frames: list[np.ndarray], params: Background
     window's map built again from the keys of all the windows before it."""
     per_window = _window_keys(frames, params)
     maps = [_static_of(per_window[:w], params) if w else np.empty(0, np.int64) for w in range(len(per_window))]
-    return [maps[f // params.window_frames] for f in range(len(frames))]
+    # in the first window, the frames before each frame as one window (none before the first frame)
+    first = [_static_of(_window_keys(frames[:f], replace(params, window_frames=max(f, 1))),
+                        params) for f in range(min(params.window_frames, len(frames)))]
+    return first + [maps[f // params.window_frames] for f in range(len(first), len(frames))]
 
 
 def prefix_probabilities_rerun(model: ClusterLSTM, seq: SequenceTracklets) -> list[np.ndarray]:

@@ -175,15 +175,17 @@ def test_the_causal_background_is_learned_from_past_windows_only():
     frames = [wall.copy() for _ in range(100)]
     params = BackgroundParams(window_frames=10, static_min_windows=3)
     maps = causal_static_voxels(frames, params)
-    assert all(len(m) == 0 for m in maps[:10])  # one window must pass before anything is static
-    assert all(len(m) > 0 for m in maps[10:])
+    assert len(maps[0]) == 0  # the first frame has no past
+    assert all(len(m) > 0 for m in maps[1:])
     kept = [foreground_mask(f, m, params).sum() for f, m in zip(frames, maps, strict=True)]
-    assert kept[:10] == [50] * 10 and kept[10:] == [0] * 90  # the wall is clutter until the map has it
+    assert kept[0] == 50 and kept[1:] == [0] * 99  # the wall is clutter until the map has it: one frame
+    one_window = replace(params, static_min_windows=1)
+    np.testing.assert_array_equal(maps[5], static_voxels(frames[:5], one_window))  # the frames so far: one window
     np.testing.assert_array_equal(maps[-1], static_voxels(frames[:90], params))  # the windows before the last
 
 
 def test_before_static_min_windows_the_causal_map_holds_what_every_window_so_far_held():
-    """A wall seen from the start and a drone hovering 3 m beside it: from the second window on
+    """A wall seen from the start and a drone hovering 3 m beside it: from the second frame on
     the wall is background; the drone (compact, touching nothing) never is. A bird that crossed
     the first window only is not background in the second."""
     wall = np.array([[10.0 + 0.2 * i, 0.0, 1.0] for i in range(50)])
@@ -193,10 +195,11 @@ def test_before_static_min_windows_the_causal_map_holds_what_every_window_so_far
     params = BackgroundParams(window_frames=10, static_min_windows=3)
     maps = causal_static_voxels(frames, params)
     kept = [foreground_mask(f, m, params) for f, m in zip(frames, maps, strict=True)]
-    assert all(k.sum() == 54 for k in kept[:10])  # no map in the first window
-    for k in kept[10:]:
+    assert kept[0].sum() == 54  # no map before the second frame
+    for k in kept[1:]:
         assert not k[:50].any() and k[50:53].all()  # the wall goes, the drone stays
     bird_voxels = voxel_keys(bird, params.voxel_m)
+    assert all(k[53] for k in kept[:10])  # the bird in the first window: compact, never the map's
     assert not np.isin(bird_voxels, maps[19]).any() and not np.isin(bird_voxels, maps[39]).any()
 
 

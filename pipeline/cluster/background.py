@@ -104,20 +104,31 @@ def static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> np.ndar
 
 
 def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
-    """Per frame: the static voxels of the windows finished before the frame's own window (the
-    past only, as a live system has it). The first window has none: the background is learned
-    while the recording runs. Until `static_min_windows` windows are finished a voxel is static
-    when it had points in every one of them (a live system cannot wait those 6 s for its first
-    map: the frames before it are clustered whole, ~150 clusters each at real density); the
-    compact rule keeps a drone that hovered there. No setting: one window is the first moment a
-    map can exist. The window counts are kept
-    running (`WindowCounts`): one merge and one map per finished window."""
+    """Per frame: the static voxels of the past only, as a live system has them. Until
+    `static_min_windows` windows are finished a voxel is static when it had points in every one
+    of them, and until the first window is finished the frames so far count as that window (a
+    live system cannot wait for its first map: a frame without one is clustered whole, ~4,100
+    foreground points and ~150 clusters at real density, ~90 ms); the compact rule keeps a drone
+    that hovered there. No setting: the first frame is the only one without a past. From the
+    second window on, the map of the windows finished before the frame's own, from running
+    window counts (`WindowCounts`): one merge and one map per finished window."""
     counts = WindowCounts()
     maps = []
     for w, keys in enumerate(_window_keys(frames, params)):
         maps.append(counts.static(params) if w else np.empty(0, np.int64))
         counts.add(keys)
-    return [maps[f // params.window_frames] for f in range(len(frames))]
+    first = _first_window_maps(frames[: params.window_frames], params)
+    return first + [maps[f // params.window_frames] for f in range(len(first), len(frames))]
+
+
+def _first_window_maps(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
+    """Per frame of the first window: the map of the frames before it taken as one window
+    (`WindowCounts.static`'s rule for one window); none for the first frame."""
+    maps, seen = [], np.empty(0, np.int64)
+    for f in frames:
+        maps.append(_static_of_counts(seen, np.ones(len(seen), np.int64), 1, params, 1))
+        seen = np.union1d(seen, voxel_keys(f[crop(f, params)], params.voxel_m))
+    return maps
 
 
 def _compact_components(voxels: np.ndarray, max_extent_voxels: float) -> np.ndarray:
