@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import cached_property
 
 import numpy as np
 
@@ -93,6 +94,28 @@ def _progress(leg_t: np.ndarray, duration: np.ndarray, speed: np.ndarray, ramp: 
 
 
 @dataclass(frozen=True)
+class _LegTable:
+    """The legs as arrays, one row per leg: what `FlightPlan.state` looks its times up in (built
+    once per plan, not per call: the synth asks for states several times a frame)."""
+
+    start_s: np.ndarray  # (L,)
+    duration_s: np.ndarray  # (L,)
+    cruise_mps: np.ndarray  # (L,)
+    ramp_s: np.ndarray  # (L,)
+    origin_m: np.ndarray  # (L, 3)
+    direction: np.ndarray  # (L, 3) unit vector origin -> target; zeros for a hover
+
+    @classmethod
+    def of(cls, legs: tuple[Leg, ...]) -> _LegTable:
+        origin = np.stack([leg.origin_m for leg in legs])
+        delta = np.stack([leg.target_m for leg in legs]) - origin
+        length = xm.norm3(delta)
+        return cls(np.array([leg.start_s for leg in legs]), np.array([leg.duration_s for leg in legs]),
+                   np.array([leg.cruise_mps for leg in legs]), np.array([leg.ramp_s for leg in legs]),
+                   origin, delta / np.where(length > 0, length, 1.0)[:, None])
+
+
+@dataclass(frozen=True)
 class FlightPlan:
     """A whole flight: its legs in time order, the slow wander, and the airframe's heading."""
 
@@ -108,22 +131,20 @@ class FlightPlan:
         last = self.legs[-1]
         return last.start_s + last.duration_s
 
+    @cached_property
+    def _table(self) -> _LegTable:
+        return _LegTable.of(self.legs)
+
     def state(self, t_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(position (n, 3), velocity (n, 3)) of the body centre at flight times `t_s`."""
         t = np.atleast_1d(np.asarray(t_s, np.float64))
-        starts = np.array([leg.start_s for leg in self.legs])
-        k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.legs) - 1)
-        origin = np.stack([leg.origin_m for leg in self.legs])[k]
-        target = np.stack([leg.target_m for leg in self.legs])[k]
-        duration = np.array([leg.duration_s for leg in self.legs])[k]
-        speed = np.array([leg.cruise_mps for leg in self.legs])[k]
-        ramp = np.array([leg.ramp_s for leg in self.legs])[k]
-        leg_t = np.clip(t - starts[k], 0.0, duration)
-        s, v = _progress(leg_t, duration, speed, ramp)
-        delta = target - origin
-        length = xm.norm3(delta)
-        direction = delta / np.where(length > 0, length, 1.0)[:, None]
-        position = origin + s[:, None] * direction
+        table = self._table
+        k = np.clip(np.searchsorted(table.start_s, t, side="right") - 1, 0, len(self.legs) - 1)
+        duration = table.duration_s[k]
+        leg_t = np.clip(t - table.start_s[k], 0.0, duration)
+        s, v = _progress(leg_t, duration, table.cruise_mps[k], table.ramp_s[k])
+        direction = table.direction[k]
+        position = table.origin_m[k] + s[:, None] * direction
         velocity = v[:, None] * direction
         sin, cos = xm.sin_cos(self.wander_omega_rad_s[None] * t[:, None, None] + self.wander_phase_rad[None])
         terms = self.wander_amplitude_m[None] * sin
