@@ -19,6 +19,7 @@ from pipeline.synth import exactmath as xm
 from pipeline.synth.airframe import directions_to_body, intersect, to_body
 from pipeline.synth.config import DRONE_TYPES, REAL_V1_DYNAMICS, SHORT_DRAWS, FlightConfig, SceneConfig, preset_config
 from pipeline.synth.flight import Pattern
+from pipeline.synth.scene import Reach, mover_boxes, raycast, reaches
 from pipeline.synth.stats import whole_flight_statistics
 from pipeline.synth.world import NS, FlightSim, Source
 from stages import synth
@@ -148,6 +149,28 @@ def test_mid360_frames_are_mostly_zero_rows_with_a_few_thousand_returns(demo_sim
     assert sky.min() >= 100 and sky.max() <= 430
     ground = np.concatenate([f.xyz[f.source == Source.ground, 2] for f in mid360_frames])
     assert abs(np.median(ground) - demo_sim.world.scene.ground_z_m) < 0.05
+
+
+def test_raycast_culling_by_sector_and_band_changes_no_range(demo_sim):
+    """Every ray tested against every primitive gives the same ranges and hits, to the bit, as the
+    culled cast: the demo scene with its movers, and primitives that wrap the pseudo-angle's 0,
+    stand over the sensor or around it."""
+    g = demo_sim.scene.ground_z_m
+    demo = np.concatenate([demo_sim.scene.boxes, mover_boxes(demo_sim.scene, demo_sim.world.scene, 7.0)])
+    odd_boxes = np.array([[[6.0, -1.0, g], [8.0, 1.0, 2.0]],  # across +x: its sector wraps 0
+                          [[-1.0, -1.0, 3.0], [1.0, 1.0, 4.0]],  # a roof over the sensor
+                          [[-9.0, -9.0, g], [9.0, 9.0, g + 0.5]]])  # a slab around it
+    odd_spheres = np.array([[10.0, 0.0, 1.0, 2.0], [0.3, 0.2, 0.0, 1.0], [0.5, 0.0, 5.0, 1.0]])
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(20000, 3))
+    dirs = np.concatenate([dirs / xm.norm3(dirs)[:, None], np.eye(3), -np.eye(3)])
+    for boxes, spheres in ((demo, demo_sim.scene.spheres), (odd_boxes, odd_spheres)):
+        culled = raycast(dirs, boxes, spheres, g)
+        every_ray = [Reach((-np.inf, np.inf), None, r.blind) for r in reaches(boxes, spheres)]
+        unculled = raycast(dirs, boxes, spheres, g, every_ray)
+        assert (culled[1] > 0).sum() > 100  # rays do meet the primitives
+        np.testing.assert_array_equal(culled[0], unculled[0])
+        np.testing.assert_array_equal(culled[1], unculled[1])
 
 
 def test_lidar_points_are_integer_millimetres_and_reflectivity_integer_like_a_livox_driver(demo_sim,

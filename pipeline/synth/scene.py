@@ -77,17 +77,58 @@ def mover_boxes(scene: Scene, config: SceneConfig, t_s: float) -> np.ndarray:
 GROUND = 0  # raycast hit index: 0 ground, 1..B boxes, B+1..B+S spheres, -1 none
 
 
-def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m: float
-            ) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Reach:
+    """The rays from the sensor that may meet a primitive: tan(elevation) in `band` and, unless
+    `arc` is None (a primitive around the sensor), pseudo-angle in the arc [start, start + width)
+    (period 4). It depends on the primitive only, so a static scene's are worked out once."""
+
+    band: tuple[float, float]
+    arc: tuple[float, float] | None
+    blind: bool = False  # the sensor inside a crown: its rays are not tested against it
+
+
+def box_reach(lo: np.ndarray, hi: np.ndarray) -> Reach:
+    corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    return Reach(_box_band(lo, hi), _arc(xm.pseudo_angle(corners[:, 0], corners[:, 1])))
+
+
+def sphere_reach(sphere: np.ndarray) -> Reach:
+    cx, cy, cz, radius = (float(v) for v in sphere)
+    band = _sphere_band(sphere)
+    horizontal2 = cx * cx + cy * cy
+    if cx * cx + cy * cy + cz * cz <= radius * radius:
+        return Reach(band, None, blind=True)
+    if horizontal2 <= radius * radius:
+        return Reach(band, None)
+    # the crown's azimuth sector: its centre's direction turned both ways by the half angle
+    h = float(np.sqrt(horizontal2))
+    sin_half = radius / h
+    cos_half = float(np.sqrt(1.0 - sin_half * sin_half))
+    ux, uy = cx / h, cy / h
+    edges = np.array([[ux * cos_half - uy * sin_half, uy * cos_half + ux * sin_half],
+                      [ux * cos_half + uy * sin_half, uy * cos_half - ux * sin_half]])
+    return Reach(band, _arc(xm.pseudo_angle(edges[:, 0], edges[:, 1])))
+
+
+def reaches(boxes: np.ndarray, spheres: np.ndarray) -> list[Reach]:
+    """One `Reach` per box, then one per sphere: raycast's `reach`."""
+    return [box_reach(lo, hi) for lo, hi in boxes] + [sphere_reach(sphere) for sphere in spheres]
+
+
+def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m: float,
+            reach: list[Reach] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Range to the first hit along unit rays from the origin, and which primitive was hit.
 
     Returns (range_m (N,), hit (N,) int16: -1 none, 0 ground, 1..B box, B+1.. sphere).
-    Each primitive is only tested against the rays inside its azimuth sector (rays sorted by
-    their pseudo-angle once) and its elevation band, and only rays below the highest band are
-    sorted at all (the zenith-facing Avia's meet nothing but sky), which makes a 20k-ray frame
-    a few milliseconds. A ray outside a primitive's band cannot meet it, so leaving it out
-    changes no range: the bands are conservative by a margin far above rounding.
+    Each primitive is only tested against the rays of its `Reach` (`reaches(boxes, spheres)`
+    unless given): those inside its azimuth sector (rays bucketed by their pseudo-angle once) and
+    its elevation band, and only rays below the highest band are bucketed at all (the
+    zenith-facing Avia's meet nothing but sky), which makes a 20k-ray frame a few milliseconds.
+    A ray outside a primitive's band cannot meet it, so leaving it out changes no range: the
+    bands are conservative by a margin far above rounding.
     """
+    reach = reaches(boxes, spheres) if reach is None else reach
     n = len(dirs)
     dirs = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
     best = np.full(n, np.inf)
@@ -96,19 +137,13 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
     best[down] = ground_z_m / dirs[down, 2]
     hit[down] = GROUND
     tangent = dirs[:, 2] / np.sqrt(dirs[:, 0] * dirs[:, 0] + dirs[:, 1] * dirs[:, 1])  # tan(elevation)
-    box_bands = [_box_band(lo, hi) for lo, hi in boxes]
-    sphere_bands = [_sphere_band(sphere) for sphere in spheres]
-    highest = max((band[1] for band in box_bands + sphere_bands), default=-np.inf)
+    highest = max((r.band[1] for r in reach), default=-np.inf)
     reachable = np.flatnonzero(tangent <= highest)
     if not len(reachable):
         return best, hit
-    angle = xm.pseudo_angle(dirs[reachable, 0], dirs[reachable, 1])
-    order = reachable[np.argsort(angle, kind="stable")]
-    sorted_angle = np.sort(angle, kind="stable")
+    by_angle = _RaysByAngle(reachable, xm.pseudo_angle(dirs[reachable, 0], dirs[reachable, 1]))
     for b, (lo, hi) in enumerate(boxes):
-        corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-        rays = _in_band(_sector(order, sorted_angle, xm.pseudo_angle(corners[:, 0], corners[:, 1])), tangent,
-                        box_bands[b])
+        rays = _in_band(by_angle.arc(reach[b].arc), tangent, reach[b].band)
         if not len(rays):
             continue
         d = dirs[rays]
@@ -121,25 +156,14 @@ def raycast(dirs: np.ndarray, boxes: np.ndarray, spheres: np.ndarray, ground_z_m
         best[rays[closer]] = t[closer]
         hit[rays[closer]] = 1 + b
     for s, (cx, cy, cz, radius) in enumerate(spheres):
-        centre = np.array([cx, cy, cz])
-        dist2 = cx * cx + cy * cy + cz * cz
-        horizontal2 = cx * cx + cy * cy
-        if dist2 <= radius * radius:
+        sphere = reach[len(boxes) + s]
+        if sphere.blind:
             continue
-        if horizontal2 > radius * radius:
-            # the crown's azimuth sector: its centre's direction turned both ways by the half angle
-            h = float(np.sqrt(horizontal2))
-            sin_half = radius / h
-            cos_half = float(np.sqrt(1.0 - sin_half * sin_half))
-            ux, uy = cx / h, cy / h
-            edges = np.array([[ux * cos_half - uy * sin_half, uy * cos_half + ux * sin_half],
-                              [ux * cos_half + uy * sin_half, uy * cos_half - ux * sin_half]])
-            rays = _sector(order, sorted_angle, xm.pseudo_angle(edges[:, 0], edges[:, 1]))
-        else:
-            rays = order
-        rays = _in_band(rays, tangent, sphere_bands[s])
+        rays = _in_band(by_angle.arc(sphere.arc), tangent, sphere.band)
         if not len(rays):
             continue
+        centre = np.array([cx, cy, cz])
+        dist2 = cx * cx + cy * cy + cz * cz
         proj = xm.dot3(dirs[rays], centre)
         inside = radius * radius - (dist2 - proj * proj)
         t = np.where((inside >= 0) & (proj > 0), proj - np.sqrt(np.maximum(inside, 0)), np.inf)
@@ -181,22 +205,53 @@ def _in_band(rays: np.ndarray, tangent: np.ndarray, band: tuple[float, float]) -
     return rays[(t >= band[0]) & (t <= band[1])]
 
 
-def _sector(order: np.ndarray, sorted_angle: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Indices of rays whose pseudo-angle lies in the smallest arc spanning `angles` (period 4)."""
+def _arc(angles: np.ndarray) -> tuple[float, float] | None:
+    """(start, width) of the smallest arc spanning the pseudo-angles `angles` (period 4); None
+    where it is half the circle or more (a primitive around the sensor: test every ray)."""
     angles = np.sort(np.mod(angles, 4.0))
     gaps = np.diff(np.concatenate([angles, angles[:1] + 4.0]))
     widest = int(np.argmax(gaps))  # the arc is the complement of the widest gap
-    start = angles[(widest + 1) % len(angles)]
     width = 4.0 - gaps[widest]
-    if width >= 2.0:  # a primitive around the sensor: test every ray
-        return order
-    stop = start + width
-    if stop <= 4.0:
-        i, j = np.searchsorted(sorted_angle, [start, stop])
-        return order[i:j]
-    i = np.searchsorted(sorted_angle, start)
-    j = np.searchsorted(sorted_angle, stop - 4.0)
-    return np.concatenate([order[i:], order[:j]])
+    if width >= 2.0:
+        return None
+    return float(angles[(widest + 1) % len(angles)]), float(width)
+
+
+class _RaysByAngle:
+    """Rays bucketed by pseudo-angle in bins of 1/256 (a 16-bit key: numpy's stable sort is a
+    radix sort there, ~30x faster than sorting the angles), so the rays of an arc are the slice of
+    its bins, less the few at the ends that an exact compare of their angles leaves out."""
+
+    _SCALE = 256.0  # bins per unit of pseudo-angle: a power of two, so angle * scale is exact
+    _LAST = 1023  # pseudo-angles lie in [0, 4)
+
+    def __init__(self, rays: np.ndarray, angle: np.ndarray) -> None:
+        bins = np.minimum(np.floor(angle * self._SCALE), self._LAST).astype(np.int16)
+        order = np.argsort(bins, kind="stable")
+        self.rays, self.angle = rays[order], angle[order]
+        # first[b]: position of bin b's first ray in the bucketed order; first[LAST + 1]: all
+        self.first = np.concatenate([[0], np.cumsum(np.bincount(bins, minlength=self._LAST + 1))])
+
+    def _bin(self, angle: float) -> int:
+        return min(int(angle * self._SCALE), self._LAST)  # int() floors: angle >= 0
+
+    def _between(self, lo: float, hi: float | None) -> np.ndarray:
+        """Rays with lo <= angle < hi (no upper bound for None)."""
+        i = self.first[self._bin(lo)]
+        j = self.first[-1] if hi is None else self.first[self._bin(hi) + 1]
+        angle = self.angle[i:j]
+        inside = angle >= lo if hi is None else (angle >= lo) & (angle < hi)
+        return self.rays[i:j][inside]
+
+    def arc(self, arc: tuple[float, float] | None) -> np.ndarray:
+        """The rays whose pseudo-angle lies in the arc (start, width): all for None."""
+        if arc is None:
+            return self.rays
+        start, width = arc
+        stop = start + width
+        if stop <= 4.0:
+            return self._between(start, stop)
+        return np.concatenate([self._between(start, None), self._between(0.0, stop - 4.0)])
 
 
 def unit_vectors(azimuth_rad: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ import heapq
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
+from functools import cached_property
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from pipeline.synth import exactmath as xm
 from pipeline.synth.airframe import Airframe, Box, directions_to_body, intersect, rotate_heading, to_body
 from pipeline.synth.config import DRONE_TYPES, FlightConfig, WorldConfig
 from pipeline.synth.flight import FlightPlan, make_plan
-from pipeline.synth.scene import Scene, build_scene, mover_boxes, raycast, unit_vectors
+from pipeline.synth.scene import Reach, Scene, box_reach, build_scene, mover_boxes, raycast, sphere_reach, unit_vectors
 
 NS = 1_000_000_000
 MODALITIES = ("mid360", "avia", "radar", "gt")
@@ -160,22 +161,32 @@ class FlightSim:
         return np.asarray(out, float).reshape(-1, 3)
 
     # --- LiDARs --------------------------------------------------------------------------
-    def _static_and_movers(self, t_s: float) -> np.ndarray:
-        movers = mover_boxes(self.scene, self.world.scene, t_s)
-        return np.concatenate([self.scene.boxes, movers])
+    @cached_property
+    def _static_reach(self) -> tuple[list[Reach], list[Reach]]:
+        """The static boxes' and the crowns' `Reach`: the same every frame."""
+        return [box_reach(lo, hi) for lo, hi in self.scene.boxes], [sphere_reach(s) for s in self.scene.spheres]
 
-    def _cast(self, dirs: np.ndarray, t_s: float, max_range_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """Ranges (inf = no return) and Source codes of the scene for rays from the sensor origin."""
-        boxes = self._static_and_movers(t_s)
-        rng_m, hit = raycast(dirs, boxes, self.scene.spheres, self.scene.ground_z_m)
-        n_buildings, n_boxes = self.world.scene.n_buildings, len(boxes)
+    @cached_property
+    def _hit_sources(self) -> np.ndarray:
+        """Source code of each raycast hit index (static boxes, car, person, crowns), then
+        Source.none for hit -1."""
+        n_buildings, n_boxes = self.world.scene.n_buildings, len(self.scene.boxes) + 2  # + the car, the person
         codes = np.full(1 + n_boxes + len(self.scene.spheres) + 1, Source.none, np.int8)
         codes[0] = Source.ground
         codes[1 : 1 + n_buildings] = Source.building
         codes[1 + n_buildings : n_boxes - 1] = Source.tree  # trunks
         codes[n_boxes - 1], codes[n_boxes] = Source.car, Source.person
         codes[1 + n_boxes : -1] = Source.tree  # crowns
-        source = codes[hit]  # hit -1 maps to the trailing Source.none
+        return codes
+
+    def _cast(self, dirs: np.ndarray, t_s: float, max_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Ranges (inf = no return) and Source codes of the scene for rays from the sensor origin."""
+        movers = mover_boxes(self.scene, self.world.scene, t_s)
+        static_boxes, crowns = self._static_reach
+        reach = [*static_boxes, *(box_reach(lo, hi) for lo, hi in movers), *crowns]
+        rng_m, hit = raycast(dirs, np.concatenate([self.scene.boxes, movers]), self.scene.spheres,
+                             self.scene.ground_z_m, reach)
+        source = self._hit_sources[hit]  # hit -1 maps to the trailing Source.none
         far = rng_m > max_range_m
         return np.where(far, np.inf, rng_m), np.where(far, Source.none, source).astype(np.int8)
 
