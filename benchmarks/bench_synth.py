@@ -26,17 +26,20 @@ from stages.params import load_section
 
 
 def frame_pairs(sim: FlightSim, frames: int) -> tuple[float, float, str]:
-    """Wall and CPU seconds for the first `frames` Mid-360 and Avia frames, and a digest of their
-    arrays (CPU time is the steadier figure on a shared machine)."""
+    """Wall and CPU seconds making the first `frames` Mid-360 and Avia frames (CPU time is the
+    steadier figure on a shared machine), and a digest of their arrays (not timed)."""
     digest = hashlib.sha256()
-    start, start_cpu = time.perf_counter(), time.process_time()
+    wall_s = cpu_s = 0.0
     for modality in ("mid360", "avia"):
-        for k, frame in enumerate(sim.frames(modality)):
-            if k == frames:
-                break
+        stream = sim.frames(modality)
+        for _ in range(frames):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            frame = next(stream)
+            wall_s += time.perf_counter() - start
+            cpu_s += time.process_time() - start_cpu
             for array in (frame.xyz, frame.intensity, frame.source, frame.time_offset_ns):
                 digest.update(array.tobytes())
-    return time.perf_counter() - start, time.process_time() - start_cpu, digest.hexdigest()[:16]
+    return wall_s, cpu_s, digest.hexdigest()[:16]
 
 
 def main() -> None:
