@@ -25,9 +25,13 @@ _LN10 = 2.302585092994046
 
 
 def _horner(z: np.ndarray, coefficients: tuple[float, ...]) -> np.ndarray:
-    out = np.full_like(z, coefficients[-1])
-    for c in coefficients[-2::-1]:
-        out = out * z + c
+    """sum c_i z^i, as ((c_n z + c_n-1) z + ...) + c_0: each step one product, then one sum,
+    written in place (the same roundings as fresh arrays, without their allocations)."""
+    out = np.multiply(z, coefficients[-1])
+    out += coefficients[-2]
+    for c in coefficients[-3::-1]:
+        out *= z
+        out += c
     return out
 
 
@@ -39,9 +43,13 @@ def sin_cos(x: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     r2 = r * r
     s = r * _horner(r2, _SIN)
     c = _horner(r2, _COS)
-    quadrant = (k.astype(np.int64) & 3)
-    sin = np.where(quadrant == 0, s, np.where(quadrant == 1, c, np.where(quadrant == 2, -s, -c)))
-    cos = np.where(quadrant == 0, c, np.where(quadrant == 1, -s, np.where(quadrant == 2, -c, s)))
+    quadrant = k.astype(np.int64) & 3
+    # quadrant q: sin x = s, c, -s, -c and cos x = c, -s, -c, s: an odd q swaps the two, and
+    # the sign flips (exactly) for sin in q 2, 3 and for cos in q 1, 2
+    odd = (quadrant & 1).astype(bool)
+    sin, cos = np.where(odd, c, s), np.where(odd, s, c)
+    np.negative(sin, out=sin, where=quadrant >= 2)
+    np.negative(cos, out=cos, where=(quadrant == 1) | (quadrant == 2))
     return sin, cos
 
 
