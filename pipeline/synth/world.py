@@ -13,7 +13,7 @@ import heapq
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -190,12 +190,13 @@ class FlightSim:
         far = rng_m > max_range_m
         return np.where(far, np.inf, rng_m), np.where(far, Source.none, source).astype(np.int8)
 
-    def _target_hits(self, airframe: Airframe, centre_at, heading: np.ndarray, dirs: np.ndarray,
-                     row_t_s: np.ndarray, scene_m: np.ndarray, rng: np.random.Generator
+    def _target_hits(self, airframe: Airframe, centre_at, heading: np.ndarray, dirs: np.ndarray, t_s: float,
+                     row_offset_s: np.ndarray, scene_m: np.ndarray, rng: np.random.Generator
                      ) -> tuple[np.ndarray, np.ndarray]:
         """Rows whose beam meets the target first, and their ranges: each beam cast against the
-        airframe where it is at that row's time (the target moves during the scan)."""
-        mid = centre_at(row_t_s[len(row_t_s) // 2 : len(row_t_s) // 2 + 1])[0]
+        airframe where it is at that row's time t_s + row_offset_s (the target moves during the scan)."""
+        middle = len(row_offset_s) // 2
+        mid = centre_at(t_s + row_offset_s[middle : middle + 1])[0]
         distance = float(xm.norm3(mid))
         reach = airframe.bounding_radius_m + 0.5  # the body's size and how far it moves in a scan
         if distance > reach:
@@ -205,7 +206,7 @@ class FlightSim:
             near = np.arange(len(dirs))
         if not len(near):
             return near, np.zeros(0)
-        centres = centre_at(row_t_s[near])
+        centres = centre_at(t_s + row_offset_s[near])
         d = dirs[near]
         t = intersect(airframe, to_body(np.zeros_like(d), centres, heading), directions_to_body(d, heading), rng)
         first = np.isfinite(t) & (t < scene_m[near])
@@ -215,16 +216,15 @@ class FlightSim:
                      dirs: np.ndarray, max_range_m: float, rng: np.random.Generator) -> Frame:
         lid = self.world.lidar
         rows = len(dirs)
-        row_offset_ns = (np.arange(rows, dtype=np.int64) * round(lid.scan_s * NS)) // max(rows, 1)
-        row_t_s = t_s + row_offset_ns / NS
+        row_offset_ns, row_offset_s = _row_offsets(rows, round(lid.scan_s * NS))
         ranges, source = self._cast(dirs, t_s, max_range_m)
         hits, along = self._target_hits(self.drone.airframe, lambda t: self.body_state(t)[0], self.plan.heading,
-                                        dirs, row_t_s, ranges, rng)
+                                        dirs, t_s, row_offset_s, ranges, rng)
         keep = along <= max_range_m
         ranges[hits[keep]], source[hits[keep]] = along[keep], Source.drone
         for centre in self.bird_positions(t_s):
             birds, along = self._target_hits(_BIRD, lambda t, c=centre: np.tile(c, (len(t), 1)), np.array([1.0, 0.0]),
-                                             dirs, row_t_s, ranges, rng)
+                                             dirs, t_s, row_offset_s, ranges, rng)
             keep = along <= max_range_m
             ranges[birds[keep]], source[birds[keep]] = along[keep], Source.bird
         lost = rng.random(rows) < lid.mid360_dropout
@@ -241,8 +241,9 @@ class FlightSim:
             xyz[slots] = dirs[slots] * rng.uniform(100, 430, (n_sky, 1))
             intensity[slots] = rng.uniform(0, 5, n_sky)
             source[slots] = Source.sky_noise
-        xyz[source == Source.none] = 0.0
-        intensity[source == Source.none] = 0.0
+        nothing = source == Source.none
+        np.copyto(xyz, 0.0, where=nothing[:, None])  # +0.0, where dirs * 0 may have left -0.0
+        intensity[nothing] = 0.0
         body = self.body_state(t_s)[0][0]
         return Frame(modality, k, stamp_ns, receive_ns, _as_driver_floats(xyz, lid.point_resolution_m),
                      np.round(intensity).astype(np.float32), np.zeros(rows, np.float32), source,
@@ -403,4 +404,17 @@ def _as_driver_floats(xyz_m: np.ndarray, resolution_m: float) -> np.ndarray:
     """float32 metres as a Livox ROS driver writes them: integer quanta times the resolution."""
     if resolution_m <= 0:
         return xyz_m.astype(np.float32)
-    return (np.round(xyz_m / resolution_m) * resolution_m).astype(np.float32)
+    quanta = np.divide(xyz_m, resolution_m)
+    np.round(quanta, out=quanta)
+    quanta *= resolution_m  # in place: the same roundings as new arrays, without their page faults
+    return quanta.astype(np.float32)
+
+
+@lru_cache(maxsize=8)
+def _row_offsets(rows: int, scan_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R,) int64 ns and float64 s: when in the scan each of a LiDAR frame's rows is taken (the
+    same every frame; read-only, as frames share them)."""
+    offset_ns = (np.arange(rows, dtype=np.int64) * scan_ns) // max(rows, 1)
+    offset_s = offset_ns / NS
+    offset_ns.flags.writeable = offset_s.flags.writeable = False
+    return offset_ns, offset_s
