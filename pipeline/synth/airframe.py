@@ -12,6 +12,7 @@ and where the prism is mounted, are assumed (MMAUD does not publish either).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -37,13 +38,39 @@ class Disc:
 
 
 @dataclass(frozen=True)
+class _PrimitiveTable:
+    """An airframe's boxes and discs as arrays, one row each, in their order (what `intersect`
+    casts against)."""
+
+    box_centre_m: np.ndarray  # (B, 3)
+    box_half_m: np.ndarray  # (B, 3)
+    box_cos: np.ndarray  # (B,) the yaw's cos, sin
+    box_sin: np.ndarray
+    box_hit_probability: tuple[float, ...]
+    disc_centre_m: np.ndarray  # (D, 3)
+    disc_radius2_m2: np.ndarray  # (D,) squared radii
+    disc_hit_probability: np.ndarray  # (D,)
+
+
+@dataclass(frozen=True)
 class Airframe:
     boxes: tuple[Box, ...]
     discs: tuple[Disc, ...]
     prism_m: tuple[float, float, float]  # the Leica prism in the body frame (the ground truth's point)
     scatterers_m: tuple[tuple[float, float, float], ...]  # strong radar reflectors: motors, body corners
 
-    @property
+    @cached_property
+    def table(self) -> _PrimitiveTable:
+        return _PrimitiveTable(
+            np.array([b.centre_m for b in self.boxes], float).reshape(-1, 3),
+            np.array([b.half_m for b in self.boxes], float).reshape(-1, 3),
+            np.array([b.yaw[0] for b in self.boxes], float), np.array([b.yaw[1] for b in self.boxes], float),
+            tuple(b.hit_probability for b in self.boxes),
+            np.array([d.centre_m for d in self.discs], float).reshape(-1, 3),
+            np.array([d.radius_m * d.radius_m for d in self.discs], float),
+            np.array([d.hit_probability for d in self.discs], float))
+
+    @cached_property
     def bounding_radius_m(self) -> float:
         corners = [np.sqrt(sum((abs(c) + h) ** 2 for c, h in zip(b.centre_m, b.half_m, strict=True)))
                    + max(b.half_m) for b in self.boxes]
@@ -81,38 +108,44 @@ def quadcopter(body_m: tuple[float, float, float], diagonal_m: float, arm_m: flo
 def intersect(airframe: Airframe, origin_m: np.ndarray, direction: np.ndarray, rng: np.random.Generator
               ) -> np.ndarray:
     """(R,) range along each ray (body frame: `origin_m` (R, 3), unit `direction` (R, 3)) to the
-    first surface it meets, inf where it meets none. A disc stops a ray with its hit probability."""
-    best = np.full(len(origin_m), np.inf)
-    for box in airframe.boxes:
-        c, s = box.yaw
-        o = origin_m - np.asarray(box.centre_m)
-        # into the box's frame: turn by -yaw about z
-        ox, oy = c * o[:, 0] + s * o[:, 1], -s * o[:, 0] + c * o[:, 1]
-        dx, dy = c * direction[:, 0] + s * direction[:, 1], -s * direction[:, 0] + c * direction[:, 1]
-        t = _slab(np.stack([ox, oy, o[:, 2]], 1), np.stack([dx, dy, direction[:, 2]], 1), np.asarray(box.half_m))
-        if box.hit_probability < 1.0:
-            t = np.where(rng.random(len(t)) < box.hit_probability, t, np.inf)
-        best = np.minimum(best, t)
-    for disc in airframe.discs:
-        cx, cy, cz = disc.centre_m
-        dz = direction[:, 2]
-        safe = np.where(np.abs(dz) > 1e-9, dz, 1e-9)
-        t = (cz - origin_m[:, 2]) / safe
-        x = origin_m[:, 0] + t * direction[:, 0] - cx
-        y = origin_m[:, 1] + t * direction[:, 1] - cy
-        inside = (t > 0) & (np.abs(dz) > 1e-9) & (x * x + y * y <= disc.radius_m * disc.radius_m)
-        hit = inside & (rng.random(len(t)) < disc.hit_probability)
-        best = np.minimum(best, np.where(hit, t, np.inf))
-    return best
+    first surface it meets, inf where it meets none. A disc stops a ray with its hit probability.
+
+    Every box at once, then every disc at once ((B, R) arrays: a few hundred rays meet a drone,
+    so a loop over its 13-17 primitives was mostly call overhead); the random draws come in the
+    same order and sizes as one primitive after another: the partly-hit boxes', then the discs'."""
+    table = airframe.table
+    o = origin_m[None] - table.box_centre_m[:, None]  # (B, R, 3)
+    c, s = table.box_cos[:, None], table.box_sin[:, None]
+    # into each box's frame: turn by -yaw about z
+    ox, oy = c * o[..., 0] + s * o[..., 1], -s * o[..., 0] + c * o[..., 1]
+    dx, dy = c * direction[:, 0] + s * direction[:, 1], -s * direction[:, 0] + c * direction[:, 1]
+    dz = np.broadcast_to(direction[:, 2], dx.shape)
+    t = _slab(np.stack([ox, oy, o[..., 2]], -1), np.stack([dx, dy, dz], -1), table.box_half_m[:, None])
+    for b, probability in enumerate(table.box_hit_probability):
+        if probability < 1.0:
+            t[b] = np.where(rng.random(t.shape[1]) < probability, t[b], np.inf)
+    best = t.min(axis=0, initial=np.inf)  # min is exact: the same as taking the boxes one by one
+    if not len(airframe.discs):
+        return best
+    cx, cy, cz = (table.disc_centre_m[:, i, None] for i in range(3))
+    dz = direction[:, 2]
+    safe = np.where(np.abs(dz) > 1e-9, dz, 1e-9)
+    t = (cz - origin_m[:, 2]) / safe  # (D, R)
+    x = origin_m[:, 0] + t * direction[:, 0] - cx
+    y = origin_m[:, 1] + t * direction[:, 1] - cy
+    inside = (t > 0) & (np.abs(dz) > 1e-9) & (x * x + y * y <= table.disc_radius2_m2[:, None])
+    hit = inside & (rng.random(t.shape) < table.disc_hit_probability[:, None])  # row d: disc d's draws
+    return np.minimum(best, np.where(hit, t, np.inf).min(axis=0))
 
 
 def _slab(origin: np.ndarray, direction: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """Range to an axis-aligned box [-half, half] from outside it (inf: missed, or inside)."""
+    """Range to an axis-aligned box [-half, half] from outside it (inf: missed, or inside);
+    `origin`, `direction` (..., 3)."""
     safe = np.where(np.abs(direction) > 1e-12, direction, 1e-12)
     t0, t1 = (-half - origin) / safe, (half - origin) / safe
     lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
-    near = np.maximum(np.maximum(lo[:, 0], lo[:, 1]), lo[:, 2])
-    far = np.minimum(np.minimum(hi[:, 0], hi[:, 1]), hi[:, 2])
+    near = np.maximum(np.maximum(lo[..., 0], lo[..., 1]), lo[..., 2])
+    far = np.minimum(np.minimum(hi[..., 0], hi[..., 1]), hi[..., 2])
     return np.where((far >= near) & (near > 0), near, np.inf)
 
 
