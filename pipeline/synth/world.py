@@ -190,13 +190,12 @@ class FlightSim:
         far = rng_m > max_range_m
         return np.where(far, np.inf, rng_m), np.where(far, Source.none, source).astype(np.int8)
 
-    def _target_hits(self, airframe: Airframe, centre_at, heading: np.ndarray, dirs: np.ndarray, t_s: float,
-                     row_offset_s: np.ndarray, scene_m: np.ndarray, rng: np.random.Generator
+    def _target_hits(self, airframe: Airframe, centre_at, mid: np.ndarray, heading: np.ndarray, dirs: np.ndarray,
+                     t_s: float, row_offset_s: np.ndarray, scene_m: np.ndarray, rng: np.random.Generator
                      ) -> tuple[np.ndarray, np.ndarray]:
         """Rows whose beam meets the target first, and their ranges: each beam cast against the
-        airframe where it is at that row's time t_s + row_offset_s (the target moves during the scan)."""
-        middle = len(row_offset_s) // 2
-        mid = centre_at(t_s + row_offset_s[middle : middle + 1])[0]
+        airframe where it is at that row's time t_s + row_offset_s (the target moves during the
+        scan); `mid` (3,) is its centre at the middle row's time."""
         distance = float(xm.norm3(mid))
         reach = airframe.bounding_radius_m + 0.5  # the body's size and how far it moves in a scan
         if distance > reach:
@@ -218,13 +217,15 @@ class FlightSim:
         rows = len(dirs)
         row_offset_ns, row_offset_s = _row_offsets(rows, round(lid.scan_s * NS))
         ranges, source = self._cast(dirs, t_s, max_range_m)
-        hits, along = self._target_hits(self.drone.airframe, lambda t: self.body_state(t)[0], self.plan.heading,
-                                        dirs, t_s, row_offset_s, ranges, rng)
+        # the body at the middle row's time and at the stamp, in one call
+        body_mid, body = self.body_state(np.array([t_s + row_offset_s[rows // 2], t_s]))[0]
+        hits, along = self._target_hits(self.drone.airframe, lambda t: self.body_state(t)[0], body_mid,
+                                        self.plan.heading, dirs, t_s, row_offset_s, ranges, rng)
         keep = along <= max_range_m
         ranges[hits[keep]], source[hits[keep]] = along[keep], Source.drone
         for centre in self.bird_positions(t_s):
-            birds, along = self._target_hits(_BIRD, lambda t, c=centre: np.tile(c, (len(t), 1)), np.array([1.0, 0.0]),
-                                             dirs, t_s, row_offset_s, ranges, rng)
+            birds, along = self._target_hits(_BIRD, lambda t, c=centre: np.tile(c, (len(t), 1)), centre,
+                                             np.array([1.0, 0.0]), dirs, t_s, row_offset_s, ranges, rng)
             keep = along <= max_range_m
             ranges[birds[keep]], source[birds[keep]] = along[keep], Source.bird
         lost = rng.random(rows) < lid.mid360_dropout
@@ -241,10 +242,9 @@ class FlightSim:
             xyz[slots] = dirs[slots] * rng.uniform(100, 430, (n_sky, 1))
             intensity[slots] = rng.uniform(0, 5, n_sky)
             source[slots] = Source.sky_noise
-        nothing = source == Source.none
-        np.copyto(xyz, 0.0, where=nothing[:, None])  # +0.0, where dirs * 0 may have left -0.0
+        nothing = np.flatnonzero(source == Source.none)  # indices: ~2x faster to assign than a mask
+        xyz[nothing] = 0.0  # +0.0, where dirs * 0 may have left -0.0
         intensity[nothing] = 0.0
-        body = self.body_state(t_s)[0][0]
         return Frame(modality, k, stamp_ns, receive_ns, _as_driver_floats(xyz, lid.point_resolution_m),
                      np.round(intensity).astype(np.float32), np.zeros(rows, np.float32), source,
                      float(xm.norm3(body)), row_offset_ns)
