@@ -406,7 +406,7 @@ def _as_driver_floats(xyz_m: np.ndarray, resolution_m: float) -> np.ndarray:
         return xyz_m.astype(np.float32)
     quanta = np.divide(xyz_m, resolution_m)
     np.round(quanta, out=quanta)
-    quanta *= resolution_m  # in place: the same roundings as new arrays, without their page faults
+    quanta *= resolution_m  # in place: the same roundings as new arrays, one array instead of three
     return quanta.astype(np.float32)
 
 
