@@ -23,7 +23,7 @@ from pipeline.evaluation.classification import classifier_test_flights, frames_l
 from pipeline.evaluation.live import live_methods
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
 from pipeline.evaluation.metrics import gospa_settings
-from pipeline.evaluation.oracle import oracle_methods
+from pipeline.evaluation.oracle import live_oracle_methods, oracle_methods
 from pipeline.evaluation.scoring import WorldTruth, exact_truth_m, recorded_truth_m, score
 from pipeline.evaluation.tables import plotted_methods, report_tables
 from pipeline.learning.classify import TypeClassifier, flight_drones
@@ -86,9 +86,12 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     sequences = sequences_of(batch)
     world, world_seed = _world_truth(world_truth_dir, batch, sequences)
     methods = trajectory_methods(batch, sequences, prior, variants, params)
-    methods += oracle_methods(batch, sequences, prior, params, exact_truth_m(batch, sequences, world))
+    truth = exact_truth_m(batch, sequences, world)
+    methods += oracle_methods(batch, sequences, prior, params, truth)
     if live_shards_dir is not None:
-        methods += live_methods(_causal_test_split(live_shards_dir, params.split), batch, prior, params)
+        live = _causal_test_split(live_shards_dir, params.split)
+        methods += live_methods(live, batch, prior, params)
+        methods += live_oracle_methods(live, batch, prior, params, truth)
     clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
     scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {

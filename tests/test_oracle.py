@@ -1,15 +1,21 @@
 """The oracle association (pipeline/evaluation/oracle.py): of a frame's classical candidates
 it keeps only those within 1 m of the truth, then runs the smoother and the tracker of
-`candidates:*` over them."""
+`candidates:*` over them; over the causally clustered shards, the tracker as `oracle_association:live`."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
 
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
-from pipeline.evaluation.oracle import ORACLE_RADIUS_M, oracle_methods, oracle_scale
+from pipeline.errors import InputError
+from pipeline.evaluation.methods import Estimator, Form, MethodName
+from pipeline.evaluation.oracle import ORACLE_RADIUS_M, live_oracle_methods, oracle_methods, oracle_scale
+from pipeline.evaluation.scoring import score
 from pipeline.records import MethodKind
 from pipeline.schema import MAX_CLUSTERS
 from pipeline.tracking.evidence import candidate_evidence
@@ -19,13 +25,13 @@ DRONE_M = np.array([10.0, 2.0, 3.0])  # hovering
 CLUTTER_M = DRONE_M + np.array([5.0, 0.0, 0.0])  # a static return 5 m away, the more drone-like cluster
 
 
-def hover_with_clutter(n: int) -> SampleBatch:
-    """`n` frames at 10 Hz of a drone hovering at DRONE_M, seen as a kept Mid-360 cluster at its
-    truth, beside a kept cluster at CLUTTER_M that the cluster filter finds more drone-like
-    (listed first); no radar, no Avia."""
+def hover_with_clutter(n: int, seen_at_m: np.ndarray = DRONE_M) -> SampleBatch:
+    """`n` frames at 10 Hz of a drone hovering at DRONE_M, seen as a kept Mid-360 cluster at
+    `seen_at_m` (its truth unless given), beside a kept cluster at CLUTTER_M that the cluster
+    filter finds more drone-like (listed first); no radar, no Avia."""
     clusters = np.zeros((n, MAX_CLUSTERS, 4))
     clusters[:, 0, :3], clusters[:, 0, 3] = CLUTTER_M, 0.9
-    clusters[:, 1, :3], clusters[:, 1, 3] = DRONE_M, 0.5
+    clusters[:, 1, :3], clusters[:, 1, 3] = seen_at_m, 0.5
     stamps = np.arange(n, dtype=np.int64) * 100_000_000
     return SampleBatch(
         lidar_points=torch.zeros(n, LIDAR_PAD, 3), lidar_mask=torch.zeros(n, LIDAR_PAD, dtype=torch.bool),
@@ -69,3 +75,29 @@ def test_the_oracle_tracks_hold_the_drone_where_the_clutter_is_the_likelier_clus
     for m in methods:
         error_m = np.linalg.norm(m.position_m - truth, axis=1)
         assert error_m[10:].max() < 0.1, (str(m.name), error_m.max())  # after the track has settled from the prior
+
+
+def test_the_live_oracle_tracks_the_causal_shards_candidates_and_is_a_live_oracle_row():
+    """Over the causal shards the drone's cluster sits 0.5 m off the truth (inside the radius), over
+    the offline ones on it: the live row follows the causal shards' candidate, the offline row the
+    offline one, and the live row is scored causal end to end, as an oracle."""
+    n, offset = 30, np.array([0.5, 0.0, 0.0])
+    batch, live = hover_with_clutter(n), hover_with_clutter(n, DRONE_M + offset)
+    truth = np.tile(DRONE_M, (n, 1))
+    params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
+    methods = live_oracle_methods(live, batch, np.zeros(3), params, truth)
+    assert [m.name for m in methods] == [MethodName(Estimator.oracle_association, Form.live)]
+    (m,) = methods
+    assert m.kind == MethodKind.oracle and m.causal and m.clusters_causal
+    np.testing.assert_allclose(np.linalg.norm(m.position_m[10:] - truth[10:], axis=1), 0.5, atol=0.05)
+    offline = oracle_methods(batch, sequences_of(batch), np.zeros(3), params, truth)[1]
+    assert np.linalg.norm(offline.position_m[10:] - truth[10:], axis=1).max() < 0.1
+    sanity = replace(offline, name=MethodName(Estimator.constant), kind=MethodKind.sanity)
+    result = score(batch, [m, sanity], sequences_of(batch), params).methods[str(m.name)]
+    assert result.kind == MethodKind.oracle and result.causal
+
+
+def test_the_live_oracle_refuses_causal_shards_of_other_frames():
+    batch = hover_with_clutter(5)
+    with pytest.raises(InputError, match="other test frames"):
+        live_oracle_methods(batch.select(np.arange(4)), batch, np.zeros(3), ScoreParams(), np.tile(DRONE_M, (5, 1)))

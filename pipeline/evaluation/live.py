@@ -16,18 +16,29 @@ from pipeline.evaluation.classical import classical_methods
 from pipeline.evaluation.methods import LIVE_TRACKERS, Form, Method, MethodName
 
 
-def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
-    """`<estimator>:live` of each of `LIVE_TRACKERS`, built by the same builders with the same
-    settings over `live` (the causal shards' test split), in `batch`'s frame order; `live` must
-    hold exactly `batch`'s frames (same flights, same stamps) or an InputError says so."""
+def check_same_frames(live: SampleBatch, batch: SampleBatch) -> None:
+    """An InputError unless `live` (the causal shards' test split) holds exactly `batch`'s frames
+    (same flights, same stamps, same order): the live rows are scored on `batch`'s truth."""
     if not (np.array_equal(live.sequence, batch.sequence) and np.array_equal(live.stamp_ns, batch.stamp_ns)):
         raise InputError(f"the causal shards hold other test frames ({len(live)}) than the shards ({len(batch)}); "
                          "cluster both from the same extract output, the causal ones with `mmaud-pipe cluster "
                          "--causal --split test --filter <shards>/filter`")
+
+
+def as_live(m: Method) -> Method:
+    """A causal tracker's method over the causal shards, named and labelled as a live row."""
+    return replace(m, name=MethodName(m.name.estimator, Form.live), clusters_causal=True,
+                   description=f"{m.description}; over the causally clustered shards")
+
+
+def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
+    """`<estimator>:live` of each of `LIVE_TRACKERS`, built by the same builders with the same
+    settings over `live` (the causal shards' test split), in `batch`'s frame order; `live` must
+    hold exactly `batch`'s frames (same flights, same stamps) or an InputError says so."""
+    check_same_frames(live, batch)
     sequences = sequences_of(live)
     out = []
     for wanted in LIVE_TRACKERS:
         for m in classical_methods(live, sequences, prior_m, params, wanted):
-            out.append(replace(m, name=MethodName(m.name.estimator, Form.live), clusters_causal=True,
-                               description=f"{m.description}; over the causally clustered shards"))
+            out.append(as_live(m))
     return out
