@@ -125,9 +125,12 @@ score:
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   # several tracks at once over the candidates (multi_target:tracker / :smoother); the drone score is a
   # weighted sum of per-track features in [0, 1]; set by hand on the synthetic test cases, not tuned
-  multi_target: {process_noise_mps2: 2.0, init_velocity_std_mps: 3.0, gate_chi2: 11.34, radar_group_m: 1.0,
-                 radar_max_age_s: 0.3, confirm_hits: 3, confirm_frames: 5, max_coast_s: 4.0, max_tracks: 64,
-                 stationary_radius_m: 0.5, stationary_min_s: 2.0, ground_z_m: -1.5,
+  # velocity_decay_s: the tracks' velocity decays with this time constant (a coasting track comes to rest
+  # near where it was last seen): MMAUD.md's real V1 flights, median speed / median acceleration =
+  # 0.69/0.32 (M300), 0.35/0.17, 0.83/0.32, 0.71/0.31, 0.41/0.22 = 1.9-2.6 s; not tuned
+  multi_target: {process_noise_mps2: 2.0, velocity_decay_s: 2.0, init_velocity_std_mps: 3.0, gate_chi2: 11.34,
+                 radar_group_m: 1.0, radar_max_age_s: 0.3, confirm_hits: 3, confirm_frames: 5, max_coast_s: 4.0,
+                 max_tracks: 64, stationary_radius_m: 0.5, stationary_min_s: 2.0, ground_z_m: -1.5,
                  weight_probability: 0.4, weight_cluster: 0.3, weight_persistence: 0.2, weight_height: 0.05,
                  weight_motion: 0.05, persistence_updates: 30, height_full_m: 2.0, motion_full_m: 2.0,
                  min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0}

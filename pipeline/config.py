@@ -282,6 +282,7 @@ class MultiTargetParams:
     tests/test_multi_target.py before any flight was scored; not tuned (never on the test split)."""
 
     process_noise_mps2: float = 2.0  # white acceleration of every track (hover-dominated flights)
+    velocity_decay_s: float = 2.0  # the tracks' velocity time constant (0: constant velocity)
     init_velocity_std_mps: float = 3.0
     gate_chi2: float = 11.34  # chi-square, 3 dof, 99 %
     radar_group_m: float = 1.0  # a frame's radar points within this of a leader are one measurement

@@ -67,3 +67,18 @@ def test_detections_keep_their_doppler_and_cluster_flags_when_selected_and_exten
     assert kept.doppler_mps.tolist() == [-3.0] and kept.doppler_of.tolist() == [1]  # still point 3.0
     assert kept.from_cluster.tolist() == [False, False, True]
     assert bool(Detections()) is False and bool(kept)
+
+
+def test_the_decay_is_exp_by_multiplications_and_the_decaying_velocity_composes():
+    import math
+
+    from pipeline.tracking.motion import decay
+
+    for x in [0.0, 1e-9, 0.05, 0.5, 0.51, 1.0, 3.0, 20.0]:
+        assert decay(x) == pytest.approx(math.exp(-x), rel=1e-13, abs=1e-300)
+    model = MotionModel(order=2, noise=1.0, velocity_decay_s=2.0)
+    np.testing.assert_allclose(model.transition(0.25) @ model.transition(0.5), model.transition(0.75), rtol=1e-14)
+    state = np.array([1.0, 2.0])  # p, v: it comes to rest velocity x time constant on
+    np.testing.assert_allclose(model.transition(1e3) @ state, [1.0 + 2.0 * 2.0, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="order-2"):
+        MotionModel(order=3, noise=1.0, velocity_decay_s=2.0)

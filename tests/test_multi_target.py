@@ -1,5 +1,6 @@
 """The multi-target tracker (`pipeline.tracking.multi_target`) on small synthetic flights with
-known answers: clutter beside the drone, a drone lost and found again, a bird crossing, no drone."""
+known answers: clutter beside the drone, a drone lost and found again, a bird crossing, no drone,
+a coast that comes to rest."""
 
 from __future__ import annotations
 
@@ -34,7 +35,11 @@ def stamps(n: int) -> np.ndarray:
 
 
 def run(frames: list[Detections]) -> MultiTargetResult:
-    return track_drone(stamps(len(frames)), frames, PRIOR, PARAMS, SMOOTHER)
+    return run_with(frames, PARAMS)
+
+
+def run_with(frames: list[Detections], params: MultiTargetParams) -> MultiTargetResult:
+    return track_drone(stamps(len(frames)), frames, PRIOR, params, SMOOTHER)
 
 
 def radar_cluster(rng: np.random.Generator, centre: np.ndarray, points: int = 8) -> list[np.ndarray]:
@@ -169,3 +174,26 @@ def test_offline_a_bird_seen_while_the_drone_coasts_does_not_take_its_gap():
     assert len([t for t in result.tracks if t.confirmed]) == 2
     assert (result.offline.track_id[5:] == result.offline.track_id[5]).all()
     assert errors(result.offline.position_m[40:60], drone[40:60]).max() < 0.3  # bridged, not the bird's
+
+
+def test_a_coasting_track_comes_to_rest_near_where_it_was_last_seen():
+    """The tracks' velocity decays (`velocity_decay_s`): a drone flying at 1 m/s and then unseen
+    for 3 s is coasted at most about velocity x time constant past its last sighting, not 3 m."""
+    rng = np.random.default_rng(9)
+    n = 70
+    truth = np.array([[0.1 * min(i, 39), 0.0, 2.0] for i in range(n)])  # flies 4 s, then hovers unseen
+    frames = [frame([(noisy(rng, truth[i], 0.05), 0.9)]) if i < 40 else frame() for i in range(n)]
+    causal = run(frames).causal
+    assert (causal.track_id[5:] == causal.track_id[5]).all()
+    ahead_m = causal.position_m[-1, 0] - truth[39, 0]
+    assert 0.5 < ahead_m < 1.0 * PARAMS.velocity_decay_s, ahead_m
+    constant_velocity = run_with(frames, replace(PARAMS, velocity_decay_s=0.0)).causal
+    assert constant_velocity.position_m[-1, 0] - truth[39, 0] > 2.5  # what it did before: 3 m on
+
+
+def test_the_velocity_decay_costs_little_while_the_drone_is_seen():
+    rng = np.random.default_rng(10)
+    n = 100
+    truth = np.array([[1.5 * 0.1 * i, 0.5 * 0.1 * i, 2.0] for i in range(n)])  # 1.6 m/s, the M300's p90
+    frames = [frame([(noisy(rng, truth[i], 0.05), 0.9)]) for i in range(n)]
+    assert errors(run(frames).causal.position_m[10:], truth[10:]).max() < 0.25

@@ -25,8 +25,13 @@ from pipeline.tracking.motion import MotionModel
 
 def predict(x: np.ndarray, p: np.ndarray, dt_s: float, model: MotionModel) -> tuple[np.ndarray, np.ndarray]:
     """x (3, 2), p (3, 2, 2) -> predicted state and covariance after dt."""
-    f = model.transition(dt_s)
-    return x @ f.T, f @ p @ f.T + model.process_noise(dt_s)
+    return predict_with(x, p, model.transition(dt_s), model.process_noise(dt_s))
+
+
+def predict_with(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`predict` with the model's transition f and process noise q over dt given (one axis's
+    blocks): many tracks predicted over one frame's dt build them once."""
+    return x @ f.T, f @ p @ f.T + q
 
 
 def innovation(x: np.ndarray, p: np.ndarray, z: np.ndarray, r_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

@@ -6,9 +6,12 @@ Per frame (`Detections`, int64 ns stamps):
 - measurements: each kept Mid-360 cluster is one; the other positions (radar points no older than
   `radar_max_age_s`, the Avia median) are grouped around leaders (most precise first, within
   `radar_group_m`): one object's radar returns are one measurement, not one track each;
-- prediction: every track by the constant-velocity `MotionModel` (per axis, `pipeline.tracking.kalman`);
-  a track without an update coasts, its covariance growing, so a target that reappears is
-  re-acquired by its own track inside the grown gate;
+- prediction: every track by the order-2 `MotionModel` (per axis, `pipeline.tracking.kalman`) with a
+  velocity that decays with time constant `velocity_decay_s` (MMAUD's drones hover much of the
+  time): a track without an update coasts to rest near where it was last seen, its covariance
+  growing, so a target that reappears is re-acquired by its own track inside the grown gate, and a
+  coasting track (or the output held after it) does not fly off at a velocity it picked up by
+  hopping between static returns;
 - association: global nearest neighbour (`scipy.optimize.linear_sum_assignment`) on the
   Gaussian negative log-likelihood (Mahalanobis distance squared plus log det S, inside the
   chi-square gate: a coasting track's wide gate does not beat a tight one at equal distance),
@@ -260,7 +263,7 @@ def _run(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarra
          ) -> tuple[DroneTrack, list[_Track]]:
     """The causal pass: every track over the flight and the drone choice per frame; the causal
     output and every track that was ever confirmed."""
-    model = MotionModel(order=2, noise=params.process_noise_mps2)
+    model = MotionModel(order=2, noise=params.process_noise_mps2, velocity_decay_s=params.velocity_decay_s)
     n = len(stamps_ns)
     pos, vel, std = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     chosen_at = np.full(n, NO_TRACK, np.int64)
@@ -272,8 +275,9 @@ def _run(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarra
         t_ns = int(stamps_ns[i])
         if i:
             dt = (t_ns - int(stamps_ns[i - 1])) / 1e9
+            f, q = model.transition(dt), model.process_noise(dt)
             for t in tracks:
-                t.x, t.p = kalman.predict(t.x, t.p, dt, model)
+                t.x, t.p = kalman.predict_with(t.x, t.p, f, q)
         meas = frame_measurements(detections[i], params)
         g = len(meas.position_m)
         free = np.ones(g, bool)
