@@ -133,7 +133,12 @@ score:
                  max_tracks: 64, stationary_radius_m: 0.5, stationary_min_s: 2.0, ground_z_m: -1.5,
                  weight_probability: 0.4, weight_cluster: 0.3, weight_persistence: 0.2, weight_height: 0.05,
                  weight_motion: 0.05, persistence_updates: 30, height_full_m: 2.0, motion_full_m: 2.0,
-                 min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0}
+                 min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0,
+                 # causal: a chosen track unseen this long yields the drone to one re-confirmed (confirm_hits
+                 # updates) since it was last seen (twice the M-of-N window: it no longer has the evidence
+                 # that confirmed it); by hand on the synthetic cases (tests/test_multi_target.py), not on
+                 # any flight
+                 choice_max_coast_s: 1.0}
   bootstrap: {block_s: 2.0, replicates: 1000, seed: 0}
   classifier_flights: null  # null: the classifier's own test flights (scripts/replicate.sh scores '*')
   pools:  # test flights scored alone beside the whole pool (score.json `pools`, score.md)

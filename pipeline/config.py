@@ -304,6 +304,8 @@ class MultiTargetParams:
     motion_full_m: float = 2.0
     min_drone_score: float = 0.15  # below this a track is not the drone (also the "none" reward offline)
     switch_margin: float = 0.1  # causal: another track must score this much higher to take over
+    # causal: the chosen track unseen this long yields the drone to one updated confirm_hits times since
+    choice_max_coast_s: float = 1.0
     switch_cost: float = 2.0  # offline: the path's cost of changing track (or to / from none)
 
     def __post_init__(self) -> None:

@@ -1,6 +1,6 @@
 """The multi-target tracker (`pipeline.tracking.multi_target`) on small synthetic flights with
 known answers: clutter beside the drone, a drone lost and found again, a bird crossing, no drone,
-a coast that comes to rest."""
+far clutter of the live clustering's first seconds, a coast that comes to rest."""
 
 from __future__ import annotations
 
@@ -174,6 +174,39 @@ def test_offline_a_bird_seen_while_the_drone_coasts_does_not_take_its_gap():
     assert len([t for t in result.tracks if t.confirmed]) == 2
     assert (result.offline.track_id[5:] == result.offline.track_id[5]).all()
     assert errors(result.offline.position_m[40:60], drone[40:60]).max() < 0.3  # bridged, not the bird's
+
+
+def test_far_clutter_seen_only_in_the_first_seconds_does_not_keep_the_drone_while_it_coasts():
+    """The live clustering's first seconds keep static structure as drone-like clusters (its map
+    has not learnt them yet): a far cluster, the likelier one, seen for 2 s and then no more. The
+    drone, seen from 1 s on, takes the causal output once the clutter has gone unseen for
+    `choice_max_coast_s` and the drone was seen `confirm_hits` times since, and keeps it."""
+    rng = np.random.default_rng(7)
+    n = 100
+    clutter, drone = np.array([35.0, -10.0, 4.0]), np.array([6.0, 2.0, 5.0])
+    frames = [frame(([(noisy(rng, clutter, 0.05), 1.0)] if i < 20 else [])
+                    + ([(noisy(rng, drone, 0.05), 0.8)] if i >= 10 and i % 2 == 0 else [])) for i in range(n)]
+    out = run(frames).causal
+    err = errors(out.position_m, np.tile(drone, (n, 1)))
+    last_clutter_s = 1.9
+    handover = round(10 * (last_clutter_s + PARAMS.choice_max_coast_s)) + 1
+    assert err[:handover].max() > 20  # it did follow the clutter at first (the likelier cluster) ...
+    assert err[handover:].max() < 0.3, np.flatnonzero(err > 0.3)  # ... and not for its 4 s of coasting
+
+
+def test_one_sighting_of_clutter_does_not_take_the_drone_from_its_track_coasting_through_a_gap():
+    rng = np.random.default_rng(8)
+    n = 100
+    drone, clutter = np.array([10.0, 0.0, 2.0]), np.array([-20.0, 15.0, 3.0])
+    frames = []
+    for i in range(n):
+        seen = [(noisy(rng, drone, 0.05), 0.8)] if not 30 <= i < 70 else []  # unseen 4 s (still inside max_coast_s)
+        other = [(noisy(rng, clutter, 0.05), 0.95)] if i < 6 or i == 50 else []  # confirmed early, then once
+        frames.append(frame(seen + other))
+    result = run(frames)
+    on = result.causal.track_id[20:]  # the likelier clutter first, until it had gone unseen for 1 s
+    assert (on == on[0]).all()  # then the drone's track throughout, coasting through frames 30-69
+    assert errors(result.causal.position_m[20:], np.tile(drone, (n - 20, 1))).max() < 0.5
 
 
 def test_a_coasting_track_comes_to_rest_near_where_it_was_last_seen():

@@ -27,9 +27,14 @@ Per frame (`Detections`, int64 ns stamps):
   score.multi_target.
 
 Causal output (`DroneTrack`, live): per frame the filtered state of the chosen track: the
-confirmed non-clutter track with the highest drone score at least `min_drone_score`, kept until
-another scores `switch_margin` higher or it is deleted; before any, the prior, and between
-tracks the last output held (velocity 0). Offline output: a best path (Viterbi) over per-frame
+confirmed non-clutter track with the highest drone score at least `min_drone_score` among those
+seen within `choice_max_coast_s`, kept until such another scores `switch_margin` higher, or it is
+deleted, or it has gone unseen for longer than `choice_max_coast_s` while another was updated
+`confirm_hits` times since it was last seen (`_choose`: the live clustering's first seconds keep
+static structure as drone-like clusters, and tracks on it must not hold the drone for the seconds
+they coast before deletion; a single sighting of clutter must not take it from the drone's track
+coasting through a gap); before any, the prior, and between tracks the last output held
+(velocity 0). Offline output: a best path (Viterbi) over per-frame
 states "track k" (every track ever confirmed and not clutter, over its life) and "none":
 reward per frame the track's drone score over its whole life (from its first update to its
 last, coasts included: one object throughout, so a nearer object seen while it coasts does not
@@ -49,6 +54,7 @@ global association and the smoother (the candidates built beforehand).
 
 from __future__ import annotations
 
+import bisect
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -161,6 +167,7 @@ class _Track:
     box_lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     box_hi: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     explained: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> its detection rows
+    update_frames: list[int] = field(default_factory=list)  # the frames of its updates, in order
 
     def features(self, params: MultiTargetParams) -> TrackFeatures:
         n = max(self.updates, 1)
@@ -173,6 +180,7 @@ class _Track:
         z = meas.position_m[m]
         self.updates += 1
         self.last_update_ns, self.last_update_frame = t_ns, frame
+        self.update_frames.append(frame)
         self.height_sum_m += float(z[2])
         self.box_lo, self.box_hi = np.minimum(self.box_lo, z), np.maximum(self.box_hi, z)
         if meas.from_cluster[m]:
@@ -247,16 +255,37 @@ def _explained_rows(meas: Measurements, m: int, unassigned: np.ndarray, group_m:
     return np.flatnonzero(near[meas.member_of] & (meas.member_of != NO_TRACK))
 
 
-def _choose(tracks: list[_Track], current: int, params: MultiTargetParams) -> int:
-    """The causal drone track: the best-scoring confirmed non-clutter track, with hysteresis."""
+def _choose(tracks: list[_Track], current: int, t_ns: int, params: MultiTargetParams) -> int:
+    """The causal drone track, with hysteresis, among the confirmed non-clutter tracks scoring at
+    least `min_drone_score`; only a track seen within `choice_max_coast_s` takes the drone: from
+    none, the best-scoring such one; from the chosen track while it is seen, one that scores
+    `switch_margin` higher; from the chosen track once it has gone unseen for longer than that, the
+    best-scoring such one updated at least `confirm_hits` times since it was last seen (re-confirmed
+    in its absence). Otherwise the chosen one stays, coasting: a track seen for long does not keep
+    the drone for the seconds it coasts unseen, and a single new sighting of clutter does not take
+    it from the drone's track coasting through a gap."""
     scores = {t.ident: drone_score(t.features(params), params) for t in tracks if t.confirmed and not t.clutter}
     scores = {i: s for i, s in scores.items() if s >= params.min_drone_score}
-    if not scores:
-        return NO_TRACK
-    best = max(scores, key=lambda i: (scores[i], -i))  # ties: the older track
-    if current in scores and scores[best] <= scores[current] + params.switch_margin:
-        return current
-    return best
+
+    def unseen_s(t: _Track) -> float:
+        return (t_ns - t.last_update_ns) / 1e9
+
+    def best(among: list[_Track]) -> int:
+        return max(among, key=lambda t: (scores[t.ident], -t.ident)).ident  # ties: the older track
+
+    seen = [t for t in tracks if t.ident in scores and unseen_s(t) <= params.choice_max_coast_s]
+    chosen = next((t for t in tracks if t.ident == current and t.ident in scores), None)
+    if chosen is None:
+        return best(seen) if seen else NO_TRACK
+    others = [t for t in seen if t.ident != current]
+    if unseen_s(chosen) > params.choice_max_coast_s:
+        since = chosen.last_update_frame
+        others = [t for t in others
+                  if len(t.update_frames) - bisect.bisect_right(t.update_frames, since) >= params.confirm_hits]
+        return best(others) if others else current
+    if others and scores[best(others)] > scores[current] + params.switch_margin:
+        return best(others)
+    return current
 
 
 def _run(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarray, params: MultiTargetParams
@@ -323,7 +352,7 @@ def _run(stamps_ns: np.ndarray, detections: list[Detections], prior_m: np.ndarra
             order = sorted(range(len(tracks)), key=lambda k: (tracks[k].confirmed, tracks[k].last_update_ns))
             drop = set(order[: len(tracks) - params.max_tracks])
             tracks = [t for k, t in enumerate(tracks) if k not in drop or t.confirmed]
-        chosen = _choose(tracks, chosen, params)
+        chosen = _choose(tracks, chosen, t_ns, params)
         track = next((t for t in tracks if t.ident == chosen), None)
         if track is not None:
             pos[i], vel[i] = track.x[:, 0], track.x[:, 1]
