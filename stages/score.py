@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import mapping
-from pipeline.config import ScoreParams
+from pipeline.config import BackgroundParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.builders import training_prior, trajectory_methods
@@ -89,9 +89,9 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     truth = exact_truth_m(batch, sequences, world)
     methods += oracle_methods(batch, sequences, prior, params, truth)
     if live_shards_dir is not None:
-        live = _causal_test_split(live_shards_dir, params.split)
-        methods += live_methods(live, batch, prior, params)
-        methods += live_oracle_methods(live, batch, prior, params, truth)
+        live, map_frames = _causal_test_split(live_shards_dir, params.split)
+        methods += live_methods(live, batch, prior, params, map_frames)
+        methods += live_oracle_methods(live, batch, prior, params, truth, map_frames)
     clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
     scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {
@@ -124,12 +124,17 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     return summary
 
 
-def _causal_test_split(live_shards_dir: Path, split: str) -> SampleBatch:
-    """The test split of shards clustered causally; an InputError when they were not."""
-    if not read_manifest(live_shards_dir).params.get("causal", False):
+def _causal_test_split(live_shards_dir: Path, split: str) -> tuple[SampleBatch, int]:
+    """The test split of shards clustered causally, and the frames at each flight's start that
+    their clustering had no background map for (its first window; 0 without a background map at
+    all); an InputError when they were not clustered causally."""
+    clustered = read_manifest(live_shards_dir).params
+    if not clustered.get("causal", False):
         raise InputError(f"{live_shards_dir}: these shards were not clustered causally; write them with "
                          "`mmaud-pipe cluster --causal --split test --filter <shards>/filter`")
-    return load_split(live_shards_dir, split)
+    background = mapping.build(BackgroundParams, clustered.get("background"), f"{live_shards_dir} params.background",
+                               InputError)
+    return load_split(live_shards_dir, split), background.window_frames if background.enabled else 0
 
 
 def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarray], methods: list[Method]) -> None:

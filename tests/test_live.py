@@ -13,7 +13,7 @@ from pipeline.config import ClusterParams, ScoreParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.errors import ConfigError, InputError
 from pipeline.evaluation.classical import classical_methods
-from pipeline.evaluation.live import live_methods
+from pipeline.evaluation.live import live_methods, without_unmapped_clusters
 from pipeline.evaluation.methods import LIVE_TRACKERS, Estimator, Form, MethodName
 from pipeline.evaluation.scoring import score
 from stages import cluster
@@ -61,3 +61,32 @@ def test_the_live_rows_are_causal_end_to_end_and_refuse_other_frames(live_shards
         assert not results[str(m.name)].causal and results[str(m.name)].estimator_causal, m.name
     with pytest.raises(InputError, match="other test frames"):
         live_methods(live.select(np.arange(len(live) - 1)), batch, prior, params)
+
+
+def test_the_live_rows_read_no_kept_cluster_before_the_causal_map_exists():
+    """The causal clustering has no background map in a flight's first window: its kept clusters
+    there are the unmasked static scene. Far static structure, the likelier cluster, kept only in
+    the first 10 frames (the map's window), the drone from frame 5 on: the live rows never follow
+    the structure, and before the drone's own first cluster after the window they hold the prior."""
+    from tests.test_oracle import CLUTTER_M, DRONE_M, hover_with_clutter
+
+    n, window = 40, 10
+    live = hover_with_clutter(n)
+    live.cluster_count[window:] = 1  # the map has learnt the structure: only the drone's cluster is kept ...
+    live.clusters[window:, 0] = live.clusters[window:, 1]
+    live.cluster_count[:5] = 1  # ... and before frame 5 only the structure is there
+    unmapped = without_unmapped_clusters(live, window)
+    assert unmapped.cluster_count[:window].tolist() == [0] * window
+    assert np.array_equal(unmapped.cluster_count[window:], live.cluster_count[window:])
+    assert not unmapped.lidar_mask[:window].any()  # no Avia points here, and no cluster points
+    prior = np.zeros(3)
+    params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
+    truth = np.tile(DRONE_M, (n, 1))
+    for m in live_methods(live, live, prior, params, map_frames=window):
+        error_m = np.linalg.norm(m.position_m - truth, axis=1)
+        clutter_m = np.linalg.norm(m.position_m - CLUTTER_M, axis=1)
+        assert clutter_m.min() > 1.0, m.name  # never on the structure
+        np.testing.assert_allclose(m.position_m[:window], np.tile(prior, (window, 1)), err_msg=str(m.name))
+        assert error_m[window + 10:].max() < 0.3, (m.name, error_m)
+    followed = live_methods(live, live, prior, params, map_frames=0)  # reading them: the structure is followed
+    assert any(np.linalg.norm(m.position_m[:window] - CLUTTER_M, axis=1).min() < 0.5 for m in followed)

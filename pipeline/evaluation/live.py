@@ -1,6 +1,13 @@
 """The live rows: the causal trackers (`methods.LIVE_TRACKERS`) over the causally clustered
 shards (`cluster --causal`, the demo's data/shards_live), each as `<estimator>:live`, scored
 beside the main shards' methods on the same test frames: causal end to end (`yes`).
+
+The causal clustering has no background map in each flight's first window
+(`cluster.background.window_frames` frames; `pipeline.cluster.background.causal_static_voxels`):
+those frames are clustered whole, and the filter keeps static structure as drone-like clusters
+(30-45 m away, LSTM probability ~1, in every test flight's first 2 s). As a background
+subtractor does during its initialisation, the live rows read no kept Mid-360 cluster before the
+map exists (`without_unmapped_clusters`): radar and Avia only there.
 """
 
 from __future__ import annotations
@@ -8,6 +15,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import torch
 
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
@@ -25,17 +33,34 @@ def check_same_frames(live: SampleBatch, batch: SampleBatch) -> None:
                          "--causal --split test --filter <shards>/filter`")
 
 
+def without_unmapped_clusters(live: SampleBatch, map_frames: int) -> SampleBatch:
+    """`live` without the kept Mid-360 clusters (their centroids and points) of each flight's
+    first `map_frames` frames, the frames the causal clustering had no background map for."""
+    count = live.cluster_count.clone()
+    mask = live.lidar_mask.clone()
+    slots = np.arange(mask.shape[1])
+    for idx in sequences_of(live).values():
+        first = idx[np.argsort(live.stamp_ns[idx], kind="stable")[:map_frames]]
+        count[first] = 0
+        avia = live.lidar_avia_count[first].numpy()
+        mask[first] &= torch.from_numpy(slots[None, :] < avia[:, None])
+    return replace(live, cluster_count=count, lidar_mask=mask)
+
+
 def as_live(m: Method) -> Method:
     """A causal tracker's method over the causal shards, named and labelled as a live row."""
     return replace(m, name=MethodName(m.name.estimator, Form.live), clusters_causal=True,
                    description=f"{m.description}; over the causally clustered shards")
 
 
-def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
+def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams,
+                 map_frames: int = 0) -> list[Method]:
     """`<estimator>:live` of each of `LIVE_TRACKERS`, built by the same builders with the same
-    settings over `live` (the causal shards' test split), in `batch`'s frame order; `live` must
+    settings over `live` (the causal shards' test split) without the kept clusters of each flight's
+    first `map_frames` frames (`without_unmapped_clusters`), in `batch`'s frame order; `live` must
     hold exactly `batch`'s frames (same flights, same stamps) or an InputError says so."""
     check_same_frames(live, batch)
+    live = without_unmapped_clusters(live, map_frames)
     sequences = sequences_of(live)
     out = []
     for wanted in LIVE_TRACKERS:
