@@ -230,3 +230,23 @@ def test_the_velocity_decay_costs_little_while_the_drone_is_seen():
     truth = np.array([[1.5 * 0.1 * i, 0.5 * 0.1 * i, 2.0] for i in range(n)])  # 1.6 m/s, the M300's p90
     frames = [frame([(noisy(rng, truth[i], 0.05), 0.9)]) for i in range(n)]
     assert errors(run(frames).causal.position_m[10:], truth[10:]).max() < 0.25
+
+
+def avia(p: np.ndarray) -> Detections:
+    """The Avia points' median as `candidate_evidence` gives it: no kept cluster, flagged as the Avia's."""
+    return Detections(np.asarray(p, float)[None], np.full((1, 3), 0.5**2), from_avia=np.ones(1, bool))
+
+
+def test_a_drone_seen_by_the_avia_only_is_the_drone_and_a_radar_only_still_cluster_is_not():
+    """The Avia looks up at open sky: a track on its points is a LiDAR sighting like a kept cluster
+    (the drone high above the rig, out of the Mid-360's field of view); the radar's stationary
+    cluster beside it stays clutter."""
+    rng = np.random.default_rng(11)
+    n = 60
+    drone, clutter = np.array([3.0, -2.0, 25.0]), np.array([4.0, 1.0, 2.0])
+    frames = [avia(noisy(rng, drone, 0.1)).extended(frame(radar=radar_cluster(rng, clutter))) for _ in range(n)]
+    result = run(frames)
+    assert errors(result.causal.position_m[5:], np.tile(drone, (n - 5, 1))).max() < 0.5
+    assert any(t.stationary_clutter for t in result.tracks)
+    radar_only = run([frame(radar=[noisy(rng, drone, 0.1)]) for _ in range(n)])  # the same, by the radar alone
+    assert (radar_only.causal.track_id == NO_TRACK).all()  # still, and no LiDAR: not shown to be the drone

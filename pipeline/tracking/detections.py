@@ -22,6 +22,7 @@ class Detections:
     doppler_of: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (d,) its position's row
     from_cluster: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (k,) a kept Mid-360 cluster
     drone_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) the cluster LSTM's; else 0
+    from_avia: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (k,) the Avia points' median
 
     def __post_init__(self) -> None:
         k = len(self.positions_m)
@@ -33,6 +34,8 @@ class Detections:
             self.from_cluster = np.zeros(k, bool)
         if len(self.drone_probability) != k:
             self.drone_probability = np.zeros(k)
+        if len(self.from_avia) != k:  # not given: none is the Avia's
+            self.from_avia = np.zeros(k, bool)
 
     def extended(self, other: Detections) -> Detections:
         return Detections(np.concatenate([self.positions_m, other.positions_m]),
@@ -43,7 +46,8 @@ class Detections:
                           np.concatenate([self.doppler_var, other.doppler_var]),
                           np.concatenate([self.doppler_of, other.doppler_of + len(self.positions_m)]),
                           np.concatenate([self.from_cluster, other.from_cluster]),
-                          np.concatenate([self.drone_probability, other.drone_probability]))
+                          np.concatenate([self.drone_probability, other.drone_probability]),
+                          np.concatenate([self.from_avia, other.from_avia]))
 
     def only(self, keep: np.ndarray) -> Detections:
         """The positions where `keep` is True, with their Doppler readings."""
@@ -51,7 +55,8 @@ class Detections:
         new_row = np.cumsum(keep) - 1
         return Detections(self.positions_m[keep], self.position_var[keep], self.position_age_s[keep],
                           self.doppler_mps[dop], self.doppler_dir[dop], self.doppler_var[dop],
-                          new_row[self.doppler_of[dop]], self.from_cluster[keep], self.drone_probability[keep])
+                          new_row[self.doppler_of[dop]], self.from_cluster[keep], self.drone_probability[keep],
+                          self.from_avia[keep])
 
     def __bool__(self) -> bool:
         return bool(len(self.positions_m) or len(self.doppler_mps))

@@ -44,12 +44,14 @@ def candidate_evidence(batch: SampleBatch, i: int, params: SmootherParams,
     from_cluster = np.concatenate([np.zeros(n, bool), np.ones(len(clusters), bool), np.zeros(len(avia), bool)])
     probability = np.concatenate([np.zeros(n), batch.clusters[i, : len(clusters), 3].numpy().astype(np.float64),
                                   np.zeros(len(avia))])
+    from_avia = np.concatenate([np.zeros(n + len(clusters), bool), np.ones(len(avia), bool)])
     if not bool(batch.radar_doppler_known[i]):  # no Doppler in the recording: no velocity reading
-        evidence = Detections(positions, var, ages, from_cluster=from_cluster, drone_probability=probability)
+        evidence = Detections(positions, var, ages, from_cluster=from_cluster, drone_probability=probability,
+                              from_avia=from_avia)
     else:
         direction = radar / np.maximum(np.linalg.norm(radar, axis=1, keepdims=True), 1e-6)
         evidence = Detections(positions, var, ages, doppler, direction, np.full(n, params.doppler_noise_mps**2),
-                              from_cluster=from_cluster, drone_probability=probability)
+                              from_cluster=from_cluster, drone_probability=probability, from_avia=from_avia)
     if var_scale is None:
         return evidence
     pad_r, pad_c = batch.radar_points.shape[1], batch.clusters.shape[1]

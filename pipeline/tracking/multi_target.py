@@ -19,12 +19,15 @@ Per frame (`Detections`, int64 ns stamps):
 - management: an unassigned measurement outside every gate starts a tentative track; M of the
   last N frames with an update confirm it, fewer delete it; a track coasting longer than
   `max_coast_s` is deleted;
-- clutter memory: a track whose updates all came without a kept cluster (radar, Avia) and stayed
+- clutter memory: a track whose updates all came from the radar (no kept cluster, no Avia) and stayed
   within `stationary_radius_m` of its first one for `stationary_min_s` from its birth (the start
   of the recording, or of its life) is stationary clutter for good: it keeps explaining those
   returns, and is never the drone;
 - drone score (`drone_score`): a weighted sum of per-track features in [0, 1], weights in params
-  score.multi_target.
+  score.multi_target. The Avia points' median counts as a LiDAR sighting like a kept cluster (the
+  Avia looks up at open sky: its points are the drone's, or a bird's; on the training flights the
+  median lies within 1 m of the truth on all 99 frames with Avia points, the likeliest kept
+  cluster on 97 % of 567), but carries no LSTM probability.
 
 Causal output (`DroneTrack`, live): per frame the filtered state of the chosen track: the
 confirmed non-clutter track with the highest drone score at least `min_drone_score` among those
@@ -79,6 +82,7 @@ class Measurements:
     position_var_m2: np.ndarray  # (g, 3)
     from_cluster: np.ndarray  # (g,) a kept Mid-360 cluster
     drone_probability: np.ndarray  # (g,) the cluster LSTM's (0 for the others)
+    from_lidar: np.ndarray  # (g,) a kept cluster, or a group holding the Avia points' median (a sky return)
     member_of: np.ndarray  # (k,) the measurement each detection is part of; NO_TRACK: none (a stale repeat)
 
 
@@ -112,7 +116,9 @@ def frame_measurements(ev: Detections, params: MultiTargetParams) -> Measurement
         var[m] = ev.position_var[rows].min(axis=0)
     from_cluster = np.arange(g) < len(clusters)
     probability = np.concatenate([ev.drone_probability[clusters], np.zeros(len(leaders))])
-    return Measurements(position, var, from_cluster, probability, member_of)
+    from_lidar = from_cluster.copy()
+    from_lidar[member_of[ev.from_avia & (member_of != NO_TRACK)]] = True
+    return Measurements(position, var, from_cluster, probability, from_lidar, member_of)
 
 
 @dataclass(frozen=True)
@@ -120,19 +126,20 @@ class TrackFeatures:
     """What a track has shown so far, for the drone score."""
 
     updates: int
-    cluster_share: float  # of its updates, from a kept cluster
+    cluster_share: float  # of its updates, from a LiDAR: a kept Mid-360 cluster or the Avia points' median
     mean_probability: float  # the LSTM's, over its cluster updates (0 without one)
     mean_height_m: float  # of its updates, above the rig's origin
     extent_m: float  # diagonal of the box around its updates
-    still_without_cluster: bool  # so far no kept cluster, and within stationary_radius_m of its first update
+    still_without_cluster: bool  # so far no LiDAR update, and within stationary_radius_m of its first update
     stationary_clutter: bool  # the clutter memory: it was so for stationary_min_s from its birth
 
 
 def drone_score(f: TrackFeatures, params: MultiTargetParams) -> float:
     """How much a track behaves like a drone, in [0, 1] for weights summing to 1: LSTM
-    probability, kept-cluster share, persistence, height above the ground and motion, each capped
-    at 1; 0 for stationary clutter, and for a track that has not yet shown either a kept cluster
-    or a move (the radar's stationary cluster before the memory knows it)."""
+    probability, LiDAR share (kept clusters and the Avia median), persistence, height above the
+    ground and motion, each capped at 1; 0 for stationary clutter, and for a track that has not yet
+    shown either a LiDAR sighting or a move (the radar's stationary cluster before the memory knows
+    it)."""
     if f.stationary_clutter or f.still_without_cluster:
         return 0.0
     height = (f.mean_height_m - params.ground_z_m) / params.height_full_m
@@ -158,10 +165,11 @@ class _Track:
     confirmed: bool = False
     ever_confirmed: bool = False
     clutter: bool = False
-    without_cluster: bool = True  # no update from a kept cluster so far (radar, Avia)
+    without_cluster: bool = True  # no update from a LiDAR so far (a kept cluster or the Avia): radar only
     max_offset_m: float = 0.0  # of its updates from the first
     updates: int = 0
     cluster_updates: int = 0
+    lidar_updates: int = 0  # from a kept cluster or the Avia median
     probability_sum: float = 0.0
     height_sum_m: float = 0.0
     box_lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
@@ -171,7 +179,7 @@ class _Track:
 
     def features(self, params: MultiTargetParams) -> TrackFeatures:
         n = max(self.updates, 1)
-        return TrackFeatures(self.updates, self.cluster_updates / n,
+        return TrackFeatures(self.updates, self.lidar_updates / n,
                              self.probability_sum / self.cluster_updates if self.cluster_updates else 0.0,
                              self.height_sum_m / n, float(np.linalg.norm(self.box_hi - self.box_lo)),
                              self.without_cluster and self.max_offset_m <= params.stationary_radius_m, self.clutter)
@@ -186,6 +194,8 @@ class _Track:
         if meas.from_cluster[m]:
             self.cluster_updates += 1
             self.probability_sum += float(meas.drone_probability[m])
+        if meas.from_lidar[m]:
+            self.lidar_updates += 1
             self.without_cluster = False
         self.max_offset_m = max(self.max_offset_m, float(np.linalg.norm(z - self.first_m)))
         still = self.without_cluster and self.max_offset_m <= params.stationary_radius_m
@@ -242,7 +252,7 @@ def _assign(tracks: list[_Track], meas: Measurements, free: np.ndarray, gate_chi
         return []
     _, cost = _cost(tracks, Measurements(meas.position_m[columns], meas.position_var_m2[columns],
                                          meas.from_cluster[columns], meas.drone_probability[columns],
-                                         meas.member_of), gate_chi2)
+                                         meas.from_lidar[columns], meas.member_of), gate_chi2)
     rows, cols = linear_sum_assignment(cost)
     return [(int(r), int(columns[c])) for r, c in zip(rows, cols, strict=True) if cost[r, c] < _OUTSIDE]
 
