@@ -90,3 +90,10 @@ def test_the_live_rows_read_no_kept_cluster_before_the_causal_map_exists():
         assert error_m[window + 10:].max() < 0.3, (m.name, error_m)
     followed = live_methods(live, live, prior, params, map_frames=0)  # reading them: the structure is followed
     assert any(np.linalg.norm(m.position_m[:window] - CLUTTER_M, axis=1).min() < 0.5 for m in followed)
+
+
+def test_score_reads_the_causal_maps_first_window_from_the_live_shards(live_shards):
+    from stages.score import _causal_test_split
+
+    live, map_frames = _causal_test_split(live_shards[0], "test")
+    assert map_frames == ClusterParams().background.window_frames and len(live)
