@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import mapping
+from pipeline.cluster.background import unmapped_frames
 from pipeline.config import BackgroundParams, ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
@@ -126,15 +127,15 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
 
 def _causal_test_split(live_shards_dir: Path, split: str) -> tuple[SampleBatch, int]:
     """The test split of shards clustered causally, and the frames at each flight's start that
-    their clustering had no background map for (its first window; 0 without a background map at
-    all); an InputError when they were not clustered causally."""
+    their clustering had no background map for (`background.unmapped_frames`: the first); an
+    InputError when they were not clustered causally."""
     clustered = read_manifest(live_shards_dir).params
     if not clustered.get("causal", False):
         raise InputError(f"{live_shards_dir}: these shards were not clustered causally; write them with "
                          "`mmaud-pipe cluster --causal --split test --filter <shards>/filter`")
     background = mapping.build(BackgroundParams, clustered.get("background"), f"{live_shards_dir} params.background",
                                InputError)
-    return load_split(live_shards_dir, split), background.window_frames if background.enabled else 0
+    return load_split(live_shards_dir, split), unmapped_frames(background)
 
 
 def _write_tum(tum_dir: Path, batch: SampleBatch, sequences: dict[str, np.ndarray], methods: list[Method]) -> None:

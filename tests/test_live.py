@@ -92,8 +92,23 @@ def test_the_live_rows_read_no_kept_cluster_before_the_causal_map_exists():
     assert any(np.linalg.norm(m.position_m[:window] - CLUTTER_M, axis=1).min() < 0.5 for m in followed)
 
 
-def test_score_reads_the_causal_maps_first_window_from_the_live_shards(live_shards):
+def test_score_reads_the_frames_without_a_causal_map_from_the_live_shards(live_shards):
+    """The live shards' manifest says the background map was on: the first frame had no past."""
     from stages.score import _causal_test_split
 
     live, map_frames = _causal_test_split(live_shards[0], "test")
-    assert map_frames == ClusterParams().background.window_frames and len(live)
+    assert ClusterParams().background.enabled and map_frames == 1 and len(live)
+
+
+def test_a_causal_map_exists_from_every_flights_second_frame():
+    """Static structure seen in frame 0 is the map's from frame 1 on: the only frame without a map
+    is the first, the one the live rows read no kept cluster in."""
+    from pipeline.cluster.background import causal_static_voxels, crop, unmapped_frames, voxel_keys
+
+    params = ClusterParams().background
+    wall = np.stack(np.meshgrid(np.arange(20.0, 30.0, 0.1), [5.0], np.arange(0.0, 4.0, 0.1)), -1).reshape(-1, 3)
+    frames = [wall.astype(np.float32)] * (params.window_frames + 5)
+    maps = causal_static_voxels(frames, params)
+    wall_keys = np.unique(voxel_keys(wall[crop(wall, params)], params.voxel_m))
+    assert unmapped_frames(params) == 1 and not len(maps[0])
+    assert all(np.isin(wall_keys, m).all() for m in maps[1:])

@@ -121,6 +121,12 @@ def causal_static_voxels(frames: list[np.ndarray], params: BackgroundParams) -> 
     return first + [maps[f // params.window_frames] for f in range(len(first), len(frames))]
 
 
+def unmapped_frames(params: BackgroundParams) -> int:
+    """The frames at a sequence's start that `causal_static_voxels` has no map for: the first,
+    which has no past (0 where the background map is off: no frame has one, none waits for one)."""
+    return 1 if params.enabled else 0
+
+
 def _first_window_maps(frames: list[np.ndarray], params: BackgroundParams) -> list[np.ndarray]:
     """Per frame of the first window: the map of the frames before it taken as one window
     (`WindowCounts.static`'s rule for one window); none for the first frame."""

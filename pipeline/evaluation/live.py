@@ -2,12 +2,12 @@
 shards (`cluster --causal`, the demo's data/shards_live), each as `<estimator>:live`, scored
 beside the main shards' methods on the same test frames: causal end to end (`yes`).
 
-The causal clustering has no background map in each flight's first window
-(`cluster.background.window_frames` frames; `pipeline.cluster.background.causal_static_voxels`):
-those frames are clustered whole, and the filter keeps static structure as drone-like clusters
-(30-45 m away, LSTM probability ~1, in every test flight's first 2 s). As a background
+The causal clustering has no background map for each flight's first frame (no past:
+`pipeline.cluster.background.unmapped_frames`); that frame is clustered whole, and the filter
+keeps static structure as drone-like clusters (30-45 m away, LSTM probability ~1). As a background
 subtractor does during its initialisation, the live rows read no kept Mid-360 cluster before the
-map exists (`without_unmapped_clusters`): radar and Avia only there.
+map exists (`without_unmapped_clusters`): radar and Avia only there. From the second frame on the
+map is the frames before it taken as one window, then the finished windows' running counts.
 """
 
 from __future__ import annotations
