@@ -372,6 +372,15 @@ class TemporalConfig:
     reference: SmootherParams = field(default_factory=SmootherParams)
 
 
+# the drone-type classifier's features (`classify.ALL_FEATURES`): per LiDAR the hit rate and the hits'
+# extent across the beam, vertically and along it, whether it saw the drone, and the track's motion; not
+# the radar points near the track (held out, they made it worse: near the rig they are the stationary
+# radar cluster, a pattern's, not a type's)
+DEFAULT_CLASSIFIER_FEATURES = ("log_avia_rate", "avia_across_m", "avia_vertical_m", "avia_depth_m", "avia_unseen",
+                               "log_mid360_rate", "mid360_across_m", "mid360_vertical_m", "mid360_depth_m",
+                               "mid360_unseen", "speed_mps", "speed_p90_mps", "accel_mps2")
+
+
 @dataclass(frozen=True)
 class ClassifierParams:
     """The drone-type classifier (`pipeline.learning.classify`): trained on held-out-flight splits where
@@ -383,6 +392,9 @@ class ClassifierParams:
     # features over +- this many frames (10 s at 10 Hz): an earlier world's experiment, not tuned by code
     # (docs/EVALUATION.md)
     window_frames: int = 100
+    # the frame features the network reads (`classify.ALL_FEATURES`), chosen by leave-one-flight-out
+    # cross-validation on the training flights (params.yaml says with what held-out figures)
+    features: list[str] = field(default_factory=lambda: list(DEFAULT_CLASSIFIER_FEATURES))
     mid360_min_hits: int = 3  # fewer Mid-360 hits never reach the shards; `train` sets it from theirs
     rig_min_hits: int = 8  # a frame measures the Mid-360 beam spacing with this many hits on the drone
     hidden_size: int = 32
@@ -390,6 +402,8 @@ class ClassifierParams:
     batch_size: int = 128
     learning_rate: float = 3e-3
     weight_decay: float = 1e-3
+    # the loss weighs every training flight of a type alike (`classify.frame_weights`); False: every frame
+    weight_flights: bool = True
     seed: int = 0
     track: SmootherParams = field(default_factory=SmootherParams)  # the track the features follow
 

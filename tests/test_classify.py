@@ -8,15 +8,20 @@ import torch
 
 from pipeline.config import ClassifierParams
 from pipeline.learning.classify import (
-    FEATURE_NAMES,
     SensorHits,
     _spread,
+    beam_axes,
     calibration_error,
     fit_temperature,
     flight_class,
+    frame_features,
+    frame_weights,
     log_rate,
     train_classifier,
 )
+
+FEATURE_NAMES = ClassifierParams().features
+WIDTH = 10  # features of the synthetic flights below: any width serves the classifier
 
 WINDOW = 100_000  # every frame's window is the whole draw
 
@@ -82,12 +87,12 @@ def test_calibration_error_is_zero_when_confidence_is_the_hit_rate_and_the_gap_o
 
 def _flights(rng: np.random.Generator, per_class: int, frames: int = 40):
     """Frames of flights of four types: features around a type's centre, a flight's own offset."""
-    centres = rng.normal(0.0, 3.0, (4, len(FEATURE_NAMES)))
+    centres = rng.normal(0.0, 3.0, (4, WIDTH))
     features, labels, index = [], [], []
     for f in range(4 * per_class):
         c = f % 4
-        look = centres[c] + rng.normal(0, 0.3, len(FEATURE_NAMES))
-        features.append(look + rng.normal(0, 0.5, (frames, len(FEATURE_NAMES))))
+        look = centres[c] + rng.normal(0, 0.3, WIDTH)
+        features.append(look + rng.normal(0, 0.5, (frames, WIDTH)))
         labels.append(np.full(frames, c))
         index.append(np.full(frames, f))
     return np.concatenate(features), np.concatenate(labels), np.concatenate(index), centres
@@ -104,12 +109,12 @@ def test_a_flight_unlike_every_type_is_unknown_and_one_like_a_type_is_that_type(
     assert calibration.flight_accuracy == 1.0
     assert calibration.novelty_threshold is not None and 0 < calibration.novelty_threshold < 10
     for c in range(4):
-        new = centres[c] + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+        new = centres[c] + rng.normal(0, 0.5, (40, WIDTH))
         _, flight = flight_class(model, new)
         assert (flight.index, flight.unknown, flight.confidence > 0.9) == (c, False, True)
         new[:, 0] = np.nan
         assert not flight_class(model, new)[1].unknown
-    far = centres[1] + 10 * 3.0 + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+    far = centres[1] + 10 * 3.0 + rng.normal(0, 0.5, (40, WIDTH))
     _, flight = flight_class(model, far)
     assert flight.unknown and flight.novelty > 10
 
@@ -123,7 +128,7 @@ def test_with_too_few_flights_of_a_type_nothing_is_measured_for_novelty_and_noth
     keep = np.isin(index, [0, 4, 1])  # type 0 twice, type 1 once
     model, _, calibration = train_classifier(features[keep], labels[keep], 4, ClassifierParams(epochs=5), index[keep])
     assert calibration is not None and calibration.novelty_flights == 0 and calibration.novelty_threshold is None
-    assert not flight_class(model, centres[1] + 10 * 3.0 + np.zeros((40, len(FEATURE_NAMES))))[1].unknown
+    assert not flight_class(model, centres[1] + 10 * 3.0 + np.zeros((40, WIDTH)))[1].unknown
 
 
 def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate():
@@ -132,12 +137,12 @@ def test_held_out_flights_temper_a_flight_confidence_that_frames_alone_overstate
     flight in four is wrong, and tempering brings the flights' calibration error down (the
     temperature minimises the held-out cross-entropy, so a lower calibration error is a check)."""
     rng = np.random.default_rng(2)
-    centres = np.zeros((2, len(FEATURE_NAMES)))
+    centres = np.zeros((2, WIDTH))
     centres[1, 0] = 1.0
     features, labels, index = [], [], []
     for f in range(20):
-        look = centres[f % 2] + rng.normal(0, 0.6, len(FEATURE_NAMES)) * (np.arange(len(FEATURE_NAMES)) == 0)
-        features.append(look + rng.normal(0, 0.1, (30, len(FEATURE_NAMES))))
+        look = centres[f % 2] + rng.normal(0, 0.6, WIDTH) * (np.arange(WIDTH) == 0)
+        features.append(look + rng.normal(0, 0.1, (30, WIDTH)))
         labels.append(np.full(30, f % 2))
         index.append(np.full(30, f))
     _, _, calibration = train_classifier(np.concatenate(features), np.concatenate(labels), 2,
@@ -218,7 +223,71 @@ def test_a_flight_from_a_rig_with_twice_the_beams_is_unknown_and_one_from_the_sa
     features, labels, index, centres = _flights(rng, per_class=3)
     model, _, calibration = train_classifier(features, labels, 4, ClassifierParams(epochs=5), index, spacings)
     assert calibration is not None and calibration.rig_flights == 11
-    same = centres[2] + rng.normal(0, 0.5, (40, len(FEATURE_NAMES)))
+    same = centres[2] + rng.normal(0, 0.5, (40, WIDTH))
     assert not flight_class(model, same, flight(1.02))[1].unknown
     _, result = flight_class(model, same, flight(0.70))
     assert result.unknown and result.other_rig and result.beam_spacing_ratio == pytest.approx(0.70, rel=0.1)
+
+
+def _planted_flight(rng: np.random.Generator, face_m: tuple[float, float], frames: int = 60, range_m: float = 6.0):
+    """A drone hovering `range_m` from the rig (azimuth and height drawn per flight) whose Mid-360
+    hits lie uniformly on its sensor-facing face, `face_m` = (across the beam, vertical) metres,
+    2 cm range noise, Poisson(12) hits a frame; the track is the body centre."""
+    from tests.test_association import clutter_world
+
+    batch = clutter_world(frames, int(rng.integers(1 << 30)))
+    pad = 64
+    batch.lidar_points, batch.lidar_mask = torch.zeros(frames, pad, 3), torch.zeros(frames, pad, dtype=torch.bool)
+    batch.lidar_avia_count = torch.zeros(frames, dtype=torch.int64)
+    azimuth, elevation = rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 0.6)
+    centre = range_m * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                 np.sin(elevation)])
+    axes = beam_axes(centre)
+    for i in range(frames):
+        n = min(int(rng.poisson(12)), pad - 1)
+        face = rng.uniform(-0.5, 0.5, (n, 2)) * np.asarray(face_m)
+        points = centre + face[:, :1] * axes[0] + face[:, 1:] * axes[1] + rng.normal(0, 0.02, (n, 1)) * axes[2]
+        batch.lidar_points[i, :n] = torch.as_tensor(points, dtype=torch.float32)
+        batch.lidar_mask[i, :n] = True
+    position = np.repeat(centre[None], frames, axis=0)
+    return batch, position
+
+
+def test_two_planted_shapes_of_equal_area_at_equal_range_are_told_apart_by_their_hits():
+    """A wide flat body (0.40 x 0.10 m) and a narrow tall one (0.10 x 0.40 m), the same area at the
+    same range: the same hit rate, so only the hits' extent across the beam and vertically tells
+    them. Trained on four flights of each, every held-out training flight and every new flight
+    gets its shape."""
+    rng = np.random.default_rng(11)
+    params = ClassifierParams(hidden_size=16)
+
+    def flight(shape: int) -> np.ndarray:
+        batch, position = _planted_flight(rng, ((0.40, 0.10), (0.10, 0.40))[shape])
+        rows = np.arange(len(batch))
+        return frame_features(batch, rows, position, np.zeros_like(position), batch.stamp_ns, params)
+
+    features, labels, index = [], [], []
+    for f in range(8):
+        features.append(flight(f % 2))
+        labels.append(np.full(len(features[-1]), f % 2))
+        index.append(np.full(len(features[-1]), f))
+    x = np.concatenate(features)
+    rate = list(FEATURE_NAMES).index("log_mid360_rate")
+    wide, tall = x[np.concatenate(labels) == 0, rate], x[np.concatenate(labels) == 1, rate]
+    assert abs(float(wide.mean() - tall.mean())) < 0.15  # equal area, equal range: the count says nothing
+    across = list(FEATURE_NAMES).index("mid360_across_m")
+    assert float(x[np.concatenate(labels) == 0, across].mean()) == pytest.approx(0.40 / np.sqrt(12), rel=0.1)
+    model, _, calibration = train_classifier(x, np.concatenate(labels), 2, params, np.concatenate(index))
+    assert calibration is not None and calibration.flights == 8 and calibration.flight_accuracy == 1.0
+    for shape in (0, 1, 0, 1):
+        _, result = flight_class(model, flight(shape))
+        assert result.index == shape and result.confidence > 0.9
+
+
+def test_every_flight_of_a_type_weighs_the_same_and_every_type_the_same_whatever_their_frames():
+    labels = np.array([0] * 400 + [0] * 100 + [1] * 50 + [2] * 30 + [2] * 30 + [2] * 60)
+    index = np.array([0] * 400 + [1] * 100 + [2] * 50 + [3] * 30 + [4] * 30 + [5] * 60)
+    w = frame_weights(labels, index, classes=4)  # type 3 has no flight: three types share the weight
+    per_flight = np.array([w[index == f].sum() for f in range(6)])
+    assert per_flight == pytest.approx(np.array([1 / 2, 1 / 2, 1, 1 / 3, 1 / 3, 1 / 3]) * len(w) / 3)
+    assert w.mean() == pytest.approx(1.0)

@@ -10,16 +10,21 @@ neighbours'):
   Conditioning on detection takes the field of view out (a frame outside it has no hit and
   says nothing) and the truncation takes the range out (far frames that did see the drone saw
   the few points their range allows), so the feature is the type's, not where it flew;
-- the spread of those points, vertical and horizontal (pooled within-frame std, per sensor:
-  the two LiDARs sample at different instants); a uniform body of size a gives a / sqrt(12)
-  whatever the number of hits;
+- the shape of those points, per LiDAR (the two sample at different instants and densities):
+  their spread across the beam (horizontal), across it vertically and along it (depth), each a
+  pooled within-frame std about the frame's mean hit; a uniform face of size a gives
+  a / sqrt(12) whatever the number of hits, and returns from the sensor-facing surface give a
+  depth spread of the surface's relief plus the range noise;
 - radar points near the track per frame, and speed / acceleration of the track (an M300
   tops out near 5 m/s, a Mavic near 10 m/s).
-Windows without the evidence a feature needs give NaN, which the model reads as the training
-mean, beside an indicator per LiDAR of whether it saw the drone in the window at all (a large
-drone is seen farther out: that much is the type's).
+`ClassifierParams.features` names the ones the network reads (of `ALL_FEATURES`), chosen by
+leave-one-flight-out cross-validation on the training flights. Windows without the evidence a
+feature needs give NaN, which the model reads as the training mean, beside an indicator per
+LiDAR of whether it saw the drone in the window at all (a large drone is seen farther out: that
+much is the type's).
 
-A small MLP (standardised features -> classes) is trained on the training flights' frames; a
+A small MLP (standardised features -> classes) is trained on the training flights' frames,
+every flight of a type weighing alike in the loss however many frames it has (`frame_weights`); a
 flight's class is the one with the largest mean log-probability over its frames, its
 confidence that class's share of the softmax over those means. Both the frames' and the
 flights' softmax are tempered on held-out training flights (each scored by a model trained
@@ -42,14 +47,17 @@ from torch.nn import functional as F
 
 from pipeline.config import ClassifierParams
 from pipeline.dataset import SampleBatch, sequences_of
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.learning.rig import NO_SPACING, BeamSpacing, RigReference, beam_spacing, fit_rig, other_rig, spacing_ratio
 from pipeline.records import ClassifierCalibration
 from pipeline.tracking.evidence import candidate_track
 
-FEATURE_NAMES = ("log_avia_rate", "log_mid360_rate", "vertical_spread_m", "horizontal_spread_m",
-                 "avia_unseen", "mid360_unseen", "radar_hits_per_frame", "speed_mps", "speed_p90_mps",
-                 "accel_mps2")  # no range: not the type's
+SENSORS = ("avia", "mid360")
+SHAPE_AXES = ("across", "vertical", "depth")  # across the beam horizontally, vertically, along it
+# every feature `frame_features` can give (no range: not the type's); `ClassifierParams.features` picks
+ALL_FEATURES = tuple(f for s in SENSORS for f in (f"log_{s}_rate", *(f"{s}_{a}_m" for a in SHAPE_AXES),
+                                                   f"{s}_unseen")) + (
+    "radar_hits_per_frame", "speed_mps", "speed_p90_mps", "accel_mps2")
 NEAR_M = 1.5  # points within this of the track belong to the drone
 UNKNOWN = "unknown"  # the type given a flight unlike every type's training flights
 RATE_GRID = np.linspace(np.log(1.0), np.log(1e5), 241)  # log c, steps of 4.9 %
@@ -107,14 +115,41 @@ def _spread(sum_sq: np.ndarray, dof: np.ndarray, window_frames: int) -> np.ndarr
     return np.where(n > 0, np.sqrt(ss / np.maximum(n, 1)), np.nan)
 
 
+def beam_axes(centre_m: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: across the beam (horizontal), across it vertically, along it, for hits
+    around `centre_m` seen from the rig at the origin."""
+    along = centre_m / max(float(np.linalg.norm(centre_m)), 1e-9)
+    across = np.cross([0.0, 0.0, 1.0], along)
+    norm = float(np.linalg.norm(across))
+    across = across / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])  # straight above: any horizontal
+    return np.stack([across, np.cross(along, across), along])
+
+
+def shape_sums(points_m: np.ndarray) -> tuple[np.ndarray, int]:
+    """(3,) sums of squared deviations from the points' mean across the beam (horizontal),
+    across it vertically and along it, and their degrees of freedom (hits - 1; 0 below two)."""
+    if len(points_m) < 2:
+        return np.zeros(3), 0
+    centre = points_m.mean(axis=0)
+    dev = (points_m - centre) @ beam_axes(centre).T
+    return (dev**2).sum(axis=0), len(points_m) - 1
+
+
 def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray, velocity_mps: np.ndarray,
                    stamps_ns: np.ndarray, params: ClassifierParams) -> np.ndarray:
-    """(T, len(FEATURE_NAMES)) features of one flight's frames (rows in time order)."""
+    """(T, len(params.features)) features of one flight's frames (rows in time order), the
+    columns of `ALL_FEATURES` that `params.features` names, in that order."""
+    unknown = [f for f in params.features if f not in ALL_FEATURES]
+    if unknown:
+        raise ConfigError(f"params train.variants.<name>.classifier.features: {unknown} are no classifier features; "
+                          f"choose from {list(ALL_FEATURES)}")
     n, w = len(rows), params.window_frames
     pad = batch.lidar_points.shape[1]
-    hits = {"avia": np.zeros(n, np.int64), "mid360": np.zeros(n, np.int64)}
+    hits = {s: np.zeros(n, np.int64) for s in SENSORS}
+    sums = {s: np.zeros((n, 3)) for s in SENSORS}
+    dof = {s: np.zeros(n) for s in SENSORS}
     censored = np.zeros(n, bool)
-    sum_sq_z, sum_sq_h, dof, radar = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    radar = np.zeros(n)
     for k, i in enumerate(rows):
         count = int(batch.lidar_mask[i].sum())
         n_avia = int(batch.lidar_avia_count[i])
@@ -123,17 +158,18 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
         near = np.linalg.norm(pts - position_m[k], axis=1) <= NEAR_M
         for name, own in (("avia", pts[:n_avia][near[:n_avia]]), ("mid360", pts[n_avia:][near[n_avia:]])):
             hits[name][k] = len(own)
-            if len(own) >= 2:
-                dev = own - own.mean(axis=0)
-                sum_sq_z[k] += float((dev[:, 2] ** 2).sum())
-                sum_sq_h[k] += float((dev[:, :2] ** 2).sum()) / 2
-                dof[k] += len(own) - 1
+            sums[name][k], dof[name][k] = shape_sums(own)
         r_count = int(batch.radar_mask[i].sum())
         rp = batch.radar_points[i, :r_count].numpy().astype(np.float64)
         radar[k] = (np.linalg.norm(rp - position_m[k], axis=1) <= NEAR_M).sum()
     range_m = np.linalg.norm(position_m, axis=1)
-    rates = [log_rate(SensorHits(hits["avia"], censored, 1), range_m, w),
-             log_rate(SensorHits(hits["mid360"], censored, params.mid360_min_hits), range_m, w)]
+    columns: dict[str, np.ndarray] = {}
+    for name, min_hits in (("avia", 1), ("mid360", params.mid360_min_hits)):
+        rate = log_rate(SensorHits(hits[name], censored, min_hits), range_m, w)
+        columns[f"log_{name}_rate"] = rate
+        columns[f"{name}_unseen"] = np.isnan(rate).astype(np.float64)
+        for axis, label in enumerate(SHAPE_AXES):
+            columns[f"{name}_{label}_m"] = _spread(sums[name][:, axis], dof[name], w)
     speed = np.linalg.norm(velocity_mps, axis=1)
     dt = np.maximum(np.diff(stamps_ns) / 1e9, 1e-3)
     accel = np.concatenate([[0.0], np.linalg.norm(np.diff(velocity_mps, axis=0), axis=1) / dt])
@@ -141,11 +177,11 @@ def frame_features(batch: SampleBatch, rows: np.ndarray, position_m: np.ndarray,
     def windowed(x: np.ndarray, fn) -> np.ndarray:
         return np.array([fn(x[max(0, k - w): k + w + 1]) for k in range(n)])
 
-    return np.stack([
-        *rates, _spread(sum_sq_z, dof, w), _spread(sum_sq_h, dof, w), *(np.isnan(r).astype(np.float64) for r in rates),
-        _window_sum(radar, w) / _window_sum(np.ones(n), w),
-        windowed(speed, np.median), windowed(speed, lambda x: np.percentile(x, 90)), windowed(accel, np.median),
-    ], axis=1)
+    columns["radar_hits_per_frame"] = _window_sum(radar, w) / _window_sum(np.ones(n), w)
+    columns["speed_mps"] = windowed(speed, np.median)
+    columns["speed_p90_mps"] = windowed(speed, lambda x: np.percentile(x, 90))
+    columns["accel_mps2"] = windowed(accel, np.median)
+    return np.stack([columns[f] for f in params.features], axis=1)
 
 
 class TypeClassifier(nn.Module):
@@ -164,9 +200,8 @@ class TypeClassifier(nn.Module):
     novelty_threshold: torch.Tensor
     rig_reference: torch.Tensor  # log spacing, between-flight sd, standard error
 
-    def __init__(self, classes: int, hidden: int) -> None:
+    def __init__(self, classes: int, hidden: int, features: int) -> None:
         super().__init__()
-        features = len(FEATURE_NAMES)
         self.net = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, classes))
         self.register_buffer("feature_mean", torch.zeros(features))
         self.register_buffer("feature_std", torch.ones(features))
@@ -289,7 +324,7 @@ def held_out(features: np.ndarray, labels: np.ndarray, flight_index: np.ndarray,
         out = flight_index == f
         if len(set(labels[~out].tolist())) < 2:
             continue  # the others hold one type only: nothing to score this flight with
-        fold, _ = _fit(features[~out], labels[~out], classes, params)
+        fold, _ = _fit(features[~out], labels[~out], classes, params, flight_index[~out])
         with torch.no_grad():
             logits[out] = fold(torch.as_tensor(features[out], dtype=torch.float32)).numpy()
         scored |= out
@@ -317,7 +352,7 @@ def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, par
     held-out distance; none, so nothing is unknown, where no flight could be measured) and the
     calibration errors that remain. `beam_spacings` (the training flights'): the training rig's
     beam spacing (`rig.fit_rig`) that a flight from another rig is told by."""
-    model, losses = _fit(features, labels, classes, params)
+    model, losses = _fit(features, labels, classes, params, flight_index)
     rig = fit_rig(beam_spacings or [])
     model.rig_reference.copy_(torch.tensor([rig.log_spacing, rig.between_sd, rig.standard_error],
                                            dtype=torch.float64))
@@ -365,13 +400,26 @@ def train_classifier(features: np.ndarray, labels: np.ndarray, classes: int, par
     return model, losses, calibration
 
 
-def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams
-         ) -> tuple[TypeClassifier, list[float]]:
+def frame_weights(labels: np.ndarray, flight_index: np.ndarray, classes: int) -> np.ndarray:
+    """(N,) each frame's weight in the loss when flights, not frames, count: every type the same
+    total, shared equally by its flights, and a flight's share equally by its frames (a 400-frame
+    flight weighs what a 120-frame one does: its frames are not independent, the flights are).
+    Normalised to mean 1."""
+    flights, inverse, frames = np.unique(flight_index, return_inverse=True, return_counts=True)
+    flight_label = np.zeros(len(flights), np.int64)
+    flight_label[inverse] = labels
+    per_type = np.bincount(flight_label, minlength=classes)
+    w = 1.0 / (frames[inverse] * per_type[labels] * (per_type > 0).sum())
+    return w / w.mean()
+
+
+def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: ClassifierParams,
+         flight_index: np.ndarray | None = None) -> tuple[TypeClassifier, list[float]]:
     if len(set(labels.tolist())) < 2:
         raise InputError("the classifier's training flights hold fewer than two drone types; list flights of "
                          "every type under params train.variants.<name>.classifier.train_flights")
     torch.manual_seed(params.seed)
-    model = TypeClassifier(classes, params.hidden_size)
+    model = TypeClassifier(classes, params.hidden_size, features.shape[1])
     x = torch.as_tensor(features, dtype=torch.float32)
     y = torch.as_tensor(labels, dtype=torch.int64)
     mean = x.nanmean(0)
@@ -380,6 +428,8 @@ def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: Classif
     model.feature_std.copy_(torch.where(std > 1e-6, std, 1.0))  # constant in training: no scale to learn
     counts = torch.bincount(y, minlength=classes).float().clamp(min=1)
     weight = counts.sum() / (classes * counts)
+    per_frame = (torch.as_tensor(frame_weights(labels, flight_index, classes), dtype=torch.float32)
+                 if params.weight_flights and flight_index is not None else None)
     optimiser = torch.optim.Adam(model.parameters(), lr=params.learning_rate, weight_decay=params.weight_decay)
     generator = torch.Generator().manual_seed(params.seed)
     model.train()
@@ -389,7 +439,11 @@ def _fit(features: np.ndarray, labels: np.ndarray, classes: int, params: Classif
         total = 0.0
         for start in range(0, len(order), params.batch_size):
             idx = order[start : start + params.batch_size]
-            loss = F.cross_entropy(model(x[idx]), y[idx], weight=weight)
+            if per_frame is None:  # frames count, each type the same in total
+                loss = F.cross_entropy(model(x[idx]), y[idx], weight=weight)
+            else:
+                w = per_frame[idx]
+                loss = (F.cross_entropy(model(x[idx]), y[idx], reduction="none") * w).sum() / w.sum()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -454,7 +508,7 @@ class FlightTypes:
 
 @dataclass(frozen=True)
 class FlightEvidence:
-    features: np.ndarray  # (T, len(FEATURE_NAMES))
+    features: np.ndarray  # (T, len(params.features))
     beam_spacing: BeamSpacing
 
 
@@ -489,7 +543,7 @@ def matching_flights(sequences: dict[str, np.ndarray], drones: dict[str, str | N
 
 @dataclass(frozen=True)
 class TrainingSet:
-    features: np.ndarray  # (N, len(FEATURE_NAMES))
+    features: np.ndarray  # (N, len(params.features))
     labels: np.ndarray  # (N,) index into the classes
     flight_index: np.ndarray  # (N,) index into `flights`
     flights: list[str]

@@ -92,7 +92,7 @@ def load_model(model_dir: Path) -> tuple[Model, ModelRecord]:
             model = TemporalNet(config, temporal)
         if record.classifier is not None:
             classifier = mapping.build(ClassifierParams, record.classifier, f"{where}: classifier", FormatError)
-            model = TypeClassifier(len(classifier.classes), classifier.hidden_size)
+            model = TypeClassifier(len(classifier.classes), classifier.hidden_size, len(classifier.features))
         if record.association is not None:
             model = CandidateScorer(mapping.build(AssociationParams, record.association, f"{where}: association",
                                                   FormatError))
