@@ -389,9 +389,11 @@ class ClassifierParams:
     train_flights: list[str] = field(default_factory=list)  # sequence names or globs
     test_flights: list[str] = field(default_factory=list)  # scored by `score`
     classes: list[str] = field(default_factory=lambda: ["mavic2", "mavic3", "phantom4", "m300"])
-    # features over +- this many frames (10 s at 10 Hz): an earlier world's experiment, not tuned by code
-    # (docs/EVALUATION.md)
-    window_frames: int = 100
+    # features over +- this many frames (0.5 s at 10 Hz), chosen by leave-one-flight-out cross-validation on
+    # the training flights (held-out flight NLL 1.134 / 0.989 / 1.031 / 1.143 / 1.237 at 0 / 2 / 5 / 20 /
+    # 100): short windows give the network many partly independent looks at a flight, which the flight's
+    # mean log-probability pools
+    window_frames: int = 2
     # the frame features the network reads (`classify.ALL_FEATURES`), chosen by leave-one-flight-out
     # cross-validation on the training flights (params.yaml says with what held-out figures)
     features: list[str] = field(default_factory=lambda: list(DEFAULT_CLASSIFIER_FEATURES))
