@@ -249,6 +249,7 @@ stages:
       - data/models/lidar_only
       - data/models/radar_only
       - data/models/drone_type
+      - pipeline/cluster/background.py
       - pipeline/config.py
       - pipeline/dataset.py
       - pipeline/errors.py
