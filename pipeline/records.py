@@ -321,6 +321,7 @@ class SequenceClusterStats(Record):
 @dataclass(frozen=True)
 class SplitSequenceStats(SequenceClusterStats):
     split: str = ""
+    frames_drone_cluster_kept: int = 0  # of frames_drone_cluster_found, those the LSTM filter kept
 
 
 @dataclass(frozen=True)

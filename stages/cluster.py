@@ -23,6 +23,7 @@ from pipeline.cluster.sequence import (
     SequenceTracklets,
     apply_cluster_filter,
     foreground_clusters,
+    frames_drone_cluster_kept,
     label_tracklets,
     model_inputs,
     split_of,
@@ -223,7 +224,10 @@ def _run(params: ClusterParams, extracted_dir: Path, shards_dir: Path, *, metric
         write_manifest(shards_dir, manifest, before_replace=lambda: _move_into_place(staged, shards_dir, entries))
     summary = ClusterSummary(
         filter=result.metrics, overflow=overflow,
-        sequences={s.name: SplitSequenceStats(**mapping.plain(s.stats), split=splits[s.name]) for s in sequences},
+        sequences={s.name: SplitSequenceStats(**mapping.plain(s.stats), split=splits[s.name],
+                                              frames_drone_cluster_kept=frames_drone_cluster_kept(
+                                                  s, result.keep_probability[s.name], filter_params.keep_threshold))
+                   for s in sequences},
         shards=len(entries), samples=sum(e.rows for e in entries))
     if metrics_path is not None:
         write_json(metrics_path, summary)

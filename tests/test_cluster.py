@@ -16,13 +16,14 @@ from pipeline.cluster.background import (
     static_voxels,
     voxel_keys,
 )
-from pipeline.cluster.clusters import cluster_features, cluster_frame
+from pipeline.cluster.clusters import FrameClusters, cluster_features, cluster_frame
 from pipeline.cluster.lstm_filter import ClusterLSTM, PrefixProbabilities, drone_probability, train_filter
 from pipeline.cluster.sequence import (
     SequenceTracklets,
     _tracklet_probabilities,
     apply_cluster_filter,
     foreground_clusters,
+    frames_drone_cluster_kept,
     label_tracklets,
     static_background,
 )
@@ -138,6 +139,24 @@ def test_padding_is_zero_and_reduction_is_deterministic():
 
 
 
+
+
+def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_those_found():
+    """Three frames: the drone's cluster (within label_distance_m of the truth) kept, dropped, then
+    no cluster near the truth at all; a frame without truth counts in neither."""
+    params = ClusterParams()
+    drone, clutter = np.array([10.0, 0.0, 2.0]), np.array([-20.0, 5.0, 3.0])
+    centroids = [np.array([clutter, drone + 0.2]), np.array([drone - 0.3]), np.array([clutter]), np.array([drone])]
+    clusters = [FrameClusters(np.zeros(0, np.int64), np.zeros((len(c), 9), np.float32), c.astype(np.float32))
+                for c in centroids]
+    gt = np.tile(drone, (4, 1))
+    seq = label_tracklets("s", None, np.arange(4, dtype=np.int64) * 100_000_000, clusters, gt,
+                          np.array([True, True, True, False]), 0, 0, 0, params)
+    assert seq.drone_cluster.tolist() == [1, 0, -1, -1] and seq.stats.frames_drone_cluster_found == 2
+    keep = [np.array([0.9, 0.8], np.float32), np.array([0.1], np.float32), np.array([1.0], np.float32),
+            np.array([1.0], np.float32)]
+    assert frames_drone_cluster_kept(seq, keep, 0.5) == 1
+    assert frames_drone_cluster_kept(seq, keep, 0.05) == 2
 
 # --- causal clustering (cluster.causal) -------------------------------------------------------------
 

@@ -73,6 +73,8 @@ class SequenceTracklets:
     tracklets: list[Tracklet]
     tracklet_labels: np.ndarray  # 1 drone, 0 not, -1 no ground truth
     stats: SequenceClusterStats
+    # per frame, the cluster nearest the ground truth when within tracklets.label_distance_m, else -1
+    drone_cluster: np.ndarray | None = None
 
     def tracklet_features(self) -> list[np.ndarray]:
         return [tracklet_features(t, self.features) for t in self.tracklets]
@@ -84,11 +86,13 @@ def label_tracklets(name: str, drone: str | None, stamps_ns: np.ndarray, cluster
     """Tracklets through the blocks, their ground-truth labels and the sequence's statistics."""
     centroids = [c.centroids for c in clusters]
     features = [c.features for c in clusters]
-    recovered = 0
+    drone_cluster = np.full(len(centroids), -1, np.int64)
     for f, cents in enumerate(centroids):
-        if gt_valid[f] and len(cents) and np.linalg.norm(cents - gt_xyz[f], axis=1).min() <= \
-                params.tracklets.label_distance_m:
-            recovered += 1
+        if gt_valid[f] and len(cents):
+            distance_m = np.linalg.norm(cents - gt_xyz[f], axis=1)
+            if distance_m.min() <= params.tracklets.label_distance_m:
+                drone_cluster[f] = int(np.argmin(distance_m))
+    recovered = int((drone_cluster >= 0).sum())
     tracklets = build_tracklets(centroids, stamps_ns, params.tracklets)
     labels = np.array([tracklet_label(t, centroids, gt_xyz, gt_valid, params.tracklets) for t in tracklets],
                       np.int64)
@@ -99,7 +103,15 @@ def label_tracklets(name: str, drone: str | None, stamps_ns: np.ndarray, cluster
         clusters_per_frame=round(n_clusters / max(len(clusters), 1), 3), frames_with_gt=int(np.sum(gt_valid)),
         frames_drone_cluster_found=recovered, tracks=len(tracklets), tracks_drone=int((labels == 1).sum()),
         tracks_unlabelled=int((labels == -1).sum()))
-    return SequenceTracklets(name, drone, features, centroids, tracklets, labels, stats)
+    return SequenceTracklets(name, drone, features, centroids, tracklets, labels, stats, drone_cluster)
+
+
+def frames_drone_cluster_kept(seq: SequenceTracklets, keep_probability: list[np.ndarray], threshold: float) -> int:
+    """Frames whose drone cluster (`SequenceTracklets.drone_cluster`) the filter keeps: beside
+    `frames_drone_cluster_found`, what the filter lost of what the clustering found."""
+    if seq.drone_cluster is None:
+        return 0
+    return sum(int(keep_probability[f][c] >= threshold) for f, c in enumerate(seq.drone_cluster.tolist()) if c >= 0)
 
 
 @dataclass(frozen=True)
