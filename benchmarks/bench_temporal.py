@@ -4,8 +4,10 @@ Kalman baseline timed in the same run.
 
     python -m benchmarks.bench_temporal [--shards data/shards] [--models data/models] [--repeats 3]
 
-Needs the demo pipeline's outputs (`dvc repro`). Target: each estimator (network + evidence +
-smoother, or evidence + reference track + temporal model) <= 2 ms per frame.
+Needs the demo pipeline's outputs (`dvc repro`) and the three models it times, which `dvc repro`
+trains only on request (`train.on_request`): `mmaud-pipe train data/shards data/models/NAME
+--variant NAME` for NAME in fusion_nll, temporal_offline, temporal_causal. Target: each estimator
+(network + evidence + smoother, or evidence + reference track + temporal model) <= 2 ms per frame.
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ def _best_ms_per_frame(fn, frames: int, repeats: int) -> float:
     return round(min(times) / frames * 1e3, 3)
 
 
+TIMED_MODELS = ("fusion_nll", "temporal_offline", "temporal_causal")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--shards", type=Path, default=Path("data/shards"))
@@ -50,6 +55,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    missing = [name for name in TIMED_MODELS if not (args.models / name).is_dir()]
+    if missing:
+        commands = "; ".join(f"mmaud-pipe train {args.shards} {args.models / n} --variant {n}" for n in missing)
+        raise SystemExit(f"bench_temporal: {args.models} has no {', '.join(missing)} (trained on request); {commands}")
     params = ScoreParams()
     batch = load_split(args.shards, "test")
     sequences = sequences_of(batch)
