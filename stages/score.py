@@ -21,7 +21,7 @@ from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
 from pipeline.evaluation.builders import training_prior, trajectory_methods
 from pipeline.evaluation.classification import classifier_test_flights, frames_lidar_saw, score_classification
-from pipeline.evaluation.live import live_methods
+from pipeline.evaluation.live import live_methods, live_test_frames
 from pipeline.evaluation.methods import Form, Method, MethodName, VariantName
 from pipeline.evaluation.metrics import gospa_settings
 from pipeline.evaluation.oracle import live_oracle_methods, oracle_methods
@@ -91,8 +91,9 @@ def _run(params: ScoreParams, shards_dir: Path, models_dir: Path, out_dir: Path,
     methods += oracle_methods(batch, sequences, prior, params, truth)
     if live_shards_dir is not None:
         live, map_frames = _causal_test_split(live_shards_dir, params.split)
-        methods += live_methods(live, batch, prior, params, map_frames)
-        methods += live_oracle_methods(live, batch, prior, params, truth, map_frames)
+        live = live_test_frames(live, batch, map_frames)
+        methods += live_methods(live, prior, params)
+        methods += live_oracle_methods(live, prior, params, truth)
     clusters_causal = bool(read_manifest(shards_dir).params.get("causal", False))
     scores = score(batch, methods, sequences, params, world, clusters_causal)
     seeds = ({"world": world_seed} if world_seed is not None else {}) | {

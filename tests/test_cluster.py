@@ -274,7 +274,8 @@ def _tracklet_sequence(seed: int) -> SequenceTracklets:
             per_frame[f] += 1
     features = [rng.normal(0, 2, (n, 9)).astype(np.float32) for n in per_frame]
     return SequenceTracklets("s", None, features, [np.zeros((n, 3)) for n in per_frame], tracklets,
-                             np.full(len(tracklets), -1), None)  # type: ignore[arg-type]
+                             np.full(len(tracklets), -1), None,  # type: ignore[arg-type]
+                             np.full(len(per_frame), -1))
 
 
 @pytest.mark.parametrize("layers", [1, 2])

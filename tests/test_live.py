@@ -13,7 +13,7 @@ from pipeline.config import ClusterParams, ScoreParams
 from pipeline.dataset import sequences_of, truth_mean
 from pipeline.errors import ConfigError, InputError
 from pipeline.evaluation.classical import classical_methods
-from pipeline.evaluation.live import live_methods, without_unmapped_clusters
+from pipeline.evaluation.live import live_methods, live_test_frames, without_unmapped_clusters
 from pipeline.evaluation.methods import LIVE_TRACKERS, Estimator, Form, MethodName
 from pipeline.evaluation.scoring import score
 from stages import cluster
@@ -48,9 +48,9 @@ def test_the_live_rows_are_causal_end_to_end_and_refuse_other_frames(live_shards
     live, batch = load_split(live_shards[0], "test"), load_split(small_shards, "test")
     prior = truth_mean(batch.gt_position_m.numpy(), batch.gt_valid.numpy())
     params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
-    methods = live_methods(live, batch, prior, params)
+    methods = live_methods(live_test_frames(live, batch, 0), prior, params)
     assert [m.name for m in methods] == [MethodName(t.estimator, Form.live) for t in LIVE_TRACKERS]
-    offline = live_methods(batch, batch, prior, params)  # the same builders over the offline shards
+    offline = live_methods(batch, prior, params)  # the same builders over the offline shards
     assert any(not np.array_equal(a.position_m, b.position_m) for a, b in zip(methods, offline, strict=True))
     as_offline = [replace(m, clusters_causal=False, name=MethodName(m.name.estimator, Form.tracker)) for m in offline]
     constant = classical_methods(batch, sequences_of(batch), prior, params, MethodName(Estimator.constant))
@@ -60,7 +60,7 @@ def test_the_live_rows_are_causal_end_to_end_and_refuse_other_frames(live_shards
     for m in as_offline:  # over the offline shards the same trackers are causal estimators only
         assert not results[str(m.name)].causal and results[str(m.name)].estimator_causal, m.name
     with pytest.raises(InputError, match="other test frames"):
-        live_methods(live.select(np.arange(len(live) - 1)), batch, prior, params)
+        live_test_frames(live.select(np.arange(len(live) - 1)), batch, 0)
 
 
 def test_the_live_rows_read_no_kept_cluster_before_the_causal_map_exists():
@@ -82,13 +82,13 @@ def test_the_live_rows_read_no_kept_cluster_before_the_causal_map_exists():
     prior = np.zeros(3)
     params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
     truth = np.tile(DRONE_M, (n, 1))
-    for m in live_methods(live, live, prior, params, map_frames=window):
+    for m in live_methods(live_test_frames(live, live, window), prior, params):
         error_m = np.linalg.norm(m.position_m - truth, axis=1)
         clutter_m = np.linalg.norm(m.position_m - CLUTTER_M, axis=1)
         assert clutter_m.min() > 1.0, m.name  # never on the structure
         np.testing.assert_allclose(m.position_m[:window], np.tile(prior, (window, 1)), err_msg=str(m.name))
         assert error_m[window + 10:].max() < 0.3, (m.name, error_m)
-    followed = live_methods(live, live, prior, params, map_frames=0)  # reading them: the structure is followed
+    followed = live_methods(live_test_frames(live, live, 0), prior, params)  # reading them: the structure is followed
     assert any(np.linalg.norm(m.position_m[:window] - CLUTTER_M, axis=1).min() < 0.5 for m in followed)
 
 

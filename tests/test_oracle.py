@@ -13,6 +13,7 @@ import torch
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.errors import InputError
+from pipeline.evaluation.live import live_test_frames
 from pipeline.evaluation.methods import Estimator, Form, MethodName
 from pipeline.evaluation.oracle import ORACLE_RADIUS_M, live_oracle_methods, oracle_methods, oracle_scale
 from pipeline.evaluation.scoring import score
@@ -85,7 +86,7 @@ def test_the_live_oracle_tracks_the_causal_shards_candidates_and_is_a_live_oracl
     batch, live = hover_with_clutter(n), hover_with_clutter(n, DRONE_M + offset)
     truth = np.tile(DRONE_M, (n, 1))
     params = ScoreParams(bootstrap=ScoreParams().bootstrap.__class__(replicates=20))
-    methods = live_oracle_methods(live, batch, np.zeros(3), params, truth)
+    methods = live_oracle_methods(live_test_frames(live, batch, 0), np.zeros(3), params, truth)
     assert [m.name for m in methods] == [MethodName(Estimator.oracle_association, Form.live)]
     (m,) = methods
     assert m.kind == MethodKind.oracle and m.causal and m.clusters_causal
@@ -97,7 +98,7 @@ def test_the_live_oracle_tracks_the_causal_shards_candidates_and_is_a_live_oracl
     assert result.kind == MethodKind.oracle and result.causal
 
 
-def test_the_live_oracle_refuses_causal_shards_of_other_frames():
+def test_the_live_rows_frame_check_refuses_causal_shards_of_other_frames():
     batch = hover_with_clutter(5)
     with pytest.raises(InputError, match="other test frames"):
-        live_oracle_methods(batch.select(np.arange(4)), batch, np.zeros(3), ScoreParams(), np.tile(DRONE_M, (5, 1)))
+        live_test_frames(batch.select(np.arange(4)), batch, 0)

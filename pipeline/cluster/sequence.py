@@ -73,8 +73,7 @@ class SequenceTracklets:
     tracklets: list[Tracklet]
     tracklet_labels: np.ndarray  # 1 drone, 0 not, -1 no ground truth
     stats: SequenceClusterStats
-    # per frame, the cluster nearest the ground truth when within tracklets.label_distance_m, else -1
-    drone_cluster: np.ndarray | None = None
+    drone_cluster: np.ndarray  # per frame, the cluster nearest the truth within tracklets.label_distance_m; -1 none
 
     def tracklet_features(self) -> list[np.ndarray]:
         return [tracklet_features(t, self.features) for t in self.tracklets]
@@ -109,8 +108,6 @@ def label_tracklets(name: str, drone: str | None, stamps_ns: np.ndarray, cluster
 def frames_drone_cluster_kept(seq: SequenceTracklets, keep_probability: list[np.ndarray], threshold: float) -> int:
     """Frames whose drone cluster (`SequenceTracklets.drone_cluster`) the filter keeps: beside
     `frames_drone_cluster_found`, what the filter lost of what the clustering found."""
-    if seq.drone_cluster is None:
-        return 0
     return sum(int(keep_probability[f][c] >= threshold) for f, c in enumerate(seq.drone_cluster.tolist()) if c >= 0)
 
 

@@ -33,6 +33,14 @@ def check_same_frames(live: SampleBatch, batch: SampleBatch) -> None:
                          "--causal --split test --filter <shards>/filter`")
 
 
+def live_test_frames(live: SampleBatch, batch: SampleBatch, map_frames: int) -> SampleBatch:
+    """What every live row reads: `live` (the causal shards' test split), checked to hold exactly
+    `batch`'s frames (`check_same_frames`), without the kept clusters of each flight's first
+    `map_frames` frames (`without_unmapped_clusters`)."""
+    check_same_frames(live, batch)
+    return without_unmapped_clusters(live, map_frames)
+
+
 def without_unmapped_clusters(live: SampleBatch, map_frames: int) -> SampleBatch:
     """`live` without the kept Mid-360 clusters (their centroids and points) of each flight's
     first `map_frames` frames, the frames the causal clustering had no background map for."""
@@ -53,14 +61,10 @@ def as_live(m: Method) -> Method:
                    description=f"{m.description}; over the causally clustered shards")
 
 
-def live_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams,
-                 map_frames: int = 0) -> list[Method]:
+def live_methods(live: SampleBatch, prior_m: np.ndarray, params: ScoreParams) -> list[Method]:
     """`<estimator>:live` of each of `LIVE_TRACKERS`, built by the same builders with the same
-    settings over `live` (the causal shards' test split) without the kept clusters of each flight's
-    first `map_frames` frames (`without_unmapped_clusters`), in `batch`'s frame order; `live` must
-    hold exactly `batch`'s frames (same flights, same stamps) or an InputError says so."""
-    check_same_frames(live, batch)
-    live = without_unmapped_clusters(live, map_frames)
+    settings over `live` (`live_test_frames`: the causal shards' test split, in the test frames'
+    order, the frames without a map blanked)."""
     sequences = sequences_of(live)
     out = []
     for wanted in LIVE_TRACKERS:

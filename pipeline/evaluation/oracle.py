@@ -13,7 +13,7 @@ import numpy as np
 from pipeline.config import ScoreParams
 from pipeline.dataset import SampleBatch, sequences_of
 from pipeline.evaluation.classical import smoother_methods
-from pipeline.evaluation.live import as_live, check_same_frames, without_unmapped_clusters
+from pipeline.evaluation.live import as_live
 from pipeline.evaluation.methods import Estimator, Form, Method
 from pipeline.learning.association import candidate_positions
 from pipeline.records import MethodKind
@@ -43,15 +43,12 @@ def oracle_methods(batch: SampleBatch, sequences: dict[str, np.ndarray], prior_m
                             prior_m, params, var_scale=oracle_scale(batch, truth_m))
 
 
-def live_oracle_methods(live: SampleBatch, batch: SampleBatch, prior_m: np.ndarray, params: ScoreParams,
-                        truth_m: np.ndarray, map_frames: int = 0) -> list[Method]:
+def live_oracle_methods(live: SampleBatch, prior_m: np.ndarray, params: ScoreParams, truth_m: np.ndarray
+                        ) -> list[Method]:
     """`oracle_association:live`: the causal tracker of `candidates:*` (same params) over only the
-    candidates of `live` (the causal shards' test split, exactly `batch`'s frames, else an
-    InputError; without the kept clusters of each flight's first `map_frames` frames, as the
-    `:live` rows) within `ORACLE_RADIUS_M` of the truth `truth_m` (N, 3, in `batch`'s order):
-    beside the `:live` rows, the distance from it to one is association, from it to zero sensing."""
-    check_same_frames(live, batch)
-    live = without_unmapped_clusters(live, map_frames)
+    candidates of `live` (`live.live_test_frames`, as the `:live` rows read them) within
+    `ORACLE_RADIUS_M` of the truth `truth_m` (N, 3, in their order): beside the `:live` rows, the
+    distance from it to one is association, from it to zero sensing."""
     return [as_live(m) for m in smoother_methods(Estimator.oracle_association, MethodKind.oracle, _description(),
                                                  live, sequences_of(live), prior_m, params,
                                                  var_scale=oracle_scale(live, truth_m), forms=(Form.tracker,))]

@@ -130,7 +130,7 @@ class TrackFeatures:
     mean_probability: float  # the LSTM's, over its cluster updates (0 without one)
     mean_height_m: float  # of its updates, above the rig's origin
     extent_m: float  # diagonal of the box around its updates
-    still_without_cluster: bool  # so far no LiDAR update, and within stationary_radius_m of its first update
+    still_radar_only: bool  # so far no LiDAR update, and within stationary_radius_m of its first update
     stationary_clutter: bool  # the clutter memory: it was so for stationary_min_s from its birth
 
 
@@ -140,7 +140,7 @@ def drone_score(f: TrackFeatures, params: MultiTargetParams) -> float:
     ground and motion, each capped at 1; 0 for stationary clutter, and for a track that has not yet
     shown either a LiDAR sighting or a move (the radar's stationary cluster before the memory knows
     it)."""
-    if f.stationary_clutter or f.still_without_cluster:
+    if f.stationary_clutter or f.still_radar_only:
         return 0.0
     height = (f.mean_height_m - params.ground_z_m) / params.height_full_m
     return float(params.weight_probability * f.mean_probability + params.weight_cluster * f.cluster_share
@@ -165,7 +165,6 @@ class _Track:
     confirmed: bool = False
     ever_confirmed: bool = False
     clutter: bool = False
-    without_cluster: bool = True  # no update from a LiDAR so far (a kept cluster or the Avia): radar only
     max_offset_m: float = 0.0  # of its updates from the first
     updates: int = 0
     cluster_updates: int = 0
@@ -177,12 +176,17 @@ class _Track:
     explained: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> its detection rows
     update_frames: list[int] = field(default_factory=list)  # the frames of its updates, in order
 
+    @property
+    def radar_only(self) -> bool:
+        """No update from a LiDAR so far (a kept cluster or the Avia median)."""
+        return not self.lidar_updates
+
     def features(self, params: MultiTargetParams) -> TrackFeatures:
         n = max(self.updates, 1)
         return TrackFeatures(self.updates, self.lidar_updates / n,
                              self.probability_sum / self.cluster_updates if self.cluster_updates else 0.0,
                              self.height_sum_m / n, float(np.linalg.norm(self.box_hi - self.box_lo)),
-                             self.without_cluster and self.max_offset_m <= params.stationary_radius_m, self.clutter)
+                             self.radar_only and self.max_offset_m <= params.stationary_radius_m, self.clutter)
 
     def record_update(self, frame: int, t_ns: int, meas: Measurements, m: int, params: MultiTargetParams) -> None:
         z = meas.position_m[m]
@@ -196,9 +200,8 @@ class _Track:
             self.probability_sum += float(meas.drone_probability[m])
         if meas.from_lidar[m]:
             self.lidar_updates += 1
-            self.without_cluster = False
         self.max_offset_m = max(self.max_offset_m, float(np.linalg.norm(z - self.first_m)))
-        still = self.without_cluster and self.max_offset_m <= params.stationary_radius_m
+        still = self.radar_only and self.max_offset_m <= params.stationary_radius_m
         if still and (t_ns - self.born_ns) / 1e9 >= params.stationary_min_s:
             self.clutter = True  # for good: it was there, still, before anything else came by
 
