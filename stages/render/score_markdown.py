@@ -62,7 +62,8 @@ def _listing(names: list[str]) -> str:
 
 def _grouped(names: list[str], universe: Iterable[str]) -> str:
     """`names` listed, an estimator all of whose methods in `universe` are among them as
-    `<estimator>:*` (so the verdict stays a few lines however many forms a variant has)."""
+    `<estimator>:*` with its forms named (so the verdict stays a few lines however many forms a
+    variant has, and still names every method)."""
     def estimator(name: str) -> str:
         return str(MethodName.parse(name).estimator)
 
@@ -71,7 +72,8 @@ def _grouped(names: list[str], universe: Iterable[str]) -> str:
     for est in dict.fromkeys(estimator(n) for n in names):
         forms = [n for n in pool if estimator(n) == est]
         if len(forms) > 1 and all(f in chosen for f in forms):
-            parts.append(f"`{est}:*` ({'both' if len(forms) == 2 else f'all {len(forms)}'} forms)")
+            named = ", ".join(str(MethodName.parse(f).form) for f in forms)
+            parts.append(f"`{est}:*` (all {len(forms)} forms: {named})")
         else:
             parts += [f"`{n}`" for n in names if estimator(n) == est]
     return ", ".join(parts) if parts else "none"
