@@ -39,9 +39,29 @@ def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The slow tests first (stable otherwise): under pytest-xdist (scripts/test.sh) one worker
-    starts the long dvc runs while the others take the rest, instead of meeting them last."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    """The slow tests first, then the long files (stable otherwise): under pytest-xdist
+    (scripts/test.sh) one worker starts the long dvc runs and the other the long files, instead of
+    meeting them last."""
+    items.sort(key=lambda item: (item.get_closest_marker("slow") is None, item.get_closest_marker("long") is None))
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object:
+    """xdist's `--dist loadfile` in this file's order (xdist would put the files with the most tests
+    first, the two long dvc tests near the end), topping a worker up when one of its tests is left
+    rather than two: the worker on the dvc tests (minutes each) takes no other file to wait behind
+    them while the other worker runs the rest (BENCHMARKS.md, "The test suite's two workers")."""
+    if config.getoption("dist") != "loadfile":
+        return None  # xdist's own scheduler
+    config.option.loadscopereorder = False
+    from xdist.scheduler import LoadFileScheduling
+
+    class OneAheadFileScheduling(LoadFileScheduling):
+        def _reschedule(self, node) -> None:  # type: ignore[no-untyped-def]
+            if self._pending_of(self.assigned_work.get(node, {})) > 1:
+                return  # its next test is queued: it can run, and the other worker takes the files
+            super()._reschedule(node)
+
+    return OneAheadFileScheduling(config, log)
 
 
 needs_rosbag = pytest.mark.skipif(not genuine_rosbag_available(),

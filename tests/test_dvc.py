@@ -65,6 +65,20 @@ def first_clone(tmp_path_factory) -> Path:
     return clone
 
 
+def test_an_independent_run_on_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
+    """Every stage, synth to score, rerun from scratch in another clone with numpy's SIMD above
+    x86-64-v2 and glibc's AVX / FMA libm hidden (torch, MKL, oneDNN and OpenBLAS run their portable
+    kernels in both runs: stages/kernels.py): a result that depends on the run (time, order, paths)
+    or on the CPU's features differs here."""
+    other = tmp_path / "other_cpu"
+    _run(["git", "clone", "-q", str(first_clone), str(other)], tmp_path)
+    _run(["dvc", "repro", "--force"], other, RESTRICTED_ISA)
+    first, again = _lock_outs(first_clone), _lock_outs(other)
+    assert first.keys() == again.keys()
+    assert [stage for stage in first if first[stage] != again[stage]] == []
+    assert (first_clone / "metrics" / "score.json").read_bytes() == (other / "metrics" / "score.json").read_bytes()
+
+
 def test_second_clone_pulls_and_needs_no_work(first_clone, tmp_path):
     second = tmp_path / "second"
     _run(["git", "clone", "-q", str(first_clone), str(second)], tmp_path)
@@ -81,17 +95,3 @@ def test_second_clone_pulls_and_needs_no_work(first_clone, tmp_path):
     (second / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     ran = _ran(_run(["dvc", "repro"], second))
     assert ran == {"train@radar_only", "score", "report"}, ran
-
-
-def test_an_independent_run_on_a_cpu_without_its_simd_features_writes_the_same_bytes(first_clone, tmp_path):
-    """Every stage, synth to score, rerun from scratch in another clone with numpy's SIMD above
-    x86-64-v2 and glibc's AVX / FMA libm hidden (torch, MKL, oneDNN and OpenBLAS run their portable
-    kernels in both runs: stages/kernels.py): a result that depends on the run (time, order, paths)
-    or on the CPU's features differs here."""
-    other = tmp_path / "other_cpu"
-    _run(["git", "clone", "-q", str(first_clone), str(other)], tmp_path)
-    _run(["dvc", "repro", "--force"], other, RESTRICTED_ISA)
-    first, again = _lock_outs(first_clone), _lock_outs(other)
-    assert first.keys() == again.keys()
-    assert [stage for stage in first if first[stage] != again[stage]] == []
-    assert (first_clone / "metrics" / "score.json").read_bytes() == (other / "metrics" / "score.json").read_bytes()

@@ -26,6 +26,8 @@ from stages.formats.extracted import finished_extraction
 from tests.bagtools import pointcloud2
 from tests.conftest import small_world
 
+pytestmark = pytest.mark.long  # kill-and-recover loops of child runs: minutes in all
+
 
 def _mutation_suite(tmp_path, cases: int, *options: str) -> dict:
     """tests.mutations in a child (seed 7); its summary, after checking no case failed."""
