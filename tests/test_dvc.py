@@ -29,7 +29,9 @@ def _run(args: list[str], cwd: Path, extra_env: dict[str, str] | None = None) ->
 def _tiny_params(path: Path) -> None:
     params = yaml.safe_load(path.read_text())
     params["synth"]["duration_s"] = 6.0
-    params["synth"]["short_draws"] = 1  # the CPU-check reruns everything twice: one draw of the short flights
+    # the CPU check reruns everything: none of the short second-day flights (the classifier trains and
+    # tests on the long ones; its short-flight patterns then name nothing), 2 min a run instead of 2 min 45 s
+    params["synth"]["short_draws"] = 0
     params["cluster"]["filter"]["epochs"] = 5
     params["train"]["epochs"] = 2
     path.write_text(yaml.safe_dump(params, sort_keys=False))
