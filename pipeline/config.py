@@ -220,6 +220,9 @@ class ClusterFilterParams:
     learning_rate: float = 3e-3
     keep_threshold: float = 0.5
     seed: int = 0
+    # sequence-name globs outside the training split whose labelled tracklets the filter trains on
+    # as well (never a test flight's: a pattern that names one is a config error)
+    also_train_on: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from pipeline.cluster.sequence import (
     SequenceTracklets,
     _tracklet_probabilities,
     apply_cluster_filter,
+    filter_training_sequences,
     foreground_clusters,
     frames_drone_cluster_kept,
     label_tracklets,
@@ -36,6 +37,7 @@ from pipeline.config import (
     Preset,
     TrackletParams,
 )
+from pipeline.errors import ConfigError
 from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
@@ -157,6 +159,30 @@ def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_thos
             np.array([1.0], np.float32)]
     assert frames_drone_cluster_kept(seq, keep, 0.5) == 1
     assert frames_drone_cluster_kept(seq, keep, 0.05) == 2
+
+def test_the_filter_also_trains_on_the_flights_it_names_and_never_on_a_test_flight():
+    splits = {"a_mavic3": "train", "day2-09_m300": "types", "day2-13_m300": "types", "day1_m300": "test"}
+    assert filter_training_sequences(splits, ClusterFilterParams()) == {"a_mavic3"}
+    assert filter_training_sequences(splits, ClusterFilterParams(also_train_on=("day2-09*",))) == \
+        {"a_mavic3", "day2-09_m300"}
+    with pytest.raises(ConfigError, match="test flight day1_m300"):
+        filter_training_sequences(splits, ClusterFilterParams(also_train_on=("*_m300",)))
+
+
+def test_flights_of_another_split_the_filter_trained_on_are_scored_apart_from_its_held_out_ones():
+    params = ClusterParams(filter=ClusterFilterParams(also_train_on=("near*",)))
+    drone = np.array([3.0, 0.0, 1.0])
+    centroids = [np.array([drone]) for _ in range(3)]
+    clusters = [FrameClusters(np.zeros(0, np.int64), np.zeros((1, 9), np.float32), c.astype(np.float32))
+                for c in centroids]
+    stamps = np.arange(3, dtype=np.int64) * 100_000_000
+    seqs = [label_tracklets(name, None, stamps, clusters, np.tile(drone, (3, 1)), np.ones(3, bool), 0, 0, 0, params)
+            for name in ("near", "far")]
+    torch.manual_seed(0)
+    metrics = apply_cluster_filter(ClusterLSTM(8, 1), seqs, {"near": "types", "far": "types"}, params).metrics
+    assert sorted(metrics) == ["types", "types_trained_on"]
+    assert metrics["types"].positives == metrics["types_trained_on"].positives == 1
+
 
 # --- causal clustering (cluster.causal) -------------------------------------------------------------
 

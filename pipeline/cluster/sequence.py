@@ -26,7 +26,7 @@ from pipeline.cluster.lstm_filter import (
     train_filter,
 )
 from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_features, tracklet_label
-from pipeline.config import ClusterParams
+from pipeline.config import ClusterFilterParams, ClusterParams
 from pipeline.dataset import ModelInputs
 from pipeline.errors import ConfigError, InputError
 from pipeline.padding import pad
@@ -125,9 +125,10 @@ def train_and_score_cluster_filter(sequences: list[SequenceTracklets], splits: d
         raise ConfigError("params cluster.splits needs a 'train' split to train the LSTM filter (or pass a trained "
                           "one with `mmaud-pipe cluster --filter DIR`)")
     features = {s.name: s.tracklet_features() for s in sequences}
+    trained_on = filter_training_sequences(splits, params.filter)
     train_x, train_y = [], []
     for s in sequences:
-        if splits[s.name] == "train":
+        if s.name in trained_on:
             for feats, label in zip(features[s.name], s.tracklet_labels, strict=True):
                 if label >= 0:
                     train_x.append(feats)
@@ -138,6 +139,17 @@ def train_and_score_cluster_filter(sequences: list[SequenceTracklets], splits: d
     return apply_cluster_filter(train_filter(train_x, np.array(train_y), params.filter), sequences, splits, params)
 
 
+def filter_training_sequences(splits: dict[str, str], params: ClusterFilterParams) -> frozenset[str]:
+    """The sequences the LSTM trains on: the training split's, and those `params.also_train_on`
+    names outside it (a test flight never: ConfigError)."""
+    extra = {name for name in splits if any(fnmatch.fnmatch(name, p) for p in params.also_train_on)}
+    named_test = sorted(name for name in extra if splits[name] == "test")
+    if named_test:
+        raise ConfigError(f"params cluster.filter.also_train_on names the test flight {named_test[0]}; "
+                          "the filter never trains on a test flight: narrow the pattern")
+    return frozenset(name for name, split in splits.items() if split == "train") | frozenset(extra)
+
+
 def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracklets], splits: dict[str, str],
                          params: ClusterParams) -> ClusterFilterResult:
     """A trained LSTM over every tracklet: per-cluster keep probabilities, and its precision and
@@ -146,9 +158,12 @@ def apply_cluster_filter(model: ClusterLSTM, sequences: list[SequenceTracklets],
     frames up to the cluster's own (each frame decided when it arrives, scored as such)."""
     keep: dict[str, list[np.ndarray]] = {}
     buckets: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    trained_on = filter_training_sequences(splits, params.filter)
     for s in sequences:
         per_frame = [np.zeros(len(c), np.float32) for c in s.centroids]
-        labels, predicted = buckets.setdefault(splits[s.name], ([], []))
+        split = splits[s.name]  # the flights of another split it trained on are scored apart: not held out
+        bucket = f"{split}_trained_on" if split != "train" and s.name in trained_on else split
+        labels, predicted = buckets.setdefault(bucket, ([], []))
         for t, label, prob in zip(s.tracklets, s.tracklet_labels, _tracklet_probabilities(model, s, params.causal),
                                   strict=True):
             for f, c, p in zip(t.frames, t.clusters, prob, strict=True):
