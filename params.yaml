@@ -54,9 +54,10 @@ cluster:
   # also_train_on: flights outside the training split the filter learns from too. Measured with the short
   # second-day flights the classifier trains on ('2023-08-25-09-*', '2023-08-25-1[0-2]-*'; the training split's
   # drones are all 2-5 m out, of the small types): held-out second-day F1 0.61 -> 0.74, the test frames whose
-  # drone cluster is kept 408 -> 764 of 808; but it keeps the person walking near the rig (p 0.6-0.97), and on
-  # flights where the drone forms no cluster the multi-target tracker then follows the person: validation
-  # 13-26-37 0.58 -> 20.4 m, training 13-48-03 3.5 -> 32.3 m (no drone-score setting recovers them): not adopted
+  # drone cluster is kept 408 -> 764 of 808; but it also keeps a cluster at the walking person's height moving
+  # to and fro 1-5 m from the rig (p 0.6-1.0), and where the drone forms no cluster the multi-target tracker
+  # follows it: validation 13-26-37 0.58 -> 20.4 m, training 13-48-03 3.5 -> 32.3 m (neither recovered by
+  # weight_probability 0.2 or 0, height_full_m 4, min_drone_score 0.3): not adopted
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
            keep_threshold: 0.5, seed: 0, also_train_on: []}
 
