@@ -57,7 +57,9 @@ cluster:
   # drone cluster is kept 408 -> 764 of 808; but it also keeps a cluster at the walking person's height moving
   # to and fro 1-5 m from the rig (p 0.6-1.0), and where the drone forms no cluster the multi-target tracker
   # follows it: validation 13-26-37 0.58 -> 20.4 m, training 13-48-03 3.5 -> 32.3 m (neither recovered by
-  # weight_probability 0.2 or 0, height_full_m 4, min_drone_score 0.3): not adopted
+  # weight_probability 0.2 or 0, height_full_m 4, min_drone_score 0.3): not adopted. Only their passes at range
+  # ('2023-08-25-*-[1245]0-00_*', no close hovers): held-out F1 0.78, validation F1 0.39 -> 0.80, 13-26-37 back
+  # to 0.58 m, but validation 15-20-31 7.85 -> 18.63 m and training 11-14-40 12.52 -> 16.02 m: not adopted either
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
            keep_threshold: 0.5, seed: 0, also_train_on: []}
 
