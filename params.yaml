@@ -133,7 +133,8 @@ score:
            init_velocity_std_mps: 3.0, confirm_hits: 3, confirm_frames: 5, max_coast_s: 2.0,
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   # several tracks at once over the candidates (multi_target:tracker / :smoother); the drone score is a
-  # weighted sum of per-track features in [0, 1]; set by hand on the synthetic test cases, not tuned
+  # weighted sum of per-track features in [0, 1]; set by hand on the synthetic test cases, not tuned, but for
+  # min_drone_score: params.yaml's value before `tune` chooses it (tune.grid, data/tuned/score.json)
   # velocity_decay_s: the tracks' velocity decays with this time constant (a coasting track comes to rest
   # near where it was last seen): MMAUD.md's real V1 flights, median speed / median acceleration =
   # 0.69/0.32 (M300), 0.35/0.17, 0.83/0.32, 0.71/0.31, 0.41/0.22 = 1.9-2.6 s; not tuned
@@ -165,6 +166,9 @@ tune:  # score's estimator settings, chosen by code on these flights (never the 
     tracker.gate_chi2: [7.81, 11.34, 16.27]  # chi-square, 3 dof: 95, 99, 99.9 %
     kalman.accel_noise_mps2: [0.5, 1.0, 2.0, 4.0]
     kalman.max_coast_s: [1.0, 2.0, 4.0]
+    # the least drone score a track needs to be the drone (offline also the reward of "no track"): on the
+    # training and validation flights where the drone forms no cluster the tracker otherwise takes one that is not
+    multi_target.min_drone_score: [0.15, 0.3, 0.45, 0.6]
 
 predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
   method: multi_target:smoother

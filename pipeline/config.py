@@ -567,7 +567,8 @@ class TuneParams:
     grid: dict[str, list[float]] = field(default_factory=lambda: {
         "smoother.process_noise": [2.0, 4.0, 8.0, 16.0], "tracker.process_noise": [2.0, 4.0, 8.0, 16.0],
         "tracker.restart_after_s": [1.0, 2.0, 4.0], "tracker.gate_chi2": [7.81, 11.34, 16.27],
-        "kalman.accel_noise_mps2": [0.5, 1.0, 2.0, 4.0], "kalman.max_coast_s": [1.0, 2.0, 4.0]})
+        "kalman.accel_noise_mps2": [0.5, 1.0, 2.0, 4.0], "kalman.max_coast_s": [1.0, 2.0, 4.0],
+        "multi_target.min_drone_score": [0.15, 0.3, 0.45, 0.6]})
 
     def __post_init__(self) -> None:
         if "test" in self.splits:

@@ -94,7 +94,8 @@ ANCHORS = {Modalities.fusion: Estimator.reference_only, Modalities.lidar: Estima
 # the classical method whose pooled RMSE chooses each section of params score that `tune` tunes
 TUNED_BY = {"smoother": MethodName(Estimator.candidates, Form.smoother),
             "tracker": MethodName(Estimator.candidates, Form.tracker),
-            "kalman": MethodName(Estimator.kalman, Form.tracker)}
+            "kalman": MethodName(Estimator.kalman, Form.tracker),
+            "multi_target": MethodName(Estimator.multi_target, Form.tracker)}
 
 
 # the causal trackers scored again over the causally clustered shards, each as `<estimator>:live`

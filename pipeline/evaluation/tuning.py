@@ -5,7 +5,9 @@ very builder whose methods `score` scores (`classical.classical_methods`):
 
 - `smoother.*` by `candidates:smoother` (the offline smoother over the frames' candidates),
 - `tracker.*` by `candidates:tracker` (the causal tracker),
-- `kalman.*` by `kalman:tracker` (the LiDAR-only baseline's causal filter).
+- `kalman.*` by `kalman:tracker` (the LiDAR-only baseline's causal filter),
+- `multi_target.*` by `multi_target:tracker` (the multi-target tracker's causal pass, where its
+  tracks and drone scores are made; its global association reads the same settings).
 The learned methods' smoothers and trackers use the same settings (`score.smoother`,
 `score.tracker`): they are chosen without a network, so no trained model shapes them.
 """
