@@ -132,17 +132,6 @@ def test_padding_is_zero_and_reduction_is_deterministic():
     assert np.abs(out).max() < 1.0  # the stray far points were dropped first
 
 
-
-
-
-
-
-
-
-
-
-
-
 def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_those_found():
     """Three frames: the drone's cluster (within label_distance_m of the truth) kept, dropped, then
     no cluster near the truth at all; a frame without truth counts in neither."""
@@ -159,6 +148,7 @@ def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_thos
             np.array([1.0], np.float32)]
     assert frames_drone_cluster_kept(seq, keep, 0.5) == 1
     assert frames_drone_cluster_kept(seq, keep, 0.05) == 2
+
 
 def test_the_filter_also_trains_on_the_flights_it_names_and_never_on_a_test_flight():
     splits = {"a_mavic3": "train", "day2-09_m300": "types", "day2-13_m300": "types", "day1_m300": "test"}
