@@ -60,8 +60,15 @@ cluster:
   # weight_probability 0.2 or 0, height_full_m 4, min_drone_score 0.3): not adopted. Only their passes at range
   # ('2023-08-25-*-[1245]0-00_*', no close hovers): held-out F1 0.78, validation F1 0.39 -> 0.80, 13-26-37 back
   # to 0.58 m, but validation 15-20-31 7.85 -> 18.63 m and training 11-14-40 12.52 -> 16.02 m: not adopted either
+  # position: the centroid as the paper's x, y, z (xyz) or as horizontal range and height (range_height:
+  # blind to azimuth). range_height measured on the demo's training and validation flights: validation F1
+  # 0.39 -> 0.74, the second-day flights' held-out F1 0.61 -> 0.63, their drone-cluster frames kept by the
+  # filter 358 -> 487 of 549 (the classifier's training flights; four seeds: 340-378 -> 487-513); but it keeps
+  # the walking person 1-3 m from the rig at the rig's height as well, and where the drone forms no cluster the
+  # multi-target smoother follows it: validation 13-26-37 0.58 -> 13.18 m, training 13-48-03 3.53 -> 15.47 m
+  # (the others within 0.6 m of before): not adopted
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
-           keep_threshold: 0.5, seed: 0, also_train_on: []}
+           keep_threshold: 0.5, seed: 0, also_train_on: [], position: xyz}
 
 train:
   epochs: 30

@@ -54,7 +54,8 @@ def _clustering(frames: list[np.ndarray], params: ClusterParams, quadratic: bool
     built (benchmarks/quadratic_causal.py)."""
     stamps = np.arange(len(frames), dtype=np.int64) * 100_000_000
     torch.manual_seed(0)
-    model = ClusterLSTM(params.filter.hidden_size, params.filter.num_layers)  # the filter's shape; weights untrained
+    # the filter's shape; weights untrained
+    model = ClusterLSTM(params.filter.hidden_size, params.filter.num_layers, params.filter.position)
     start = time.process_time()
     static = causal_static_voxels_recomputed(frames, params.background) if quadratic else \
         static_background(frames, params)

@@ -211,6 +211,15 @@ class TrackletParams:
     label_distance_m: float = 1.5  # a tracklet is "drone" when its median distance to GT is below this
 
 
+class FilterPosition(StrEnum):
+    """How the LSTM filter sees a cluster's centroid."""
+
+    xyz = "xyz"  # the paper's: x, y, z in the rig frame
+    # horizontal range and height: blind to azimuth, so it cannot learn where the training flights'
+    # drones happened to fly (measured on the demo: params.yaml, beside cluster.filter)
+    range_height = "range_height"
+
+
 @dataclass(frozen=True)
 class ClusterFilterParams:
     hidden_size: int = 32
@@ -223,6 +232,7 @@ class ClusterFilterParams:
     # sequence-name globs outside the training split whose labelled tracklets the filter trains on
     # as well (never a test flight's: a pattern that names one is a config error)
     also_train_on: tuple[str, ...] = ()
+    position: FilterPosition = FilterPosition.xyz
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from pipeline.config import (
     BackgroundParams,
     ClusterFilterParams,
     ClusterParams,
+    FilterPosition,
     HdbscanParams,
     Preset,
     TrackletParams,
@@ -42,6 +43,7 @@ from pipeline.padding import pad, reduce_points
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
 from pipeline.synth.world import FlightSim, Source
+from stages.formats.cluster_filter import load_cluster_filter, save_cluster_filter
 from tests.conftest import HALF_MID360_ROWS
 
 
@@ -103,13 +105,15 @@ def test_hdbscan_after_background_removal_finds_the_drone(labelled):
         assert found[enough].mean() >= 0.8  # frames with >= 6 drone returns yield a drone cluster
 
 
-def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled):
+@pytest.mark.parametrize("position", list(FilterPosition))
+def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled, position):
     # trained on three drone types, as the cluster stage trains on the training flights; one flight of
     # one type learns where that drone hovered (the features hold the mean xyz), not what a drone is
     train = [labelled[drone] for drone in ("mavic2", "mavic3", "phantom4")]
     seqs = [s for seqs_one, *_ in train for s in seqs_one]
     truth = np.concatenate([truth_one for _, truth_one, *_ in train])
-    model = train_filter(seqs, (truth == Source.drone).astype(int), ClusterFilterParams(epochs=30))
+    model = train_filter(seqs, (truth == Source.drone).astype(int),
+                         ClusterFilterParams(epochs=30, position=position))
     seqs_t, truth_t, _, _ = labelled["m300"]  # another drone type, as in the paper's split
     kept = drone_probability(model, seqs_t) >= 0.5
     drone = truth_t == Source.drone
@@ -117,6 +121,24 @@ def test_lstm_filter_keeps_the_drone_and_rejects_distractors(labelled):
     assert drone.sum() >= 5 and distractor.sum() >= 5
     assert kept[drone].mean() >= 0.8  # recall on drone tracklets
     assert (~kept[distractor]).mean() >= 0.8  # person, car and bird tracklets rejected
+
+
+def test_the_range_and_height_filter_is_blind_to_azimuth_and_survives_its_files(tmp_path):
+    """Each tracklet turned half round the vertical (centroid x, y negated; spreads unchanged): the
+    range-and-height filter gives the same probabilities bit for bit, the x, y, z one does not;
+    saved and loaded again it is the same filter."""
+    seq = _tracklet_sequence(3)
+    feats = seq.tracklet_features()
+    turned = [np.concatenate([-f[:, :2], f[:, 2:]], axis=1) for f in feats]
+    labels = np.arange(len(feats)) % 2
+    blind = train_filter(feats, labels, ClusterFilterParams(epochs=2, position=FilterPosition.range_height))
+    paper = train_filter(feats, labels, ClusterFilterParams(epochs=2, position=FilterPosition.xyz))
+    assert np.array_equal(drone_probability(blind, feats), drone_probability(blind, turned))
+    assert not np.allclose(drone_probability(paper, feats), drone_probability(paper, turned))
+    save_cluster_filter(blind, tmp_path, ClusterFilterParams(epochs=2, position=FilterPosition.range_height), None)
+    loaded, params = load_cluster_filter(tmp_path)
+    assert params.position is FilterPosition.range_height and loaded.lstm.input_size == 8
+    assert np.array_equal(drone_probability(loaded, feats), drone_probability(blind, feats))
 
 
 def test_padding_is_zero_and_reduction_is_deterministic():

@@ -1,4 +1,8 @@
-"""The LSTM cluster filter: a tracklet's 9-D feature sequence -> drone or not (two classes)."""
+"""The LSTM cluster filter: a tracklet's 9-D feature sequence -> drone or not (two classes).
+
+The centroid enters as the paper's x, y, z, or (`FilterPosition.range_height`) as horizontal
+range and height only: the training flights' drones flew at a few azimuths, and a filter that
+sees x and y can learn those and drop a drone elsewhere."""
 
 from __future__ import annotations
 
@@ -10,26 +14,43 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
 from pipeline.cluster.clusters import FEATURE_DIM
-from pipeline.config import ClusterFilterParams
+from pipeline.config import ClusterFilterParams, FilterPosition
 from pipeline.records import FilterMetrics
 
 
-class ClusterLSTM(nn.Module):
-    """LSTM(9 -> hidden, layers) over a tracklet, last hidden state -> 2 logits."""
+def input_size(position: FilterPosition) -> int:
+    return FEATURE_DIM if position is FilterPosition.xyz else FEATURE_DIM - 1
 
-    feature_mean: torch.Tensor  # (9,) buffers: the training tracklets' feature statistics
+
+def filter_inputs(features: torch.Tensor, position: FilterPosition) -> torch.Tensor:
+    """(..., 9) cluster features -> (..., input_size) the LSTM's inputs: as they are, or with the
+    centroid's x, y replaced by its horizontal range."""
+    if position is FilterPosition.xyz:
+        return features
+    x, y = features[..., 0:1], features[..., 1:2]
+    # separate multiplies, add and sqrt, each correctly rounded: the same bits on every CPU
+    # (a fused or vectorised hypot need not be)
+    return torch.cat([torch.sqrt(x * x + y * y), features[..., 2:]], dim=-1)
+
+
+class ClusterLSTM(nn.Module):
+    """LSTM(inputs -> hidden, layers) over a tracklet, last hidden state -> 2 logits."""
+
+    feature_mean: torch.Tensor  # (input_size,) buffers: the training tracklets' input statistics
     feature_std: torch.Tensor
 
-    def __init__(self, hidden_size: int, num_layers: int) -> None:
+    def __init__(self, hidden_size: int, num_layers: int, position: FilterPosition = FilterPosition.xyz) -> None:
         super().__init__()
-        self.lstm = nn.LSTM(FEATURE_DIM, hidden_size, num_layers=num_layers, batch_first=True)
+        self.position = FilterPosition(position)
+        size = input_size(self.position)
+        self.lstm = nn.LSTM(size, hidden_size, num_layers=num_layers, batch_first=True)
         self.head = nn.Linear(hidden_size, 2)
-        self.register_buffer("feature_mean", torch.zeros(FEATURE_DIM))
-        self.register_buffer("feature_std", torch.ones(FEATURE_DIM))
+        self.register_buffer("feature_mean", torch.zeros(size))
+        self.register_buffer("feature_std", torch.ones(size))
 
     def forward(self, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         # features (B, T, 9), lengths (B,) -> logits (B, 2)
-        x = (features - self.feature_mean) / self.feature_std
+        x = (filter_inputs(features, self.position) - self.feature_mean) / self.feature_std
         packed = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
         _, (h, _) = self.lstm(packed)
         return self.head(h[-1])
@@ -38,7 +59,7 @@ class ClusterLSTM(nn.Module):
              ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """One frame of B tracklets: features (B, 9), state (h, c) each (layers, B, hidden), zeros
         for a tracklet's first frame -> logits (B, 2) of the prefix ending here, the next state."""
-        x = ((features - self.feature_mean) / self.feature_std)[:, None, :]  # (B, 1, 9)
+        x = ((filter_inputs(features, self.position) - self.feature_mean) / self.feature_std)[:, None, :]
         _, (h, c) = self.lstm(x, state)
         return self.head(h[-1]), (h, c)
 
@@ -54,8 +75,8 @@ def pad_sequences(sequences: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tens
 def train_filter(sequences: list[np.ndarray], labels: np.ndarray, params: ClusterFilterParams) -> ClusterLSTM:
     """Class-weighted cross-entropy, Adam; deterministic on CPU for a given seed."""
     torch.manual_seed(params.seed)
-    model = ClusterLSTM(params.hidden_size, params.num_layers)
-    stacked = np.concatenate(sequences)
+    model = ClusterLSTM(params.hidden_size, params.num_layers, params.position)
+    stacked = filter_inputs(torch.from_numpy(np.concatenate(sequences)), params.position).numpy()
     model.feature_mean.copy_(torch.from_numpy(stacked.mean(axis=0).astype(np.float32)))
     model.feature_std.copy_(torch.from_numpy(stacked.std(axis=0).astype(np.float32) + 1e-3))
     y = torch.from_numpy(np.asarray(labels, np.int64))
@@ -129,4 +150,4 @@ def classification_metrics(labels: np.ndarray, predicted: np.ndarray) -> FilterM
 
 
 def config_dict(params: ClusterFilterParams) -> dict[str, object]:
-    return {"model": "ClusterLSTM", "input_size": FEATURE_DIM, **asdict(params)}
+    return {"model": "ClusterLSTM", "input_size": input_size(params.position), **asdict(params)}

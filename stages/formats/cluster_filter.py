@@ -44,7 +44,7 @@ def load_cluster_filter(directory: Path) -> tuple[ClusterLSTM, ClusterFilterPara
         config = json.loads(config_path.read_text())["config"]
         values = {k: v for k, v in config.items() if k not in ("model", "input_size")}
         params = mapping.build(ClusterFilterParams, values, str(config_path), FormatError)
-        model = ClusterLSTM(params.hidden_size, params.num_layers)
+        model = ClusterLSTM(params.hidden_size, params.num_layers, params.position)
         model.load_state_dict(load_file(str(directory / FILTER_WEIGHTS)))
     except FormatError as err:
         raise FormatError(f"{err}; {fix}") from err
