@@ -141,7 +141,8 @@ score:
            nis_window: 10, nis_max: 3.0, avia_only_max_s: 1.0}
   # several tracks at once over the candidates (multi_target:tracker / :smoother); the drone score is a
   # weighted sum of per-track features in [0, 1]; set by hand on the synthetic test cases, not tuned, but for
-  # min_drone_score: params.yaml's value before `tune` chooses it (tune.grid, data/tuned/score.json)
+  # min_drone_score and avia_probability: params.yaml's values before `tune` chooses them (tune.grid,
+  # data/tuned/score.json)
   # velocity_decay_s: the tracks' velocity decays with this time constant (a coasting track comes to rest
   # near where it was last seen): MMAUD.md's real V1 flights, median speed / median acceleration =
   # 0.69/0.32 (M300), 0.35/0.17, 0.83/0.32, 0.71/0.31, 0.41/0.22 = 1.9-2.6 s; not tuned
@@ -150,7 +151,7 @@ score:
                  max_tracks: 64, stationary_radius_m: 0.5, stationary_min_s: 2.0, ground_z_m: -1.5,
                  weight_probability: 0.4, weight_cluster: 0.3, weight_persistence: 0.2, weight_height: 0.05,
                  weight_motion: 0.05, persistence_updates: 30, height_full_m: 2.0, motion_full_m: 2.0,
-                 min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0,
+                 min_drone_score: 0.15, switch_margin: 0.1, switch_cost: 2.0, avia_probability: 0.0,
                  # causal: a chosen track unseen this long yields the drone to one re-confirmed (confirm_hits
                  # updates) since it was last seen (twice the M-of-N window: it no longer has the evidence
                  # that confirmed it); by hand on the synthetic cases (tests/test_multi_target.py), not on
@@ -176,6 +177,9 @@ tune:  # score's estimator settings, chosen by code on these flights (never the 
     # the least drone score a track needs to be the drone (offline also the reward of "no track"): on the
     # training and validation flights where the drone forms no cluster the tracker otherwise takes one that is not
     multi_target.min_drone_score: [0.15, 0.3, 0.45, 0.6]
+    # the drone probability an Avia update carries (the Avia has no LSTM filter): 0 left a track the Avia and
+    # the radar see at most 0.6 of a drone score, so a bar above ~0.45 drops it
+    multi_target.avia_probability: [0.0, 0.5, 1.0]
 
 predict:  # new recordings in, trajectories out (`mmaud-pipe predict`); estimators as under score
   method: multi_target:smoother

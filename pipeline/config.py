@@ -307,7 +307,10 @@ class MultiTargetParams:
     stationary_radius_m: float = 0.5  # clutter memory: a track without a kept cluster within this of its start ...
     stationary_min_s: float = 2.0  # ... for this long from its birth is stationary clutter, for good
     ground_z_m: float = -1.5  # the ground below the rig (as cluster.background)
-    weight_probability: float = 0.4  # mean LSTM probability of its cluster updates
+    weight_probability: float = 0.4  # mean drone probability of its LiDAR updates
+    # the drone probability an Avia update carries (the Avia has no LSTM filter: it looks up at open
+    # sky, where its points are the drone's or a bird's); 0: none, as of a radar return
+    avia_probability: float = 0.0
     weight_cluster: float = 0.3  # share of its updates from a kept Mid-360 cluster
     weight_persistence: float = 0.2  # updates over persistence_updates, capped at 1
     weight_height: float = 0.05  # mean height above ground over height_full_m, capped at 1
@@ -578,7 +581,7 @@ class TuneParams:
         "smoother.process_noise": [2.0, 4.0, 8.0, 16.0], "tracker.process_noise": [2.0, 4.0, 8.0, 16.0],
         "tracker.restart_after_s": [1.0, 2.0, 4.0], "tracker.gate_chi2": [7.81, 11.34, 16.27],
         "kalman.accel_noise_mps2": [0.5, 1.0, 2.0, 4.0], "kalman.max_coast_s": [1.0, 2.0, 4.0],
-        "multi_target.min_drone_score": [0.15, 0.3, 0.45, 0.6]})
+        "multi_target.min_drone_score": [0.15, 0.3, 0.45, 0.6], "multi_target.avia_probability": [0.0, 0.5, 1.0]})
 
     def __post_init__(self) -> None:
         if "test" in self.splits:

@@ -250,3 +250,19 @@ def test_a_drone_seen_by_the_avia_only_is_the_drone_and_a_radar_only_still_clust
     assert any(t.stationary_clutter for t in result.tracks)
     radar_only = run([frame(radar=[noisy(rng, drone, 0.1)]) for _ in range(n)])  # the same, by the radar alone
     assert (radar_only.causal.track_id == NO_TRACK).all()  # still, and no LiDAR: not shown to be the drone
+
+
+def test_an_avia_track_clears_a_high_bar_only_with_the_avia_probability():
+    """The drone hovering where only the Avia and the radar see it, a bar of 0.6: without a drone
+    probability its track scores at most weight_cluster + persistence + height + motion (0.6; less
+    while it hovers) and is never the drone; with avia_probability 1 it is, in every frame from
+    its confirmation."""
+    rng = np.random.default_rng(12)
+    n = 60
+    drone = np.array([3.0, -2.0, 25.0])
+    frames = [avia(noisy(rng, drone, 0.1)).extended(frame(radar=[noisy(rng, drone, 0.3)])) for _ in range(n)]
+    high_bar = replace(PARAMS, min_drone_score=0.6)
+    assert (run_with(frames, high_bar).causal.track_id == NO_TRACK).all()
+    seen = run_with(frames, replace(high_bar, avia_probability=1.0))
+    assert (seen.causal.track_id[5:] != NO_TRACK).all()
+    assert errors(seen.causal.position_m[5:], np.tile(drone, (n - 5, 1))).max() < 0.5

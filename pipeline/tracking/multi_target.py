@@ -27,7 +27,8 @@ Per frame (`Detections`, int64 ns stamps):
   score.multi_target. The Avia points' median counts as a LiDAR sighting like a kept cluster (the
   Avia looks up at open sky: its points are the drone's, or a bird's; on the training flights the
   median lies within 1 m of the truth on all 99 frames with Avia points, the likeliest kept
-  cluster on 97 % of 567), but carries no LSTM probability.
+  cluster on 97 % of 567); it has no LSTM filter, so it carries `avia_probability` as its drone
+  probability.
 
 Causal output (`DroneTrack`, live): per frame the filtered state of the chosen track: the
 confirmed non-clutter track with the highest drone score at least `min_drone_score` among those
@@ -81,7 +82,7 @@ class Measurements:
     position_m: np.ndarray  # (g, 3)
     position_var_m2: np.ndarray  # (g, 3)
     from_cluster: np.ndarray  # (g,) a kept Mid-360 cluster
-    drone_probability: np.ndarray  # (g,) the cluster LSTM's (0 for the others)
+    drone_probability: np.ndarray  # (g,) the cluster LSTM's; avia_probability for a group with the Avia median; 0 else
     from_lidar: np.ndarray  # (g,) a kept cluster, or a group holding the Avia points' median (a sky return)
     member_of: np.ndarray  # (k,) the measurement each detection is part of; NO_TRACK: none (a stale repeat)
 
@@ -115,9 +116,10 @@ def frame_measurements(ev: Detections, params: MultiTargetParams) -> Measurement
         position[m] = (weight * ev.positions_m[rows]).sum(axis=0) / weight.sum(axis=0)
         var[m] = ev.position_var[rows].min(axis=0)
     from_cluster = np.arange(g) < len(clusters)
-    probability = np.concatenate([ev.drone_probability[clusters], np.zeros(len(leaders))])
     from_lidar = from_cluster.copy()
     from_lidar[member_of[ev.from_avia & (member_of != NO_TRACK)]] = True
+    probability = np.where(from_lidar, params.avia_probability, 0.0)
+    probability[: len(clusters)] = ev.drone_probability[clusters]
     return Measurements(position, var, from_cluster, probability, from_lidar, member_of)
 
 
@@ -127,7 +129,7 @@ class TrackFeatures:
 
     updates: int
     cluster_share: float  # of its updates, from a LiDAR: a kept Mid-360 cluster or the Avia points' median
-    mean_probability: float  # the LSTM's, over its cluster updates (0 without one)
+    mean_probability: float  # over its LiDAR updates (a kept cluster's LSTM's, the Avia's avia_probability; else 0)
     mean_height_m: float  # of its updates, above the rig's origin
     extent_m: float  # diagonal of the box around its updates
     still_radar_only: bool  # so far no LiDAR update, and within stationary_radius_m of its first update
@@ -167,7 +169,6 @@ class _Track:
     clutter: bool = False
     max_offset_m: float = 0.0  # of its updates from the first
     updates: int = 0
-    cluster_updates: int = 0
     lidar_updates: int = 0  # from a kept cluster or the Avia median
     probability_sum: float = 0.0
     height_sum_m: float = 0.0
@@ -184,7 +185,7 @@ class _Track:
     def features(self, params: MultiTargetParams) -> TrackFeatures:
         n = max(self.updates, 1)
         return TrackFeatures(self.updates, self.lidar_updates / n,
-                             self.probability_sum / self.cluster_updates if self.cluster_updates else 0.0,
+                             self.probability_sum / self.lidar_updates if self.lidar_updates else 0.0,
                              self.height_sum_m / n, float(np.linalg.norm(self.box_hi - self.box_lo)),
                              self.radar_only and self.max_offset_m <= params.stationary_radius_m, self.clutter)
 
@@ -195,11 +196,9 @@ class _Track:
         self.update_frames.append(frame)
         self.height_sum_m += float(z[2])
         self.box_lo, self.box_hi = np.minimum(self.box_lo, z), np.maximum(self.box_hi, z)
-        if meas.from_cluster[m]:
-            self.cluster_updates += 1
-            self.probability_sum += float(meas.drone_probability[m])
         if meas.from_lidar[m]:
             self.lidar_updates += 1
+            self.probability_sum += float(meas.drone_probability[m])
         self.max_offset_m = max(self.max_offset_m, float(np.linalg.norm(z - self.first_m)))
         still = self.radar_only and self.max_offset_m <= params.stationary_radius_m
         if still and (t_ns - self.born_ns) / 1e9 >= params.stationary_min_s:
