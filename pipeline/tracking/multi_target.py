@@ -137,8 +137,8 @@ class TrackFeatures:
 
 
 def drone_score(f: TrackFeatures, params: MultiTargetParams) -> float:
-    """How much a track behaves like a drone, in [0, 1] for weights summing to 1: LSTM
-    probability, LiDAR share (kept clusters and the Avia median), persistence, height above the
+    """How much a track behaves like a drone, in [0, 1] for weights summing to 1: drone
+    probability (LSTM, Avia), LiDAR share (kept clusters and the Avia median), persistence, height above the
     ground and motion, each capped at 1; 0 for stationary clutter, and for a track that has not yet
     shown either a LiDAR sighting or a move (the radar's stationary cluster before the memory knows
     it)."""
