@@ -7,16 +7,21 @@ import numpy as np
 from pipeline.errors import InputError
 
 
+def reduced_indices(points: np.ndarray, limit: int) -> np.ndarray:
+    """The rows `reduce_points` keeps, ascending: all of them, or the `limit` nearest the set's
+    median (ties by row)."""
+    if len(points) <= limit:
+        return np.arange(len(points))
+    centre = np.median(points[:, :3], axis=0)
+    return np.sort(np.argsort(((points[:, :3] - centre) ** 2).sum(axis=1), kind="stable")[:limit])
+
+
 def reduce_points(points: np.ndarray, limit: int) -> np.ndarray:
-    """At most `limit` points, deterministically: those nearest the set's median (stable order).
+    """At most `limit` points, deterministically: those nearest the set's median, in their order.
 
     Keeps the dense core (the drone) and drops stray points first.
     """
-    if len(points) <= limit:
-        return points
-    centre = np.median(points[:, :3], axis=0)
-    order = np.argsort(((points[:, :3] - centre) ** 2).sum(axis=1), kind="stable")[:limit]
-    return points[np.sort(order)]
+    return points if len(points) <= limit else points[reduced_indices(points, limit)]
 
 
 def pad(points: np.ndarray, limit: int) -> tuple[np.ndarray, int, bool]:

@@ -26,6 +26,7 @@ from pipeline.cluster.sequence import (
     foreground_clusters,
     frames_drone_cluster_kept,
     label_tracklets,
+    model_inputs,
     static_background,
 )
 from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_features
@@ -38,8 +39,10 @@ from pipeline.config import (
     Preset,
     TrackletParams,
 )
+from pipeline.dataset import ModelInputs
 from pipeline.errors import ConfigError
 from pipeline.padding import pad, reduce_points
+from pipeline.records import Overflow
 from pipeline.synth.config import preset_config
 from pipeline.synth.flight import Pattern
 from pipeline.synth.world import FlightSim, Source
@@ -152,6 +155,28 @@ def test_padding_is_zero_and_reduction_is_deterministic():
     assert count == 20 and overflow
     np.testing.assert_array_equal(out, reduce_points(big, 20))
     assert np.abs(out).max() < 1.0  # the stray far points were dropped first
+
+
+def _one_frame_inputs(avia: np.ndarray, mid: np.ndarray) -> ModelInputs:
+    """model_inputs of one frame: the Avia's points and one kept Mid-360 cluster, a 64-point pad."""
+    return model_inputs([avia], [mid], [np.zeros(len(mid), np.int64)], [mid.mean(axis=0, keepdims=True)],
+                        [np.array([0.9], np.float32)], [np.zeros((0, 3), np.float32)], [None],
+                        [np.zeros(0, np.int64)], ClusterParams(lidar_pad=64), Overflow())
+
+
+def test_the_avia_count_holds_only_avia_points_when_the_padding_drops_some_of_them():
+    """Eight Avia points and a kept 100-point Mid-360 cluster in a 64-point pad. High above the
+    cluster they lie farthest from the merged median and are dropped: the row counts no Avia
+    point (not the first eight Mid-360 ones). Inside it they are kept, first, and counted."""
+    rng = np.random.default_rng(3)
+    mid = rng.normal([2.0, 0.0, 0.0], 0.2, (100, 3)).astype(np.float32)
+    high = rng.normal([3.0, -2.0, 25.0], 0.2, (8, 3)).astype(np.float32)
+    dropped = _one_frame_inputs(high, mid)
+    assert dropped.lidar_count[0] == 64 and dropped.lidar_avia_count[0] == 0
+    inside = (mid.mean(axis=0) + rng.normal(0, 0.01, (8, 3))).astype(np.float32)
+    kept = _one_frame_inputs(inside, mid)
+    assert kept.lidar_count[0] == 64 and kept.lidar_avia_count[0] == 8
+    np.testing.assert_array_equal(kept.lidar_points[0, :8], inside)
 
 
 def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_those_found():
