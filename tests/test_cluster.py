@@ -159,24 +159,30 @@ def test_padding_is_zero_and_reduction_is_deterministic():
 
 def _one_frame_inputs(avia: np.ndarray, mid: np.ndarray) -> ModelInputs:
     """model_inputs of one frame: the Avia's points and one kept Mid-360 cluster, a 64-point pad."""
-    return model_inputs([avia], [mid], [np.zeros(len(mid), np.int64)], [mid.mean(axis=0, keepdims=True)],
+    centroid = mid.mean(axis=0, keepdims=True) if len(mid) else np.zeros((1, 3), np.float32)
+    return model_inputs([avia], [mid], [np.zeros(len(mid), np.int64)], [centroid],
                         [np.array([0.9], np.float32)], [np.zeros((0, 3), np.float32)], [None],
                         [np.zeros(0, np.int64)], ClusterParams(lidar_pad=64), Overflow())
 
 
-def test_the_avia_count_holds_only_avia_points_when_the_padding_drops_some_of_them():
-    """Eight Avia points and a kept 100-point Mid-360 cluster in a 64-point pad. High above the
-    cluster they lie farthest from the merged median and are dropped: the row counts no Avia
-    point (not the first eight Mid-360 ones). Inside it they are kept, first, and counted."""
+def test_the_avia_points_keep_their_share_of_the_pad_beside_a_larger_kept_cluster():
+    """Eight Avia points high above a kept 100-point Mid-360 cluster, a 64-point pad: one median
+    over both would drop the Avia points as stray; each set reduced about its own median keeps
+    all eight, first and counted, and the cluster's 56 points nearest its own median. With 100
+    Avia points too, each gets half the pad."""
     rng = np.random.default_rng(3)
     mid = rng.normal([2.0, 0.0, 0.0], 0.2, (100, 3)).astype(np.float32)
     high = rng.normal([3.0, -2.0, 25.0], 0.2, (8, 3)).astype(np.float32)
-    dropped = _one_frame_inputs(high, mid)
-    assert dropped.lidar_count[0] == 64 and dropped.lidar_avia_count[0] == 0
-    inside = (mid.mean(axis=0) + rng.normal(0, 0.01, (8, 3))).astype(np.float32)
-    kept = _one_frame_inputs(inside, mid)
-    assert kept.lidar_count[0] == 64 and kept.lidar_avia_count[0] == 8
-    np.testing.assert_array_equal(kept.lidar_points[0, :8], inside)
+    row = _one_frame_inputs(high, mid)
+    assert row.lidar_count[0] == 64 and row.lidar_avia_count[0] == 8
+    np.testing.assert_array_equal(row.lidar_points[0, :8], high)
+    np.testing.assert_array_equal(row.lidar_points[0, 8:64], reduce_points(mid, 56))
+    many = rng.normal([3.0, -2.0, 25.0], 0.2, (100, 3)).astype(np.float32)
+    both = _one_frame_inputs(many, mid)
+    assert both.lidar_count[0] == 64 and both.lidar_avia_count[0] == 32
+    np.testing.assert_array_equal(both.lidar_points[0, :32], reduce_points(many, 32))
+    alone = _one_frame_inputs(many, mid[:0])
+    assert alone.lidar_avia_count[0] == 64  # no Mid-360 cluster kept: the Avia has the whole pad
 
 
 def test_the_frames_whose_drone_cluster_the_filter_keeps_are_counted_beside_those_found():

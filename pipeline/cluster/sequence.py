@@ -29,7 +29,7 @@ from pipeline.cluster.tracklets import Tracklet, build_tracklets, tracklet_featu
 from pipeline.config import ClusterFilterParams, ClusterParams
 from pipeline.dataset import ModelInputs
 from pipeline.errors import ConfigError, InputError
-from pipeline.padding import pad, reduced_indices
+from pipeline.padding import pad, pad_two
 from pipeline.records import FilterMetrics, Overflow, SequenceClusterStats
 from pipeline.schema import MAX_CLUSTERS
 
@@ -223,10 +223,7 @@ def model_inputs(avia: list[np.ndarray], foreground: list[np.ndarray], labels: l
         kept = np.flatnonzero(prob >= threshold)
         kept = kept[np.argsort(-prob[kept], kind="stable")]
         mid = foreground[f][np.isin(labels[f], kept)]
-        merged = np.concatenate([avia[f], mid])
-        out.lidar_points[f], out.lidar_count[f], over = pad(merged, params.lidar_pad)
-        # the Avia points lead and keep their order; on overflow some may be the ones dropped
-        out.lidar_avia_count[f] = int((reduced_indices(merged, params.lidar_pad) < len(avia[f])).sum())
+        out.lidar_points[f], out.lidar_count[f], out.lidar_avia_count[f], over = pad_two(avia[f], mid, params.lidar_pad)
         overflow.lidar += int(over)
         in_range = (radar[f] ** 2).sum(axis=1) <= params.radar_max_range_m**2
         overflow.radar_range_gated += int((~in_range).sum())
