@@ -66,8 +66,9 @@ cluster:
   # filter 358 -> 487 of 549 (the classifier's training flights; four seeds: 340-378 -> 487-513); but it keeps
   # the walking person 1-3 m from the rig at the rig's height as well, and where the drone forms no cluster the
   # multi-target smoother follows it: validation 13-26-37 0.58 -> 13.18 m, training 13-48-03 3.53 -> 15.47 m;
-  # pooled over the training and validation flights (tuned settings) multi_target:tracker 8.55 -> 9.98 m,
-  # :smoother 4.35 -> 8.13 m (with keep_threshold 0.8: 9.81 / 8.09; hidden_size 8: 11.21 / 10.23): not adopted
+  # pooled over the training and validation flights (tuned settings) multi_target:tracker 8.55 -> 9.62 m,
+  # :smoother 4.35 -> 8.13 m (before the Avia-count and pad fixes, keep_threshold 0.8: 9.81 / 8.09; hidden_size 8:
+  # 11.21 / 10.23): not adopted
   filter: {hidden_size: 32, num_layers: 1, epochs: 40, batch_size: 64, learning_rate: 0.003,
            keep_threshold: 0.5, seed: 0, also_train_on: [], position: xyz}
 
